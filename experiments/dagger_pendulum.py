@@ -88,21 +88,15 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
 
     from experiments.pendulum_common import (
         closed_loop,
-        encode_angle,
         initial_states,
         pendulum_problem,
         plot_policy_rollouts,
     )
-    from jmbrl.agents.dagger import (
-        DAggerConfig,
-        dagger,
-        mixture_from_i2c,
-        mixture_policy,
-        sngp_learner,
-    )
+    from jmbrl.agents.dagger import DAggerConfig, dagger, mixture_from_i2c, mixture_policy
+    from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy, sngp_learner
     from jmbrl.control import I2CConfig, make_i2c, temperature
     from jmbrl.envs import pendulum
-    from jmbrl.models import SNGP, checkpoint
+    from jmbrl.models import SNGP
     from jmbrl.models.train import TrainConfig
 
     p, problem = pendulum_problem()
@@ -137,7 +131,7 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         max_epochs=config.epochs_per_round,
         log_every=0,
     )
-    learner = sngp_learner(model, 3, train, encode=encode_angle, action_bound=bound)
+    learner = sngp_learner(model, 2, train, angle_dims=(0,), action_bound=bound)
     dcfg = DAggerConfig(
         rounds=config.rounds,
         episodes_per_round=config.episodes_per_round,
@@ -168,7 +162,12 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         f"(mixture {float(mix_cost.mean()):.1f}, I2C {float(i2c_cost.mean()):.1f}); "
         f"from far states {np.round(np.asarray(far_cost), 1).tolist()}"
     )
-    checkpoint.save(ctx.out_dir / "policy", model, out.params, input_dim=3)
+    save_sngp_policy(
+        ctx.out_dir / "policy",
+        policy_model(learner, out.params),
+        env_id="Pendulum-v0",
+        trained_by="dagger-pendulum",
+    )
     ctx.save_figure(_plot_rounds(out.history), "dagger_rounds.png")
     fig = plot_policy_rollouts(states, actions, float(p.dt), "SNGP policy")
     ctx.save_figure(fig, "dagger_rollouts.png")

@@ -92,8 +92,10 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         distilled_policy,
         fit_moment_matching,
     )
+    from jmbrl.agents.sngp_policy import PolicyModel, PolicyParams, save_sngp_policy
     from jmbrl.control import I2CConfig, make_i2c, temperature
-    from jmbrl.models import SNGP, checkpoint
+    from jmbrl.models import SNGP
+    from jmbrl.models.transforms import identity_whitening
 
     p, problem = pendulum_problem()
     bound = float(p.max_torque)
@@ -132,7 +134,15 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         f"  policy: mean env cost {float(cost.mean()):.1f} (I2C {float(i2c_cost.mean()):.1f}); "
         f"from far states {np.round(np.asarray(far_cost), 1).tolist()}"
     )
-    checkpoint.save(ctx.out_dir / "policy", model, fitted.variables, input_dim=3)
+    # the fit is on unwhitened encoded states and actions: identity whitenings
+    pm = PolicyModel(
+        model,
+        PolicyParams(fitted.variables, identity_whitening(3), identity_whitening(1)),
+        (0,),
+        -bound,
+        bound,
+    )
+    save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="mm-pendulum")
     ctx.save_figure(_plot_loss(fitted.train_loss, fitted.eval_loss), "mm_loss.png")
     fig = plot_policy_rollouts(states, actions, float(p.dt), "moment-matched SNGP policy")
     ctx.save_figure(fig, "mm_rollouts.png")

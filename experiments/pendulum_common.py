@@ -54,10 +54,12 @@ def closed_loop(p, problem, policy, x0, horizon: int | None = None):
 
 
 def encode_angle(obs):
-    """``(theta, theta_dot) [..., 2] -> (sin, cos, theta_dot) [..., 3]`` for the policies."""
-    import jax.numpy as jnp
+    """``(theta, theta_dot) [..., 2] -> (theta_dot, sin, cos) [..., 3]`` for the policies
+    (:func:`jmbrl.models.transforms.encode_angles` with ``angle_dims = (0,)``, the encoding
+    the SNGP policy checkpoints record)."""
+    from jmbrl.models.transforms import encode_angles
 
-    return jnp.concatenate([jnp.sin(obs[..., :1]), jnp.cos(obs[..., :1]), obs[..., 1:]], -1)
+    return encode_angles(obs, (0,))
 
 
 def plot_policy_rollouts(states, actions, dt: float, title: str):

@@ -9,7 +9,7 @@ controller with dithering, or the plain controller) train a delta-state SNGP wit
 inputs and targets; plots of the symlog loss curves (thesis Fig. 4.1/5.2), the one-step fit
 on an evaluation episode and the open-loop roll-out of the model against the environment
 from the same actions (Fig. 4.2/4.3/5.3). The model is saved in ``model/`` (a checkpoint
-:func:`jmbrl.models.checkpoint.load` reads).
+:func:`jmbrl.models.dynamics.load_dynamics` reads; ``evaluate --dynamics sngp PATH`` uses it).
 """
 
 from __future__ import annotations
@@ -255,11 +255,11 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     import matplotlib.pyplot as plt
 
     from jmbrl.envs import make
-    from jmbrl.models import checkpoint
-    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict
+    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
     from jmbrl.models.train import TrainConfig
 
-    env = make("Pendulum-v0" if config.env == "pendulum" else "Qube-500-v0")
+    env_id = "Pendulum-v0" if config.env == "pendulum" else "Qube-500-v0"
+    env = make(env_id)
     horizon = config.horizon or env.horizon
     policy, bound = _data_policy(config, env)
     key_train, key_eval, key_fit = jax.random.split(jax.random.key(config.seed), 3)
@@ -292,13 +292,7 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
         f"on {xs.shape[0]} transitions"
     )
     dm, result = fit_dynamics(model, spec, xs, us, xs_next, train_config, key_fit, log=ctx.log)
-    checkpoint.save(
-        ctx.out_dir / "model",
-        model,
-        dm.variables,
-        {"input_whitening": dm.input_whitening, "target_whitening": dm.target_whitening},
-        input_dim=dm.input_whitening.mean.shape[0],
-    )
+    save_dynamics(ctx.out_dir / "model", dm, env_id=env_id, data=config.data)
 
     # one-step predictions on the evaluation roll-outs
     one_step = jax.jit(jax.vmap(jax.vmap(lambda x, u: predict(dm, x, u))))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import chex
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from experiments.run import main
 from jmbrl.envs import make
 from jmbrl.models import checkpoint
-from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, predict
+from jmbrl.models.dynamics import DynamicsSpec, load_dynamics, predict
 
 TINY_MODEL = ["--hidden", "8", "--layers", "1", "--num_features", "16", "--epochs", "3"]
 
@@ -56,14 +57,12 @@ def test_sngp_dynamics_checkpoint_reproduces_one_step_predictions(tmp_path):
     assert set(metrics["eval_rmse"]) == {"theta", "theta_dot"}
     for name in ("loss_curves.png", "one_step_fit.png", "open_loop_rollout.png"):
         assert (out / name).exists()
-    model, variables, extra = checkpoint.load(out / "model")
-    dm = DynamicsModel(
-        model,
-        variables,
-        DynamicsSpec((0,), 2.0),
-        extra["input_whitening"],
-        extra["target_whitening"],
-    )
+    dm, info = load_dynamics(out / "model")
+    assert dm.spec == DynamicsSpec((0,), 2.0)
+    assert info["env_id"] == "Pendulum-v0" and info["data"] == "dithered"
+    # the raw checkpoint holds the same arrays
+    _, variables, extra = checkpoint.load(out / "model")
+    chex.assert_trees_all_equal(variables, dm.variables)
     env = make("Pendulum-v0")
     x = jnp.array([3.0, 0.1])
     u = jnp.array([0.5])

@@ -3,8 +3,10 @@
 * :mod:`jmbrl.agents.sac` — :class:`SACConfig`, :func:`train_sac`, :func:`make_policy`,
   :func:`save_policy` / :func:`load_policy` (a thin wrapper around brax's SAC trainer).
 * :mod:`jmbrl.agents.dagger` — :func:`dagger`, :class:`DAggerConfig`, :class:`Learner`,
-  :func:`sngp_learner`, the log-space mixture of I2C controllers (:func:`mixture_from_i2c`,
+  the log-space mixture of I2C controllers (:func:`mixture_from_i2c`,
   :func:`mixture_action`, :func:`mixture_policy`).
+* :mod:`jmbrl.agents.sngp_policy` — SNGP policies: :func:`sngp_learner` (DAgger's learner,
+  with whitening), :func:`save_sngp_policy` / :func:`load_sngp_policy`, :func:`as_policy`.
 * :mod:`jmbrl.agents.distill` — moment-matching distillation (:func:`distillation_data`,
   :func:`fit_moment_matching`, :func:`distilled_policy`).
 """

@@ -48,7 +48,6 @@ __all__ = [
     "mixture_from_i2c",
     "mixture_log_weights",
     "mixture_policy",
-    "sngp_learner",
 ]
 
 
@@ -150,11 +149,14 @@ class Learner(NamedTuple):
         fit: ``fit(params, observations [B, o], actions [B, m], key) -> (params, info)``
             (``info`` a dict of numbers, e.g. losses; it is kept per round).
         policy: ``policy(params) -> (key, obs, t) -> action [m]`` (pure, jittable).
+        spec: optional static description of the learner (e.g. the module and encoding of
+            :func:`jmbrl.agents.sngp_policy.sngp_learner`, for its checkpoint).
     """
 
     init: Callable[[jax.Array], Any]
     fit: Callable[..., tuple[Any, dict]]
     policy: Callable[[Any], Callable]
+    spec: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,39 +275,3 @@ def dagger(
                 f"{entry['buffer_size']}, executed return {entry['executed_return']:.1f}"
             )
     return DAggerResult(params, (buf_x, buf_u), history, np.stack(visited))
-
-
-def sngp_learner(
-    model,
-    input_dim: int,
-    train_config,
-    encode: Callable[[jax.Array], jax.Array] = lambda obs: obs,
-    action_bound: float = float("inf"),
-) -> Learner:
-    """A :class:`Learner` from a regression module of :mod:`jmbrl.models` (an SNGP policy).
-
-    The policy is the predictive mean of ``model`` at ``encode(obs)`` (e.g. sin/cos angles),
-    clipped to ``+-action_bound``; ``fit`` continues from the previous variables for
-    ``train_config.max_epochs`` epochs (the ELBO for SNGP) with
-    :func:`jmbrl.models.train.fit`.
-    """
-    from jmbrl.models.train import fit
-
-    def init(key):
-        return model.init(key, jnp.zeros((1, input_dim)))
-
-    def fit_fn(params, obs, actions, key):
-        result = fit(model, encode(jnp.asarray(obs)), actions, train_config, key, params, log=None)
-        info = {"epochs": int(result.epochs), "train_loss": float(result.train_loss[-1])}
-        if result.eval_loss.size:
-            info["eval_loss"] = float(result.eval_loss[-1])
-        return result.variables, info
-
-    def policy(params):
-        def act(key, obs, t):
-            mean, _ = model.apply(params, encode(obs)[None])
-            return jnp.clip(mean[0], -action_bound, action_bound)
-
-        return act
-
-    return Learner(init, fit_fn, policy)

@@ -439,7 +439,7 @@ def distilled_policy(
 ) -> Callable[[Any], Callable]:
     """``policy(variables) -> act(key, obs, t) -> action [m]``: the predictive mean of
     ``model`` at ``encode(obs)``, clipped to ``[low, high]`` (scalars or ``[m]``); the same
-    convention as :func:`jmbrl.agents.dagger.sngp_learner`'s policy (``key`` and ``t`` are
+    convention as :func:`jmbrl.agents.sngp_policy.sngp_learner`'s policy (``key`` and ``t`` are
     unused: the policy is deterministic and stationary)."""
     enc = (lambda obs: obs) if encode is None else encode
 

@@ -28,7 +28,7 @@ from jmbrl.models.sngp import SNGP, MLPRegressor, NeuralLinear
 from jmbrl.models.transforms import Whitening
 from jmbrl.utils.io import atomic_write_bytes, atomic_write_json
 
-__all__ = ["load", "save"]
+__all__ = ["load", "read_info", "save"]
 
 MODEL_CLASSES = {cls.__name__: cls for cls in (SNGP, NeuralLinear, MLPRegressor)}
 _CONFIG_FIELDS = {"parent", "name"}
@@ -50,12 +50,15 @@ def save(
     variables: Any,
     extra: dict[str, Any] | None = None,
     input_dim: int | None = None,
+    info: dict[str, Any] | None = None,
 ) -> Path:
     """Save ``model``'s config, ``variables`` and ``extra`` pytrees (e.g. whitenings).
 
     Args:
         path: a directory (created).
         input_dim: the model's input dimension (needed to rebuild the template on load).
+        info: JSON-serialisable facts about what the model is for (e.g. ``kind``,
+            ``env_id``, ``angle_dims``); :func:`read_info` returns it.
     """
     name = type(model).__name__
     if name not in MODEL_CLASSES:
@@ -76,6 +79,7 @@ def save(
         "config": _module_config(model),
         "input_dim": int(input_dim),
         "extra_types": {k: type(v).__name__ for k, v in extra.items()},
+        "info": dict(info or {}),
     }
     # The metadata also travels inside state.msgpack (as JSON text) and that copy is the one
     # ``load`` trusts: a single atomic file holds arrays and config together, so a crash
@@ -105,6 +109,27 @@ def _check_shapes(template, loaded, where: str = "") -> None:
         )
 
 
+def _read_meta(path: Path, state: dict | None = None) -> dict:
+    for name in ("model.json", "state.msgpack"):
+        if not (path / name).is_file():
+            raise FileNotFoundError(f"no checkpoint at {path}: {name} is missing")
+    if state is None:
+        state = flax.serialization.msgpack_restore((path / "state.msgpack").read_bytes())
+    # ``model.json`` is the human-readable copy; the embedded one is authoritative (see save).
+    if "meta" in state:
+        return json.loads(state["meta"])
+    return json.loads((path / "model.json").read_text())
+
+
+def read_info(path) -> dict[str, Any]:
+    """The ``info`` dict a checkpoint was saved with (``{}`` if none).
+
+    Raises:
+        FileNotFoundError: the directory or one of its files is missing.
+    """
+    return dict(_read_meta(Path(path)).get("info", {}))
+
+
 def load(path, expect_class: str | None = None, model: nn.Module | None = None):
     """Load a checkpoint written by :func:`save`.
 
@@ -122,15 +147,9 @@ def load(path, expect_class: str | None = None, model: nn.Module | None = None):
         ValueError: wrong model class, or arrays whose shapes differ from the model's.
     """
     path = Path(path)
-    for name in ("model.json", "state.msgpack"):
-        if not (path / name).is_file():
-            raise FileNotFoundError(f"no checkpoint at {path}: {name} is missing")
+    _read_meta(path)  # the files exist
     state = flax.serialization.msgpack_restore((path / "state.msgpack").read_bytes())
-    # ``model.json`` is the human-readable copy; the embedded one is authoritative (see save).
-    if "meta" in state:
-        meta = json.loads(state["meta"])
-    else:
-        meta = json.loads((path / "model.json").read_text())
+    meta = _read_meta(path, state)
     cls_name = meta.get("class")
     if cls_name not in MODEL_CLASSES:
         raise ValueError(f"checkpoint {path} holds unknown model class {cls_name!r}")

@@ -14,6 +14,8 @@ Usage::
     dm, result = fit_dynamics(SNGP(out_dim=2), spec, xs, us, xs_next, TrainConfig(), key)
     mean, cov = predict(dm, x, u)          # [n], [n, n]; jit/vmap it
     f = as_stochastic_dynamics(dm)         # f(x, u) -> Gaussian, for I2C's Problem.dynamics
+    save_dynamics("runs/x/dynamics", dm, env_id="Qube-100-v0")
+    dm, info = load_dynamics("runs/x/dynamics")
     out = predict_gaussian(dm, Gaussian(m_xu, S_xu), cubature())   # a Gaussian (x, u) input
 """
 
@@ -41,9 +43,13 @@ __all__ = [
     "as_stochastic_dynamics",
     "encode_inputs",
     "fit_dynamics",
+    "load_dynamics",
     "predict",
     "predict_gaussian",
+    "save_dynamics",
 ]
+
+DYNAMICS_KIND = "jmbrl-dynamics"
 
 
 class DynamicsSpec(NamedTuple):
@@ -141,3 +147,54 @@ def predict_gaussian(
     n = dm.target_whitening.mean.shape[-1]
     f = as_stochastic_dynamics(dm)
     return propagate(lambda z: f(z[:n], z[n:]), xu, rule, key=key)
+
+
+def save_dynamics(path, dm: DynamicsModel, env_id: str | None = None, **info):
+    """Checkpoint ``dm`` (module, variables, both whitenings and the spec), atomically.
+
+    ``env_id`` and any further keyword ``info`` (JSON values) are stored with it;
+    :func:`load_dynamics` returns them.
+    """
+    from jmbrl.models import checkpoint
+
+    meta = {
+        "kind": DYNAMICS_KIND,
+        "env_id": env_id,
+        "angle_dims": [int(d) for d in dm.spec.angle_dims],
+        "action_bound": float(dm.spec.action_bound),
+        "state_dim": int(dm.target_whitening.mean.shape[-1]),
+        **info,
+    }
+    return checkpoint.save(
+        path,
+        dm.model,
+        dm.variables,
+        {"input_whitening": dm.input_whitening, "target_whitening": dm.target_whitening},
+        input_dim=int(dm.input_whitening.mean.shape[-1]),
+        info=meta,
+    )
+
+
+def load_dynamics(path) -> tuple[DynamicsModel, dict]:
+    """Load a :func:`save_dynamics` checkpoint: ``(DynamicsModel, info)``.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        ValueError: the checkpoint is not a dynamics model (e.g. a policy), or its arrays do
+            not match its recorded model.
+    """
+    from jmbrl.models import checkpoint
+
+    info = checkpoint.read_info(path)
+    if info.get("kind") != DYNAMICS_KIND:
+        raise ValueError(
+            f"checkpoint {path} is not a jmbrl dynamics model (kind {info.get('kind')!r}; "
+            "expected the model/ directory written by sngp-dynamics or qube-chapter4)"
+        )
+    model, variables, extra = checkpoint.load(path)
+    for name in ("input_whitening", "target_whitening"):
+        if name not in extra:
+            raise ValueError(f"dynamics checkpoint {path} lacks its {name}")
+    spec = DynamicsSpec(tuple(int(d) for d in info["angle_dims"]), float(info["action_bound"]))
+    dm = DynamicsModel(model, variables, spec, extra["input_whitening"], extra["target_whitening"])
+    return dm, info

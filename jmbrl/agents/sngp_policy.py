@@ -1,0 +1,211 @@
+"""SNGP policies: a regression model of :mod:`jmbrl.models` acting on a state, with its input
+encoding and whitening, as a DAgger :class:`~jmbrl.agents.dagger.Learner` and a checkpoint.
+
+The policy of a state ``x [n]`` is::
+
+    z = whiten_in(encode_angles(x, angle_dims))       # sin/cos of the angles, then whitened
+    u = clip(unwhiten_out(mean(z)), low, high)         # the predictive mean, in action units
+
+Usage::
+
+    learner = sngp_learner(SNGP(out_dim=1), state_dim=4, train_config=TrainConfig(),
+                           angle_dims=(0, 1), action_bound=5.0)     # for jmbrl.agents.dagger
+    out = dagger(expert, learner, ...)                                # jmbrl.agents.dagger
+    pm = policy_model(learner, out.params)
+    save_sngp_policy("runs/x/policy", pm, env_id="Qube-100-v0")
+    pm, info = load_sngp_policy("runs/x/policy")
+    act = as_policy(pm)                                               # act(key, x, t) -> u [m]
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jmbrl.agents.dagger import Learner
+from jmbrl.models.transforms import (
+    Whitening,
+    encode_angles,
+    fit_whitening,
+    identity_whitening,
+)
+
+__all__ = [
+    "POLICY_KIND",
+    "PolicyModel",
+    "PolicyParams",
+    "as_policy",
+    "load_sngp_policy",
+    "policy_model",
+    "predict_action",
+    "save_sngp_policy",
+    "sngp_learner",
+]
+
+POLICY_KIND = "jmbrl-sngp-policy"
+
+
+class PolicyParams(NamedTuple):
+    """The trainable part (a pytree of arrays): model ``variables`` and both whitenings."""
+
+    variables: Any
+    input_whitening: Whitening
+    output_whitening: Whitening
+
+
+class PolicyModel(NamedTuple):
+    """A policy: ``model`` (flax module), :class:`PolicyParams`, the state's ``angle_dims``
+    and the action bounds ``low``/``high`` (floats)."""
+
+    model: Any
+    params: PolicyParams
+    angle_dims: tuple[int, ...]
+    low: float
+    high: float
+
+
+def predict_action(pm: PolicyModel, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The model's action Gaussian at ``x [n]``: ``(mean [m] clipped, cov [m, m])``."""
+    p = pm.params
+    z = p.input_whitening.apply(encode_angles(x, pm.angle_dims))
+    mean_w, cov_w = pm.model.apply(p.variables, z[None])
+    mean = p.output_whitening.invert_mean(mean_w[0])
+    cov = p.output_whitening.invert_cov(cov_w[0])
+    return jnp.clip(mean, pm.low, pm.high), cov
+
+
+def as_policy(pm: PolicyModel):
+    """``act(key, x [n], t) -> u [m]``: the clipped predictive mean (deterministic)."""
+
+    def act(key, x, t):
+        del key, t
+        return predict_action(pm, x)[0]
+
+    return act
+
+
+class _Spec(NamedTuple):
+    model: Any
+    angle_dims: tuple[int, ...]
+    low: float
+    high: float
+
+
+def policy_model(learner: Learner, params: PolicyParams) -> PolicyModel:
+    """The :class:`PolicyModel` of an :func:`sngp_learner` and its trained ``params``."""
+    spec = learner.spec
+    return PolicyModel(spec.model, params, spec.angle_dims, spec.low, spec.high)
+
+
+def sngp_learner(
+    model,
+    state_dim: int,
+    train_config,
+    angle_dims: tuple[int, ...] = (),
+    action_bound: float = math.inf,
+    whiten: bool = True,
+) -> Learner:
+    """A DAgger :class:`~jmbrl.agents.dagger.Learner` of an SNGP (or any
+    :mod:`jmbrl.models` regression module) policy.
+
+    ``fit`` refits the whitenings on the aggregated data (ZCA inputs, standardised actions;
+    identities with ``whiten=False``) and continues training from the previous variables for
+    ``train_config.max_epochs`` epochs with :func:`jmbrl.models.train.fit` (the ELBO for
+    SNGP). Whitening matters: the Qube's velocities are ~10x its sin/cos features, and an
+    unwhitened fit learns the small features slowly.
+
+    Args:
+        model: e.g. ``SNGP(out_dim=m, hidden=(128, 128))``.
+        state_dim: ``n``, the width of the states the policy sees.
+        train_config: :class:`jmbrl.models.train.TrainConfig` of each round.
+        angle_dims: state dimensions encoded as sin/cos.
+        action_bound: the policy's output is clipped to ``+-action_bound``.
+    """
+    from jmbrl.models.train import fit
+
+    angle_dims = tuple(int(d) for d in angle_dims)
+    input_dim = state_dim + len(angle_dims)
+    spec = _Spec(model, angle_dims, -float(action_bound), float(action_bound))
+    out_dim = int(model.out_dim)
+
+    def init(key):
+        variables = model.init(key, jnp.zeros((1, input_dim)))
+        return PolicyParams(variables, identity_whitening(input_dim), identity_whitening(out_dim))
+
+    def fit_fn(params: PolicyParams, states, actions, key):
+        inputs = encode_angles(jnp.asarray(states), angle_dims)
+        actions = jnp.asarray(actions)
+        if whiten:
+            w_in, w_out = fit_whitening(inputs, "zca"), fit_whitening(actions, "standard")
+        else:
+            w_in, w_out = identity_whitening(input_dim), identity_whitening(out_dim)
+        result = fit(
+            model,
+            w_in.apply(inputs),
+            w_out.apply(actions),
+            train_config,
+            key,
+            params.variables,
+            log=None,
+        )
+        info = {"epochs": int(result.epochs), "train_loss": float(result.train_loss[-1])}
+        if result.eval_loss.size:
+            info["eval_loss"] = float(result.eval_loss[-1])
+        return PolicyParams(result.variables, w_in, w_out), info
+
+    def policy(params: PolicyParams):
+        return as_policy(PolicyModel(model, params, angle_dims, spec.low, spec.high))
+
+    return Learner(init, fit_fn, policy, spec)
+
+
+def save_sngp_policy(path, pm: PolicyModel, env_id: str | None = None, **info):
+    """Checkpoint a :class:`PolicyModel` atomically (module config, variables, whitenings,
+    encoding, bounds); ``env_id`` and keyword ``info`` (JSON values) are stored with it."""
+    from jmbrl.models import checkpoint
+
+    p = pm.params
+    meta = {
+        "kind": POLICY_KIND,
+        "env_id": env_id,
+        "angle_dims": list(pm.angle_dims),
+        "low": float(pm.low),
+        "high": float(pm.high),
+        "state_dim": int(p.input_whitening.mean.shape[-1]) - len(pm.angle_dims),
+        **info,
+    }
+    return checkpoint.save(
+        path,
+        pm.model,
+        p.variables,
+        {"input_whitening": p.input_whitening, "output_whitening": p.output_whitening},
+        input_dim=int(p.input_whitening.mean.shape[-1]),
+        info=meta,
+    )
+
+
+def load_sngp_policy(path) -> tuple[PolicyModel, dict]:
+    """Load a :func:`save_sngp_policy` checkpoint: ``(PolicyModel, info)``.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        ValueError: the checkpoint is not an SNGP policy (e.g. a dynamics model).
+    """
+    from jmbrl.models import checkpoint
+
+    info = checkpoint.read_info(path)
+    if info.get("kind") != POLICY_KIND:
+        raise ValueError(
+            f"checkpoint {path} is not a jmbrl SNGP policy (kind {info.get('kind')!r}; "
+            "expected the policy/ directory written by dagger-pendulum, mm-pendulum or "
+            "qube-chapter4)"
+        )
+    model, variables, extra = checkpoint.load(path)
+    params = PolicyParams(variables, extra["input_whitening"], extra["output_whitening"])
+    low, high = float(info["low"]), float(info["high"])
+    if not low <= high:
+        raise ValueError(f"checkpoint {path}: bad action bounds [{low}, {high}]")
+    return PolicyModel(model, params, tuple(int(d) for d in info["angle_dims"]), low, high), info
