@@ -11,7 +11,15 @@ from jmbrl.envs.base import Env, FunctionalEnv, State
 from jmbrl.envs.pendulum import PendulumEnv, PendulumParams
 from jmbrl.envs.qube import QubeEnv, QubeParams
 from jmbrl.envs.registry import ENV_IDS, make
-from jmbrl.envs.rollout import Trajectory, constant_policy, rollout, rollout_dynamics, zero_policy
+from jmbrl.envs.rollout import (
+    Trajectory,
+    constant_policy,
+    episode_returns,
+    rollout,
+    rollout_dynamics,
+    rollout_model,
+    zero_policy,
+)
 
 __all__ = [
     "ENV_IDS",
@@ -27,7 +35,9 @@ __all__ = [
     "make",
     "pendulum",
     "qube",
+    "episode_returns",
     "rollout",
     "rollout_dynamics",
+    "rollout_model",
     "zero_policy",
 ]

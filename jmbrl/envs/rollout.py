@@ -23,7 +23,15 @@ import jax.numpy as jnp
 
 from jmbrl.envs.base import Env, State
 
-__all__ = ["Trajectory", "constant_policy", "rollout", "rollout_dynamics", "zero_policy"]
+__all__ = [
+    "Trajectory",
+    "constant_policy",
+    "episode_returns",
+    "rollout",
+    "rollout_dynamics",
+    "rollout_model",
+    "zero_policy",
+]
 
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -168,3 +176,56 @@ def rollout_dynamics(
         rewards=rewards,
         dones=jnp.zeros_like(rewards),
     )
+
+
+def rollout_model(
+    step: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+    policy: Policy,
+    x0: jax.Array,
+    key: jax.Array,
+    horizon: int,
+    reward: Callable[[jax.Array, jax.Array], jax.Array],
+    terminated: Callable[[jax.Array], jax.Array] | None = None,
+    observe: Callable[[jax.Array], jax.Array] | None = None,
+) -> Trajectory:
+    """Roll a policy out through any (possibly stochastic) state model, with the env's
+    reward and ``done`` conventions (:class:`jmbrl.envs.base.FunctionalEnv`): the reward
+    and ``done = terminated(x_t)`` of step ``t`` are taken on the pre-step state.
+
+    Args:
+        step: ``step(key, x [n], u [m]) -> x_next [n]``: the true dynamics (ignore the
+            key) or a learned model (its mean, or a draw from its predictive).
+        policy: ``policy(key, x [n], t) -> u [m]`` on the *state*.
+        x0: ``[n]``.
+        reward: ``reward(x, u) -> []``.
+        terminated: ``terminated(x) -> bool []`` (default: never).
+        observe: ``observe(x) -> [o]`` for ``observations`` (default: the states).
+
+    Returns:
+        :class:`Trajectory` with ``states [T+1, n]`` and ``dones [T]``; mask with
+        :func:`episode_returns`.
+    """
+    horizon = _check_horizon(horizon)
+    x0 = jnp.asarray(x0)
+
+    def _step(x, inputs):
+        k, t = inputs
+        k_pol, k_dyn = jax.random.split(k)
+        u = policy(k_pol, x, t)
+        r = jnp.asarray(reward(x, u), x.dtype)
+        done = jnp.zeros((), x.dtype) if terminated is None else jnp.asarray(terminated(x), x.dtype)
+        x_next = step(k_dyn, x, u).astype(x.dtype)
+        return x_next, (x_next, u, r, done)
+
+    keys = jax.random.split(key, horizon)
+    _, (xs, us, rs, ds) = jax.lax.scan(_step, x0, (keys, jnp.arange(horizon)))
+    states = jnp.concatenate([x0[None], xs])
+    obs = states if observe is None else jax.vmap(observe)(states)
+    return Trajectory(states, obs, us, rs, ds)
+
+
+def episode_returns(rewards: jax.Array, dones: jax.Array) -> jax.Array:
+    """gym-style returns of ``rewards [..., T]``: the step that reports ``done`` counts,
+    later ones do not (``dones [..., T]``, 0/1)."""
+    ended = jnp.cumsum(dones, axis=-1) - dones > 0  # a done strictly before this step
+    return jnp.sum(jnp.where(ended, 0.0, rewards), axis=-1)
