@@ -6,6 +6,7 @@ Importing this package registers every experiment in :data:`REGISTRY`.
 from experiments import (  # noqa: F401  (importing registers them)
     dagger_pendulum,
     envs_demo,
+    evaluation,
     i2c_pendulum,
     mm_pendulum,
     sac_experiments,

@@ -155,6 +155,12 @@ def config_from_args(config_cls: type, args: list[str]):
             value = args[i]
         overrides[key] = _parse_value(key, value, hints[key])
         i += 1
+        # ``--policy sac PATH``: a config may name a companion key that takes the bare
+        # token after the value (``companions = {"policy": "policy_path"}``).
+        companion = getattr(config_cls, "companions", {}).get(key)
+        if companion and i < len(args) and not args[i].startswith("--"):
+            overrides[companion] = _parse_value(companion, args[i], hints[companion])
+            i += 1
     config = config_cls(**overrides)
     validate = getattr(config, "validate", None)
     if validate is not None:

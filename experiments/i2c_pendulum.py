@@ -8,7 +8,10 @@ true environment. Writes
   initial state (thesis Fig. 5.8);
 * ``i2c_rollouts.png`` — angle, velocity and action of all controllers in the environment
   (thesis Fig. 5.7), with the action bounds;
-* ``controllers.npz`` — the closed-loop TVLGCs (``K``, ``k``, ``cov``) and initial states;
+* ``controllers.npz`` — the closed-loop TVLGCs (``K``, ``k``, ``cov``, ``low``, ``high``), their
+  initial states ``x0``, the state marginals ``state_mean``/``state_cov`` of the smoothed
+  posteriors (for the mixture), ``env_cost`` and ``env_id``; ``evaluate --policy tvlgc|mixture
+  PATH`` reads it;
 * ``metrics.json`` — ``env_cost`` (closed-loop cumulative cost in the true environment, one per
   initial state), ``policy_cost``/``posterior_cost`` (final, per state), ``iterations``,
   ``converged``, ``upright``, ``max_abs_action``, ``compile_s``, ``run_s``,
@@ -230,6 +233,19 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
     ctx.save_figure(_plot_rollouts(states, actions, float(p.dt), bound), "i2c_rollouts.png")
     buf = io.BytesIO()
     ctrl = jax.tree.map(np.asarray, result.controller)
-    np.savez(buf, K=ctrl.K, k=ctrl.k, cov=ctrl.cov, low=ctrl.low, high=ctrl.high, x0=np.asarray(x0))
+    n = ctrl.K.shape[-1]
+    bounds = {k: v for k, v in (("low", ctrl.low), ("high", ctrl.high)) if v is not None}
+    np.savez(
+        buf,
+        K=ctrl.K,
+        k=ctrl.k,
+        cov=ctrl.cov,
+        **bounds,
+        x0=np.asarray(x0),
+        state_mean=np.asarray(result.posterior.mean[..., :n]),
+        state_cov=np.asarray(result.posterior.cov[..., :n, :n]),
+        env_cost=env_cost,
+        env_id=np.asarray("Pendulum-v0"),
+    )
     atomic_write_bytes(ctx.out_dir / "controllers.npz", buf.getvalue())
     return metrics

@@ -110,7 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ctx.log(f"writing to {out_dir}")
     t0 = time.perf_counter()
-    metrics = experiment.run(config, ctx)
+    try:
+        metrics = experiment.run(config, ctx)
+    except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     metrics = dict(metrics)
     metrics.setdefault("wall_s", time.perf_counter() - t0)
     ctx.write_json("metrics.json", metrics)

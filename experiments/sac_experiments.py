@@ -96,11 +96,20 @@ class PendulumSACConfig(_SACSettings):
 
 @dataclasses.dataclass(frozen=True)
 class QubeSACConfig(_SACSettings):
-    """Settings of ``qube-sac`` (thesis: Qube-500-v0, 240 epochs x 2000 steps)."""
+    """Settings of ``qube-sac``.
+
+    Default: Qube-100-v0 (600 steps of 10 ms) for 150 000 steps, which swings up and holds in
+    all 10 evaluation episodes in about 2.5 minutes here; the original's committed agent and
+    its chapter-4 comparison are on Qube-100 too. The thesis's Qube-500 setting (``--env
+    Qube-500-v0 --steps 480000``) does not swing up with brax's trainer: its entropy
+    temperature (Adam 3e-4, target entropy -0.5) collapses, where the thesis used
+    ``lr_alpha = 5e-5``, which brax does not expose (see :mod:`jmbrl.agents.sac`).
+    """
 
     env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = _field(
-        "Qube-500-v0", "environment id"
+        "Qube-100-v0", "environment id"
     )
+    steps: int = _field(150_000, "environment-step budget (thesis Qube-500: 480 000)")
     reward: Literal["modified", "original"] = _field(
         "modified", "reward: the thesis's modified one (Appendix C.1) or quanser's"
     )
@@ -188,8 +197,11 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
     make_policy, params, train_metrics = train_sac(env, sac_config, progress=progress)
     history = train_metrics["history"]
     check_finite("training losses", np.asarray(history["critic_loss"][1:]))
+    extra = {"kind": kind}
+    if hasattr(config, "reward"):
+        extra["reward"] = config.reward
     policy_dir = save_policy(
-        ctx.out_dir / "policy", params, sac_config, env, env_id=env_id, extra={"kind": kind}
+        ctx.out_dir / "policy", params, sac_config, env, env_id=env_id, extra=extra
     )
     ctx.log(f"wrote {policy_dir}")
 

@@ -1,0 +1,379 @@
+"""``evaluate``: closed-loop roll-outs of a stored policy in the environment or a learned model
+(thesis Figs. 4.6-4.9), and the pieces ``qube-chapter4`` shares.
+
+    python -m experiments.run evaluate --policy sac runs/qube-sac/<ts>/policy --dynamics env
+    python -m experiments.run evaluate --policy sngp runs/qube-chapter4/<ts>/policy \\
+        --dynamics sngp runs/qube-chapter4/<ts>/dynamics
+    python -m experiments.run evaluate --policy tvlgc runs/i2c-pendulum/<ts>/controllers.npz
+
+Policies: ``sac`` (a ``qube-sac``/``pendulum-sac`` ``policy/`` directory), ``sngp`` (an SNGP
+policy checkpoint of ``qube-chapter4``, ``dagger-pendulum`` or ``mm-pendulum``), ``tvlgc``
+(the I2C controllers of ``i2c-pendulum``, each from its own initial state) and ``mixture``
+(their importance-weighted mixture, from the same initial states). Dynamics: ``env`` (the
+true environment) or ``sngp`` (a dynamics checkpoint of ``sngp-dynamics`` or
+``qube-chapter4``: its predictive mean, or draws with ``--model_rollout sample``).
+
+Rewards and ``done`` are the environment's, on the roll-out's own states (also under the
+model), and returns follow gym's semantics (rewards after the first ``done`` do not count).
+Writes ``rollouts.png`` and ``metrics.json`` with ``returns``, ``mean_return``,
+``std_return``, ``upright`` and ``n_upright``. A missing or mismatched checkpoint stops the
+run with exit code 2 and a message naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from experiments.core import ConfigError, RunContext, check_finite, register
+
+__all__ = [
+    "EvaluateConfig",
+    "load_policy_spec",
+    "load_step",
+    "plot_rollouts",
+    "rollouts",
+    "run",
+    "upright",
+]
+
+
+def _field(default, help_text: str):
+    return dataclasses.field(default=default, metadata={"help": help_text})
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    """Settings of ``evaluate`` (``--policy KIND PATH --dynamics KIND [PATH]``)."""
+
+    companions = {"policy": "policy_path", "dynamics": "dynamics_path"}
+
+    policy: Literal["sac", "sngp", "tvlgc", "mixture"] = _field("sac", "policy kind")
+    policy_path: str = _field("", "policy checkpoint (directory, or controllers.npz)")
+    dynamics: Literal["env", "sngp"] = _field("env", "true environment or learned model")
+    dynamics_path: str = _field("", "dynamics checkpoint directory (for --dynamics sngp)")
+    env: str = _field("", "environment id (default: the one the checkpoint records)")
+    reward: Literal["", "modified", "original"] = _field(
+        "", "Qube reward (default: the checkpoint's, else modified)"
+    )
+    episodes: int = _field(10, "roll-outs (sac/sngp policies; tvlgc/mixture use their x0)")
+    horizon: int = _field(0, "steps per roll-out (0: the environment's horizon)")
+    model_rollout: Literal["mean", "sample"] = _field(
+        "mean", "under a learned model: its predictive mean, or a draw per step"
+    )
+    seed: int = _field(0, "PRNG seed (initial states, draws)")
+
+    def validate(self) -> None:
+        if not self.policy_path:
+            raise ValueError("--policy needs a checkpoint path: --policy KIND PATH")
+        if self.dynamics == "sngp" and not self.dynamics_path:
+            raise ValueError("--dynamics sngp needs a checkpoint path: --dynamics sngp PATH")
+        if self.episodes < 1 or self.horizon < 0:
+            raise ValueError("--episodes must be >= 1 and --horizon >= 0")
+
+
+# ------------------------------------------------------------------------------ loading
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """A policy on the *state*: ``policy(key, x, t) -> u``; ``env_id``/``reward`` recorded
+    with it (or None); ``x0`` fixed initial states (tvlgc, mixture) or None."""
+
+    policy: object
+    env_id: str | None
+    reward: str | None
+    x0: np.ndarray | None
+    label: str
+
+
+def _env_for(env_id: str, reward: str | None):
+    from jmbrl.envs import ENV_IDS, make
+
+    if env_id not in ENV_IDS:
+        raise ConfigError(f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_IDS)}")
+    if env_id.startswith("Qube"):
+        return make(env_id, reward=reward or "modified")
+    return make(env_id)
+
+
+def _load_controllers(path: Path):
+    import jax.numpy as jnp
+
+    from jmbrl.control import TVLGC
+
+    if not path.is_file():
+        raise ConfigError(
+            f"no I2C controllers at {path} (expected controllers.npz written by i2c-pendulum)"
+        )
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except Exception as err:  # a truncated or foreign file: many numpy error types
+        raise ConfigError(f"{path} is not a readable .npz file: {err}") from None
+    missing = [k for k in ("K", "k", "cov", "x0") if k not in data]
+    if missing:
+        raise ConfigError(f"{path} lacks the arrays {missing} of I2C controllers")
+    K, k = data["K"], data["k"]
+    if K.ndim != 4 or k.shape != K.shape[:3] or data["x0"].shape != (K.shape[0], K.shape[-1]):
+        raise ConfigError(
+            f"{path}: inconsistent controller shapes K {K.shape}, k {k.shape}, "
+            f"x0 {data['x0'].shape} (expected [C, T, m, n], [C, T, m], [C, n])"
+        )
+    ctrl = TVLGC(
+        jnp.asarray(K),
+        jnp.asarray(k),
+        jnp.asarray(data["cov"]),
+        jnp.asarray(data["low"]) if "low" in data else None,
+        jnp.asarray(data["high"]) if "high" in data else None,
+    )
+    env_id = str(data["env_id"]) if "env_id" in data else "Pendulum-v0"
+    return ctrl, data, env_id
+
+
+def load_policy_spec(kind: str, path: str) -> PolicySpec:
+    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy."""
+    import jax.numpy as jnp
+
+    path = Path(path)
+    if kind == "sac":
+        from jmbrl.agents.sac import load_policy
+
+        try:
+            make_policy, params, spec = load_policy(path)
+        except (FileNotFoundError, ValueError) as err:
+            raise ConfigError(str(err)) from None
+        env_id = spec.get("env_id")
+        reward = spec.get("extra", {}).get("reward")
+        if env_id is None:
+            raise ConfigError(f"SAC checkpoint {path} records no env_id; pass --env")
+        env = _env_for(env_id, reward)
+        sac = make_policy(params, deterministic=True)
+
+        def policy(key, x, t):
+            return sac(key, env.observe(env.params, x), t)
+
+        return PolicySpec(policy, env_id, reward, None, "SAC")
+    if kind == "sngp":
+        from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
+
+        try:
+            pm, info = load_sngp_policy(path)
+        except (FileNotFoundError, ValueError) as err:
+            raise ConfigError(str(err)) from None
+        return PolicySpec(as_policy(pm), info.get("env_id"), info.get("reward"), None, "SNGP")
+    ctrl, data, env_id = _load_controllers(path)
+    x0 = np.asarray(data["x0"])
+    if kind == "tvlgc":
+        # controller i acts from its own initial state: the batch axis is the controller's
+        def policy(key, x, t, c):
+            return c.as_policy()(key, x, t)
+
+        return PolicySpec((ctrl, policy), env_id, None, x0, "I2C TVLGC")
+    from jmbrl.agents.dagger import Mixture, mixture_policy
+
+    for name in ("state_mean", "state_cov"):
+        if name not in data:
+            raise ConfigError(
+                f"{path} lacks {name}: re-run i2c-pendulum (older files hold the controllers "
+                "only, not the state marginals the mixture weights need)"
+            )
+    mix = Mixture(
+        ctrl,
+        jnp.asarray(data["state_mean"]),
+        jnp.asarray(data["state_cov"]),
+        jnp.zeros((ctrl.K.shape[0],), jnp.asarray(data["state_mean"]).dtype),
+        jnp.asarray(0.0),
+    )
+    return PolicySpec(mixture_policy(mix), env_id, None, x0, "mixture of I2C controllers")
+
+
+def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
+    """``step(key, x, u) -> x_next``: the environment's dynamics or a learned model's."""
+    import jax
+    import jax.numpy as jnp
+
+    if kind == "env":
+        return lambda key, x, u: env.dynamics_and_command(env.params, x, u)[0], {}
+    from jmbrl.models.dynamics import load_dynamics, predict
+
+    try:
+        dm, info = load_dynamics(path)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+    n = int(info.get("state_dim", -1))
+    if n != _state_dim(env):
+        raise ConfigError(
+            f"dynamics checkpoint {path} models {n}-dim states (env {info.get('env_id')}), "
+            f"the environment has {_state_dim(env)}"
+        )
+
+    def step(key, x, u):
+        mean, cov = predict(dm, x, u)
+        if model_rollout == "mean":
+            return mean
+        chol = jnp.linalg.cholesky(cov + 1e-9 * jnp.eye(mean.shape[-1], dtype=mean.dtype))
+        return mean + chol @ jax.random.normal(key, mean.shape, mean.dtype)
+
+    return step, info
+
+
+def _state_dim(env) -> int:
+    import jax
+
+    return int(env.sample_initial_state(env.params, jax.random.key(0)).shape[-1])
+
+
+# ----------------------------------------------------------------------------- roll-outs
+def rollouts(env, policy, step, x0: np.ndarray, key, horizon: int, per_x0_policy=None):
+    """Batched :func:`jmbrl.envs.rollout_model` roll-outs from ``x0 [E, n]``; returns numpy
+    ``(Trajectory, returns [E])`` with gym-style returns."""
+    import jax
+
+    from jmbrl.envs import episode_returns, rollout_model
+
+    def one(x, k, c=None):
+        pol = policy if c is None else (lambda kk, xx, t: per_x0_policy(kk, xx, t, c))
+        return rollout_model(
+            step,
+            pol,
+            x,
+            k,
+            horizon,
+            reward=lambda xx, u: env.reward(env.params, xx, u),
+            terminated=lambda xx: env.terminated(env.params, xx),
+        )
+
+    keys = jax.random.split(key, x0.shape[0])
+    if per_x0_policy is None:
+        traj = jax.jit(jax.vmap(one))(x0, keys)
+    else:
+        traj = jax.jit(jax.vmap(one))(x0, keys, policy)
+    traj = jax.tree.map(np.asarray, traj)
+    check_finite("roll-out states", traj.states)
+    return traj, np.asarray(episode_returns(traj.rewards, traj.dones))
+
+
+def _pendulum_like(states: np.ndarray) -> bool:
+    return states.shape[-1] == 2
+
+
+def _angle_from_upright(states: np.ndarray) -> np.ndarray:
+    """Pendulum: ``theta`` wrapped (0 upright); Qube: the pendulum angle from upright."""
+    if _pendulum_like(states):
+        return np.angle(np.exp(1j * states[..., 0]))
+    return np.mod(states[..., 1], 2 * np.pi) - np.pi
+
+
+def upright(traj) -> np.ndarray:
+    """Per roll-out: within 0.25 rad of upright over the last 10 % and never ``done``."""
+    angle = _angle_from_upright(traj.states)
+    tail = max(1, traj.actions.shape[1] // 10)
+    return (np.abs(angle[:, -tail:]).max(axis=1) < 0.25) & (traj.dones.max(axis=1) == 0)
+
+
+def plot_rollouts(traj, dt: float, title: str, bound: float | None = None):
+    """States (angle from upright, the arm for the Qube, velocities), action and cumulative
+    reward of ``E`` roll-outs (thesis Figs. 4.6-4.9)."""
+    import matplotlib.pyplot as plt
+
+    states = traj.states
+    t = np.arange(states.shape[1]) * dt
+    panels = [("angle from upright (rad)", np.abs(_angle_from_upright(states)))]
+    if _pendulum_like(states):
+        panels.append(("angular velocity (rad/s)", states[..., 1]))
+    else:
+        panels.append(("arm angle theta (rad)", states[..., 0]))
+        panels.append(("pendulum velocity (rad/s)", states[..., 3]))
+    panels.append(("action", traj.actions[..., 0]))
+    panels.append(("cumulative reward", np.cumsum(traj.rewards, axis=1)))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.2))
+    for ax, (label, values) in zip(axes, panels, strict=True):
+        tt = t if values.shape[1] == t.size else t[1:]
+        for e in range(values.shape[0]):
+            ax.plot(tt, values[e], lw=0.9)
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3)
+    if bound is not None:
+        for b in (-bound, bound):
+            axes[-2].axhline(b, color="k", ls="--", lw=0.7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def summary(returns: np.ndarray, ups: np.ndarray) -> dict:
+    return {
+        "returns": returns,
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "upright": ups,
+        "n_upright": int(ups.sum()),
+    }
+
+
+# ----------------------------------------------------------------------------- the run
+@register(
+    "evaluate",
+    EvaluateConfig,
+    "closed-loop roll-outs of a stored policy (sac|sngp|tvlgc|mixture) in env or SNGP dynamics",
+)
+def run(config: EvaluateConfig, ctx: RunContext) -> dict:
+    import jax
+
+    spec = load_policy_spec(config.policy, config.policy_path)
+    env_id = config.env or spec.env_id
+    if not env_id:
+        raise ConfigError(f"the {config.policy} checkpoint records no environment; pass --env")
+    if config.env and spec.env_id and config.env != spec.env_id:
+        ctx.log(f"note: the policy was trained on {spec.env_id}, evaluating on {config.env}")
+    env = _env_for(env_id, config.reward or spec.reward)
+    step, dyn_info = load_step(config.dynamics, config.dynamics_path, env, config.model_rollout)
+    horizon = config.horizon or int(env.horizon)
+    key_x0, key_roll = jax.random.split(jax.random.key(config.seed))
+    per_x0 = None
+    policy = spec.policy
+    if spec.x0 is not None:
+        x0 = spec.x0
+        if config.policy == "tvlgc":
+            policy, per_x0 = spec.policy
+            horizon = min(horizon, int(policy.K.shape[1]))
+    else:
+        keys = jax.random.split(key_x0, config.episodes)
+        x0 = np.asarray(jax.vmap(lambda k: env.sample_initial_state(env.params, k))(keys))
+    dyn_label = (
+        "environment" if config.dynamics == "env" else f"SNGP dynamics ({config.model_rollout})"
+    )
+    ctx.log(
+        f"{spec.label} policy on {env_id}, {dyn_label}: {x0.shape[0]} roll-outs x {horizon} steps"
+    )
+    traj, returns = rollouts(env, policy, step, x0, key_roll, horizon, per_x0)
+    ups = upright(traj)
+    metrics = {
+        "policy": config.policy,
+        "policy_path": config.policy_path,
+        "dynamics": config.dynamics,
+        "dynamics_path": config.dynamics_path,
+        "env_id": env_id,
+        "horizon": horizon,
+        **summary(returns, ups),
+        "initial_states": x0,
+    }
+    if dyn_info:
+        metrics["dynamics_info"] = json.loads(json.dumps(dyn_info, default=str))
+    bound = getattr(env.params, "max_torque", None) or getattr(env.params, "act_max", None)
+    fig = plot_rollouts(
+        traj,
+        float(env.dt),
+        f"{x0.shape[0]} roll-outs: {spec.label} policy, {dyn_label}, {env_id}; mean return "
+        f"{returns.mean():.1f}",
+        float(bound) if bound is not None else None,
+    )
+    ctx.save_figure(fig, "rollouts.png")
+    ctx.log(
+        f"  mean return {returns.mean():.2f} +- {returns.std():.2f}; upright "
+        f"{int(ups.sum())}/{ups.size}"
+    )
+    return metrics
