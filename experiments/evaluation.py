@@ -34,7 +34,10 @@ from experiments.core import ConfigError, RunContext, check_finite, register
 __all__ = [
     "EvaluateConfig",
     "load_policy_spec",
+    "evaluation_keys",
+    "initial_states",
     "load_step",
+    "model_step",
     "plot_rollouts",
     "rollouts",
     "run",
@@ -190,13 +193,10 @@ def load_policy_spec(kind: str, path: str) -> PolicySpec:
 
 
 def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
-    """``step(key, x, u) -> x_next``: the environment's dynamics or a learned model's."""
-    import jax
-    import jax.numpy as jnp
-
+    """``(step(key, x, u) -> x_next, info)``: the environment's dynamics or a stored model's."""
     if kind == "env":
         return lambda key, x, u: env.dynamics_and_command(env.params, x, u)[0], {}
-    from jmbrl.models.dynamics import load_dynamics, predict
+    from jmbrl.models.dynamics import load_dynamics
 
     try:
         dm, info = load_dynamics(path)
@@ -209,14 +209,25 @@ def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
             f"the environment has {_state_dim(env)}"
         )
 
+    return model_step(dm, model_rollout), info
+
+
+def model_step(dm, mode: str = "mean"):
+    """``step(key, x, u) -> x_next`` of a :class:`~jmbrl.models.dynamics.DynamicsModel`:
+    its predictive mean (``mode="mean"``) or one draw from its predictive Gaussian."""
+    import jax
+    import jax.numpy as jnp
+
+    from jmbrl.models.dynamics import predict
+
     def step(key, x, u):
         mean, cov = predict(dm, x, u)
-        if model_rollout == "mean":
+        if mode == "mean":
             return mean
         chol = jnp.linalg.cholesky(cov + 1e-9 * jnp.eye(mean.shape[-1], dtype=mean.dtype))
         return mean + chol @ jax.random.normal(key, mean.shape, mean.dtype)
 
-    return step, info
+    return step
 
 
 def _state_dim(env) -> int:
@@ -226,6 +237,23 @@ def _state_dim(env) -> int:
 
 
 # ----------------------------------------------------------------------------- roll-outs
+def evaluation_keys(seed: int):
+    """``(key_x0, key_rollouts)`` of an evaluation with ``seed`` (``evaluate`` and
+    ``qube-chapter4`` use the same, so a stored policy re-evaluated with the run's seed
+    starts from the same states)."""
+    import jax
+
+    return tuple(jax.random.split(jax.random.key(seed)))
+
+
+def initial_states(env, key, num: int) -> np.ndarray:
+    """``[num, n]`` draws from the environment's initial-state distribution."""
+    import jax
+
+    keys = jax.random.split(key, num)
+    return np.asarray(jax.vmap(lambda k: env.sample_initial_state(env.params, k))(keys))
+
+
 def rollouts(env, policy, step, x0: np.ndarray, key, horizon: int, per_x0_policy=None):
     """Batched :func:`jmbrl.envs.rollout_model` roll-outs from ``x0 [E, n]``; returns numpy
     ``(Trajectory, returns [E])`` with gym-style returns."""
@@ -321,8 +349,6 @@ def summary(returns: np.ndarray, ups: np.ndarray) -> dict:
     "closed-loop roll-outs of a stored policy (sac|sngp|tvlgc|mixture) in env or SNGP dynamics",
 )
 def run(config: EvaluateConfig, ctx: RunContext) -> dict:
-    import jax
-
     spec = load_policy_spec(config.policy, config.policy_path)
     env_id = config.env or spec.env_id
     if not env_id:
@@ -332,7 +358,7 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     env = _env_for(env_id, config.reward or spec.reward)
     step, dyn_info = load_step(config.dynamics, config.dynamics_path, env, config.model_rollout)
     horizon = config.horizon or int(env.horizon)
-    key_x0, key_roll = jax.random.split(jax.random.key(config.seed))
+    key_x0, key_roll = evaluation_keys(config.seed)
     per_x0 = None
     policy = spec.policy
     if spec.x0 is not None:
@@ -341,8 +367,7 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
             policy, per_x0 = spec.policy
             horizon = min(horizon, int(policy.K.shape[1]))
     else:
-        keys = jax.random.split(key_x0, config.episodes)
-        x0 = np.asarray(jax.vmap(lambda k: env.sample_initial_state(env.params, k))(keys))
+        x0 = initial_states(env, key_x0, config.episodes)
     dyn_label = (
         "environment" if config.dynamics == "env" else f"SNGP dynamics ({config.model_rollout})"
     )

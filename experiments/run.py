@@ -114,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
         metrics = experiment.run(config, ctx)
     except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
         print(f"error: {err}", file=sys.stderr)
+        # the run wrote nothing but its config: remove the directory it just created
+        if sorted(p.name for p in out_dir.iterdir()) == ["config.json"]:
+            (out_dir / "config.json").unlink()
+            out_dir.rmdir()
         return 2
     metrics = dict(metrics)
     metrics.setdefault("wall_s", time.perf_counter() - t0)

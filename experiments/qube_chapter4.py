@@ -1,0 +1,358 @@
+"""``qube-chapter4``: the thesis's chapter 4 in one command (SAC expert, SNGP dynamics, SNGP
+policy by DAgger, and the four closed-loop combinations).
+
+1. **SAC expert** on the Qube (``qube-sac`` with ``--sac_steps``, written to ``sac/``), or a
+   stored one with ``--sac PATH``.
+2. **Dynamics data**: ``data_rollouts`` roll-outs in the true environment where each step is,
+   with probability ``p_sac`` (really 0.5 by default; the original's ``randn > 0.5`` gave
+   0.31), the *stochastic* SAC action, else Gaussian white noise of std ``noise_std`` clipped
+   to the voltage bound. Transitions after an episode's ``done`` are dropped.
+3. **SNGP dynamics** (thesis §4.1.1: 2 x 128 residual layers, 256 random features), delta-state
+   targets, sin/cos angles, whitened inputs and targets; saved in ``dynamics/``.
+4. **SNGP policy by DAgger from SAC** (:func:`jmbrl.agents.dagger.dagger` in the true
+   environment): round 0 executes the expert (the thesis's initial SAC episodes), later rounds
+   the learner with the expert mixed in with probability ``beta0 * beta_decay^r``; every
+   visited state is labelled with the deterministic SAC action; saved in ``policy/``.
+5. **Evaluation**: SAC and SNGP policy x environment and SNGP dynamics (its predictive mean,
+   or draws with ``--model_rollout sample``), ``eval_episodes`` roll-outs each from the same
+   initial states (thesis Figs. 4.6-4.9: ``rollouts_<policy>_<dynamics>.png``).
+
+``metrics.json`` holds the summary table (``table``: mean/std return and the number upright per
+combination), ``quality`` (SNGP policy over SAC mean return in the environment; the issue's
+target is >= 0.95), the dynamics fit, the DAgger history and ``dagger_round_s``; ``summary.md``
+the table as Markdown. Every stored piece can be re-evaluated with ``evaluate``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Literal
+
+import numpy as np
+
+from experiments.core import ConfigError, RunContext, check_finite, register
+
+__all__ = ["QubeChapter4Config", "run"]
+
+
+def _field(default, help_text: str):
+    return dataclasses.field(default=default, metadata={"help": help_text})
+
+
+@dataclasses.dataclass(frozen=True)
+class QubeChapter4Config:
+    """Settings of ``qube-chapter4``."""
+
+    seed: int = _field(0, "PRNG seed")
+    env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = _field(
+        "Qube-100-v0", "environment id"
+    )
+    reward: Literal["modified", "original"] = _field("modified", "Qube reward")
+    sac: str = _field("", "a stored SAC policy directory (empty: train one)")
+    sac_steps: int = _field(150_000, "SAC environment steps when training")
+    data_rollouts: int = _field(100, "dynamics training roll-outs (thesis: 100)")
+    p_sac: float = _field(0.5, "per-step probability of the stochastic SAC action")
+    noise_std: float = _field(1.5, "std of the white-noise action (V), clipped to the bound")
+    dyn_layers: int = _field(2, "dynamics residual layers")
+    dyn_hidden: int = _field(128, "dynamics width")
+    dyn_features: int = _field(256, "dynamics random Fourier features")
+    dyn_epochs: int = _field(150, "dynamics epochs (thesis: 500)")
+    dyn_batch: int = _field(2000, "dynamics minibatch")
+    dyn_lr: float = _field(1e-3, "dynamics Adam step size")
+    rounds: int = _field(10, "DAgger rounds")
+    episodes_per_round: int = _field(5, "roll-outs per DAgger round")
+    epochs_per_round: int = _field(40, "policy training epochs per round")
+    buffer_size: int = _field(10_000, "DAgger buffer capacity (thesis: 1e4)")
+    beta0: float = _field(1.0, "probability of executing the expert in round 0")
+    beta_decay: float = _field(0.5, "beta multiplier per round")
+    pol_layers: int = _field(2, "policy residual layers (thesis: 2 x 128)")
+    pol_hidden: int = _field(128, "policy width")
+    pol_features: int = _field(256, "policy random Fourier features")
+    pol_batch: int = _field(256, "policy minibatch")
+    pol_lr: float = _field(1e-3, "policy Adam step size")
+    eval_episodes: int = _field(10, "roll-outs per policy x dynamics combination")
+    model_rollout: Literal["mean", "sample"] = _field(
+        "mean", "under the SNGP dynamics: predictive mean or a draw per step"
+    )
+
+    def validate(self) -> None:
+        for key in (
+            "sac_steps",
+            "data_rollouts",
+            "dyn_layers",
+            "dyn_hidden",
+            "dyn_features",
+            "dyn_epochs",
+            "dyn_batch",
+            "rounds",
+            "episodes_per_round",
+            "epochs_per_round",
+            "buffer_size",
+            "pol_layers",
+            "pol_hidden",
+            "pol_features",
+            "pol_batch",
+            "eval_episodes",
+        ):
+            if getattr(self, key) < 1:
+                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
+        for key in ("p_sac", "beta0"):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise ValueError(f"--{key} must be in [0, 1], got {getattr(self, key)}")
+        if self.noise_std < 0:
+            raise ValueError(f"--noise_std must be >= 0, got {self.noise_std}")
+
+
+def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
+    """``(sac_dir, sac_metrics or None)``: a stored SAC policy, or one trained now."""
+    from pathlib import Path
+
+    if config.sac:
+        return Path(config.sac), None
+    from experiments.sac_experiments import QubeSACConfig, run_qube
+
+    sac_config = QubeSACConfig(
+        env=config.env, reward=config.reward, steps=config.sac_steps, seed=config.seed
+    )
+    sac_config.validate()
+    sub = RunContext(name=f"{ctx.name}/sac", out_dir=ctx.out_dir / "sac", quiet=ctx.quiet)
+    sub.out_dir.mkdir(parents=True, exist_ok=True)
+    metrics = run_qube(sac_config, sub)
+    sub.write_json("metrics.json", metrics)
+    return sub.out_dir / "policy", metrics
+
+
+def _collect(env, sac_stochastic, config, key):
+    """Roll-outs mixing the stochastic SAC action (prob. ``p_sac``) with white noise;
+    ``(states, actions, next_states)`` of the steps up to each episode's first ``done``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jmbrl.envs import rollout_model
+
+    bound = float(env.params.act_max)
+
+    def policy(key, x, t):
+        k_mix, k_sac, k_noise = jax.random.split(key, 3)
+        u_sac = sac_stochastic(k_sac, env.observe(env.params, x), t)
+        u_noise = jnp.clip(
+            config.noise_std * jax.random.normal(k_noise, (1,), x.dtype), -bound, bound
+        )
+        return jnp.where(jax.random.bernoulli(k_mix, config.p_sac), u_sac, u_noise)
+
+    def one(k):
+        k_x0, k_roll = jax.random.split(k)
+        x0 = env.sample_initial_state(env.params, k_x0)
+        return rollout_model(
+            lambda _, x, u: env.dynamics_and_command(env.params, x, u)[0],
+            policy,
+            x0,
+            k_roll,
+            int(env.horizon),
+            reward=lambda x, u: env.reward(env.params, x, u),
+            terminated=lambda x: env.terminated(env.params, x),
+        )
+
+    traj = jax.tree.map(
+        np.asarray, jax.jit(jax.vmap(one))(jax.random.split(key, config.data_rollouts))
+    )
+    check_finite("dynamics data", traj.states)
+    # keep a step while no done came before it (the done step itself is a real transition)
+    keep = (np.cumsum(traj.dones, axis=1) - traj.dones) == 0
+    xs, us, xn = traj.states[:, :-1][keep], traj.actions[keep], traj.states[:, 1:][keep]
+    return xs, us, xn, traj
+
+
+def _summary_markdown(table: dict, quality: float, env_id: str, episodes: int) -> str:
+    lines = [
+        f"# qube-chapter4 on {env_id}: {episodes} roll-outs per combination",
+        "",
+        "| policy | dynamics | mean return | std | upright |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for name, row in table.items():
+        pol, dyn = name.split("/")
+        lines.append(
+            f"| {pol} | {dyn} | {row['mean_return']:.2f} | {row['std_return']:.2f} | "
+            f"{row['n_upright']}/{episodes} |"
+        )
+    lines += ["", f"SNGP policy / SAC expert mean return in the environment: {quality:.3f}"]
+    return "\n".join(lines) + "\n"
+
+
+@register(
+    "qube-chapter4",
+    QubeChapter4Config,
+    "thesis chapter 4: SAC -> SNGP dynamics -> SNGP policy by DAgger -> 4 closed-loop runs",
+)
+def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
+    import jax
+
+    from experiments.evaluation import (
+        evaluation_keys,
+        initial_states,
+        load_policy_spec,
+        model_step,
+        plot_rollouts,
+        rollouts,
+        summary,
+        upright,
+    )
+    from jmbrl.agents.dagger import DAggerConfig, dagger
+    from jmbrl.agents.sac import load_policy
+    from jmbrl.agents.sngp_policy import as_policy, policy_model, save_sngp_policy, sngp_learner
+    from jmbrl.envs import make
+    from jmbrl.models import SNGP
+    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
+    from jmbrl.models.train import TrainConfig
+
+    env = make(config.env, reward=config.reward)
+    bound = float(env.params.act_max)
+    horizon = int(env.horizon)
+    key_data, key_dyn, key_dagger = jax.random.split(jax.random.key(config.seed + 1), 3)
+    timings: dict[str, float] = {}
+
+    # 1. the SAC expert --------------------------------------------------------------------
+    t0 = time.perf_counter()
+    sac_dir, sac_metrics = _sac_expert(config, ctx)
+    try:
+        make_sac, sac_params, sac_spec = load_policy(sac_dir, env=env)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+    if sac_spec.get("env_id") not in (None, config.env):
+        raise ConfigError(
+            f"SAC checkpoint {sac_dir} was trained on {sac_spec['env_id']}, not {config.env}"
+        )
+    sac_state = load_policy_spec("sac", str(sac_dir)).policy
+    timings["sac_s"] = time.perf_counter() - t0
+    ctx.log(f"SAC expert: {sac_dir}")
+
+    # 2. dynamics data ----------------------------------------------------------------------
+    t0 = time.perf_counter()
+    xs, us, xn, data_traj = _collect(
+        env, make_sac(sac_params, deterministic=False), config, key_data
+    )
+    timings["data_s"] = time.perf_counter() - t0
+    ctx.log(
+        f"dynamics data: {config.data_rollouts} roll-outs x {horizon} steps, p_sac "
+        f"{config.p_sac}: {xs.shape[0]} transitions before done"
+    )
+
+    # 3. SNGP dynamics ------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    dyn_model = SNGP(
+        out_dim=4, hidden=(config.dyn_hidden,) * config.dyn_layers, num_features=config.dyn_features
+    )
+    dyn_train = TrainConfig(
+        learning_rate=config.dyn_lr,
+        batch_size=config.dyn_batch,
+        max_epochs=config.dyn_epochs,
+        log_every=max(1, config.dyn_epochs // 5),
+    )
+    dm, dyn_fit = fit_dynamics(
+        dyn_model, DynamicsSpec((0, 1), bound), xs, us, xn, dyn_train, key_dyn, log=ctx.log
+    )
+    save_dynamics(ctx.out_dir / "dynamics", dm, env_id=config.env, reward=config.reward)
+    one_step = jax.jit(jax.vmap(lambda x, u: predict(dm, x, u)[0]))
+    err = np.asarray(one_step(xs, us)) - xn
+    timings["dynamics_s"] = time.perf_counter() - t0
+    one_step_rmse = np.sqrt(np.mean(err**2, axis=0))
+    ctx.log(f"  one-step RMSE on the training data {np.round(one_step_rmse, 4).tolist()}")
+
+    # 4. DAgger from SAC ----------------------------------------------------------------------
+    t0 = time.perf_counter()
+    pol_model = SNGP(
+        out_dim=1, hidden=(config.pol_hidden,) * config.pol_layers, num_features=config.pol_features
+    )
+    pol_train = TrainConfig(
+        learning_rate=config.pol_lr,
+        batch_size=config.pol_batch,
+        max_epochs=config.epochs_per_round,
+        log_every=0,
+    )
+    learner = sngp_learner(pol_model, 4, pol_train, angle_dims=(0, 1), action_bound=bound)
+    dcfg = DAggerConfig(
+        rounds=config.rounds,
+        episodes_per_round=config.episodes_per_round,
+        horizon=horizon,
+        buffer_size=config.buffer_size,
+        beta0=config.beta0,
+        beta_decay=config.beta_decay,
+    )
+    out = dagger(
+        sac_state,
+        learner,
+        step=lambda x, u: env.dynamics_and_command(env.params, x, u)[0],
+        reward=lambda x, u: env.reward(env.params, x, u),
+        initial_states=lambda k, n: jax.vmap(lambda kk: env.sample_initial_state(env.params, kk))(
+            jax.random.split(k, n)
+        ),
+        config=dcfg,
+        key=key_dagger,
+        log=ctx.log,
+    )
+    timings["dagger_s"] = time.perf_counter() - t0
+    pm = policy_model(learner, out.params)
+    save_sngp_policy(
+        ctx.out_dir / "policy", pm, env_id=config.env, reward=config.reward, trained_by=ctx.name
+    )
+
+    # 5. the four combinations ------------------------------------------------------------------
+    key_x0, key_roll = evaluation_keys(config.seed)  # as `evaluate --seed` (same x0)
+    x0 = initial_states(env, key_x0, config.eval_episodes)
+    steps = {
+        "env": lambda k, x, u: env.dynamics_and_command(env.params, x, u)[0],
+        "sngp": model_step(dm, config.model_rollout),
+    }
+    policies = {"sac": (sac_state, "SAC"), "sngp": (as_policy(pm), "SNGP (DAgger)")}
+    table, figures = {}, {}
+    for pol_name, (policy, pol_label) in policies.items():
+        for dyn_name, step in steps.items():
+            traj, returns = rollouts(env, policy, step, x0, key_roll, horizon)
+            table[f"{pol_name}/{dyn_name}"] = summary(returns, upright(traj))
+            dyn_label = "environment" if dyn_name == "env" else "SNGP dynamics"
+            figures[f"rollouts_{pol_name}_{dyn_name}.png"] = plot_rollouts(
+                traj,
+                float(env.dt),
+                f"{pol_label} policy, {dyn_label}, {config.env}: mean return {returns.mean():.1f}",
+                bound,
+            )
+    for name, fig in figures.items():
+        ctx.save_figure(fig, name)
+    quality = table["sngp/env"]["mean_return"] / table["sac/env"]["mean_return"]
+    for name, row in table.items():
+        ctx.log(
+            f"  {name:<10} mean return {row['mean_return']:8.2f} +- {row['std_return']:6.2f}, "
+            f"upright {row['n_upright']}/{config.eval_episodes}"
+        )
+    ctx.log(f"  SNGP policy / SAC in the environment: {quality:.3f} (target >= 0.95)")
+    markdown = _summary_markdown(table, quality, config.env, config.eval_episodes)
+    from jmbrl.utils.io import atomic_write_bytes
+
+    atomic_write_bytes(ctx.out_dir / "summary.md", markdown.encode())
+    rounds = len(out.history)
+    return {
+        "env_id": config.env,
+        "table": table,
+        "quality": quality,
+        "quality_target_met": bool(quality >= 0.95),
+        "sac_dir": str(sac_dir),
+        "sac": None
+        if sac_metrics is None
+        else {k: sac_metrics[k] for k in ("mean_return", "n_upright", "train_s", "env_steps")},
+        "dynamics": {
+            "transitions": int(xs.shape[0]),
+            "data_steps_sac_fraction_target": config.p_sac,
+            "epochs": dyn_fit.epochs,
+            "final_train_loss": float(dyn_fit.train_loss[-1]),
+            "final_eval_loss": float(dyn_fit.eval_loss[-1]) if dyn_fit.eval_loss.size else None,
+            "one_step_rmse": one_step_rmse,
+            "train_s": dyn_fit.train_s,
+        },
+        "dagger": out.history,
+        "dagger_round_s": timings["dagger_s"] / max(rounds, 1),
+        "timings": timings,
+        "initial_states": x0,
+        "data_returns_mean": float(data_traj.rewards.sum(axis=1).mean()),
+    }
