@@ -60,6 +60,9 @@ class QubeChapter4Config:
     dyn_epochs: int = _field(150, "dynamics epochs (thesis: 500)")
     dyn_batch: int = _field(2000, "dynamics minibatch")
     dyn_lr: float = _field(1e-3, "dynamics Adam step size")
+    dyn_lr_schedule: Literal["constant", "cosine"] = _field(
+        "cosine", "dynamics step size: constant, or cosine decay to 1 % over the epochs"
+    )
     rounds: int = _field(10, "DAgger rounds")
     episodes_per_round: int = _field(5, "roll-outs per DAgger round")
     epochs_per_round: int = _field(40, "policy training epochs per round")
@@ -249,6 +252,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         batch_size=config.dyn_batch,
         max_epochs=config.dyn_epochs,
         log_every=max(1, config.dyn_epochs // 5),
+        lr_schedule=config.dyn_lr_schedule,
     )
     dm, dyn_fit = fit_dynamics(
         dyn_model, DynamicsSpec((0, 1), bound), xs, us, xn, dyn_train, key_dyn, log=ctx.log

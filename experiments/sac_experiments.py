@@ -54,6 +54,12 @@ class _SACSettings:
     reward_scaling: float = _field(1.0, "reward multiplier in the critic target")
     num_evals: int = _field(20, "evaluations during training (learning-curve points)")
     eval_episodes: int = _field(10, "final evaluation roll-outs (deterministic policy)")
+    alpha_learning_rate: float = _field(
+        3e-4, "Adam step size of log(alpha) (brax: 3e-4; thesis Qube-500: 5e-5)"
+    )
+    target_entropy: float = _field(
+        float("nan"), "entropy target (nan: brax's -0.5 * action size; thesis/SB3: -1)"
+    )
 
     def sac_config(self):
         from jmbrl.agents.sac import SACConfig
@@ -74,6 +80,8 @@ class _SACSettings:
             num_evals=self.num_evals,
             num_eval_envs=10,
             seed=self.seed,
+            alpha_learning_rate=self.alpha_learning_rate,
+            target_entropy=self.target_entropy,
         )
 
     def validate(self) -> None:

@@ -70,7 +70,10 @@ def test_list_and_help(capsys):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["no-such-experiment"], "valid experiments: dagger-pendulum, envs-demo, i2c-pendulum"),
+        (
+            ["no-such-experiment"],
+            "valid experiments: dagger-pendulum, envs-demo, evaluate, i2c-pendulum",
+        ),
         (["envs-demo", "--bogus", "1"], "valid keys: --seed"),
         (["envs-demo", "--num_rollouts", "0"], "--num_rollouts must be >= 1"),
         (["envs-demo", "--qube_env", "Qube-1-v0"], "Qube-100-v0, Qube-250-v0, Qube-500-v0"),

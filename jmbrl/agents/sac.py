@@ -27,11 +27,15 @@ What brax's trainer cannot do that the thesis (mushroom-rl) did, and whether it 
 
 * The entropy-temperature optimiser is fixed inside brax: Adam with learning rate 3e-4 and
   initial ``alpha = 1`` (the thesis used ``lr_alpha = 5e-5`` on Qube-500, 3e-4 on the
-  committed Qube-100 agent). The target entropy is ``-0.5 * action_size`` (mushroom-rl and
-  SB3: ``-action_size``). Both only change how fast and to what value alpha settles; on the
-  pendulum the brax defaults solve the task (benchmarks/bench_sac.py). Not measured on the
-  Qube, where a slower alpha might matter for the 3000-step episodes; changing either needs a
-  copy of ``brax/training/agents/sac/train.py`` (they are not arguments).
+  committed Qube-100 agent), and the target entropy is ``-0.5 * action_size`` (mushroom-rl
+  and SB3: ``-action_size``). On the pendulum and on Qube-100 the brax defaults solve the
+  task; on Qube-500 (3000-step episodes) alpha collapses to about 0.006 and the agent does
+  not swing up in 480 000 steps. So :class:`SACConfig` has ``alpha_learning_rate`` and
+  ``target_entropy``: when either differs from brax's value, :func:`train_sac` swaps brax's
+  alpha optimiser and alpha loss for the duration of the call (see :func:`_brax_overrides`;
+  the swap checks that brax's source still builds them the way it patches, so a brax upgrade
+  fails loudly rather than silently training with the defaults). Copying brax's 500-line
+  trainer for two constants would be the worse trade.
 * Actor and critics share one learning rate (the thesis used 3e-4 for both: no difference).
 * The replay pre-fill (``min_replay_size``) is collected with the initial, untrained policy,
   as mushroom-rl's ``initial_replay_size``; mushroom's separate ``warmup_transitions`` (no
@@ -58,6 +62,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax as _optax
 
 from jmbrl.utils.io import atomic_write_bytes, atomic_write_json
 
@@ -82,6 +87,8 @@ __all__ = [
     "train_sac",
 ]
 
+#: brax's fixed Adam step size of log(alpha) (brax/training/agents/sac/train.py).
+BRAX_ALPHA_LR = 3e-4
 PARAMS_FILE = "params.msgpack"
 SPEC_FILE = "policy.json"
 _FORMAT = "jmbrl-sac-policy"
@@ -117,6 +124,12 @@ class SACConfig:
     num_eval_envs: int = _field(10, "episodes per evaluation")
     deterministic_eval: bool = _field(True, "evaluate the deterministic policy")
     seed: int = _field(0, "PRNG seed")
+    alpha_learning_rate: float = _field(
+        BRAX_ALPHA_LR, "Adam step size of log(alpha) (brax: 3e-4; thesis Qube-500: 5e-5)"
+    )
+    target_entropy: float = _field(
+        math.nan, "entropy target of alpha (nan: brax's -0.5 * action size; SB3: -action size)"
+    )
 
     def validate(self) -> None:
         for key in (
@@ -146,6 +159,12 @@ class SACConfig:
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"--{key} must be finite and > 0, got {value}")
+        if not (math.isfinite(self.alpha_learning_rate) and self.alpha_learning_rate >= 0):
+            raise ValueError(
+                f"--alpha_learning_rate must be finite and >= 0, got {self.alpha_learning_rate}"
+            )
+        if math.isinf(self.target_entropy):
+            raise ValueError(f"--target_entropy must be finite or nan, got {self.target_entropy}")
         if self.tau > 1 or self.discounting > 1:
             raise ValueError(
                 f"--tau and --discounting must be <= 1, got {self.tau}, {self.discounting}"
@@ -309,7 +328,95 @@ def train_sac(
     return make, params, metrics
 
 
+class _OptaxAlphaShim:
+    """``optax`` as brax's SAC trainer sees it, except that its first ``adam`` call (the
+    alpha optimiser, ``optax.adam(learning_rate=3e-4)``) gets ``alpha_lr``."""
+
+    def __init__(self, alpha_lr: float):
+        self._alpha_lr = alpha_lr
+        self._first = True
+
+    def __getattr__(self, name):
+        return getattr(_optax, name)
+
+    def adam(self, learning_rate, *args, **kwargs):
+        if self._first:
+            self._first = False
+            learning_rate = self._alpha_lr
+        return _optax.adam(learning_rate, *args, **kwargs)
+
+
+class _LossesEntropyShim:
+    """brax's ``sac.losses`` with the alpha loss (Haarnoja et al. 2018, eq. 18) rebuilt for
+    another entropy target; the critic and actor losses are brax's own."""
+
+    def __init__(self, losses_module, target_entropy: float):
+        self._losses = losses_module  # brax's own module (the shim replaces it meanwhile)
+        self._target = float(target_entropy)
+
+    def __getattr__(self, name):
+        return getattr(self._losses, name)
+
+    def make_losses(self, sac_network, reward_scaling, discounting, action_size):
+        _, critic_loss, actor_loss = self._losses.make_losses(
+            sac_network=sac_network,
+            reward_scaling=reward_scaling,
+            discounting=discounting,
+            action_size=action_size,
+        )
+        dist = sac_network.parametric_action_distribution
+        target = self._target
+
+        def alpha_loss(log_alpha, policy_params, normalizer_params, transitions, key):
+            params = sac_network.policy_network.apply(
+                normalizer_params, policy_params, transitions.observation
+            )
+            action = dist.sample_no_postprocessing(params, key)
+            log_prob = dist.log_prob(params, action)
+            return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-log_prob - target))
+
+        return alpha_loss, critic_loss, actor_loss
+
+
+@contextlib.contextmanager
+def _brax_overrides(config: SACConfig):
+    """Swap brax's fixed alpha optimiser / entropy target for the config's, if they differ."""
+    patch_lr = config.alpha_learning_rate != BRAX_ALPHA_LR
+    patch_entropy = not math.isnan(config.target_entropy)
+    if not (patch_lr or patch_entropy):
+        yield
+        return
+    import inspect
+
+    source = inspect.getsource(brax_sac.train)
+    alpha_line = source.find("alpha_optimizer = optax.adam(learning_rate=3e-4)")
+    first_adam = source.find("optax.adam(")
+    if (
+        alpha_line < 0
+        or first_adam != alpha_line + len("alpha_optimizer = ")
+        or "sac_losses.make_losses(" not in source
+    ):
+        raise NotImplementedError(
+            "this brax version builds its SAC alpha optimiser or losses differently from "
+            "0.14.2; alpha_learning_rate / target_entropy cannot be applied"
+        )
+    saved = brax_sac.optax, brax_sac.sac_losses
+    try:
+        if patch_lr:
+            brax_sac.optax = _OptaxAlphaShim(config.alpha_learning_rate)
+        if patch_entropy:
+            brax_sac.sac_losses = _LossesEntropyShim(saved[1], config.target_entropy)
+        yield
+    finally:
+        brax_sac.optax, brax_sac.sac_losses = saved
+
+
 def _brax_train(env: Env, config: SACConfig, episode_length: int, progress_fn):
+    with _brax_overrides(config):
+        return _brax_train_call(env, config, episode_length, progress_fn)
+
+
+def _brax_train_call(env: Env, config: SACConfig, episode_length: int, progress_fn):
     return brax_sac.train(
         environment=env,
         num_timesteps=config.num_timesteps,

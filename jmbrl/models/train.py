@@ -42,6 +42,8 @@ class TrainConfig(NamedTuple):
         stop_loss: stop once train and eval loss are both below it (``-inf`` never stops).
         log_every: epochs between progress lines (0: silent).
         grad_clip: global-norm gradient clip (0 disables).
+        lr_schedule: ``"constant"`` or ``"cosine"`` (optax's cosine decay from
+            ``learning_rate`` to 1 % of it over ``max_epochs`` epochs).
     """
 
     learning_rate: float = 1e-3
@@ -51,6 +53,7 @@ class TrainConfig(NamedTuple):
     stop_loss: float = -math.inf
     log_every: int = 100
     grad_clip: float = 10.0
+    lr_schedule: str = "constant"
 
 
 class FitResult(NamedTuple):
@@ -115,10 +118,23 @@ def make_epoch_fn(
     return epoch
 
 
-def make_optimizer(learning_rate: float, grad_clip: float) -> optax.GradientTransformation:
-    """The optimiser of the training loops: global-norm clip (if ``grad_clip > 0``), then Adam."""
+def make_optimizer(
+    learning_rate: float,
+    grad_clip: float,
+    schedule: str = "constant",
+    total_steps: int = 0,
+) -> optax.GradientTransformation:
+    """The optimiser of the training loops: global-norm clip (if ``grad_clip > 0``), then
+    Adam with a constant step size or (``schedule="cosine"``) optax's cosine decay to 1 % of
+    ``learning_rate`` over ``total_steps`` optimiser steps."""
+    if schedule == "cosine":
+        lr = optax.cosine_decay_schedule(learning_rate, max(int(total_steps), 1), alpha=0.01)
+    elif schedule == "constant":
+        lr = learning_rate
+    else:
+        raise ValueError(f"unknown lr_schedule {schedule!r}; use 'constant' or 'cosine'")
     chain = [optax.clip_by_global_norm(grad_clip)] if grad_clip > 0 else []
-    return optax.chain(*chain, optax.adam(learning_rate))
+    return optax.chain(*chain, optax.adam(lr))
 
 
 def run_epochs(
@@ -210,7 +226,12 @@ def fit(
     if variables is None:
         variables = model.init(key_init, x_train[:1])
     params, stats, consts = _split_variables(variables)
-    optimizer = make_optimizer(config.learning_rate, config.grad_clip)
+    optimizer = make_optimizer(
+        config.learning_rate,
+        config.grad_clip,
+        config.lr_schedule,
+        config.max_epochs * num_batches,
+    )
     state = {"params": params, "stats": stats, "opt": optimizer.init(params)}
     epoch_fn = jax.jit(make_epoch_fn(model, optimizer, n_train, batch_size, num_batches))
 

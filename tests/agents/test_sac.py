@@ -55,7 +55,7 @@ def test_tiny_training_gives_finite_metrics_and_policies_of_the_right_shape(trai
     for key in ("critic_loss", "actor_loss", "alpha"):
         assert np.isfinite(hist[key][-1]), key
     assert np.all(np.isfinite(hist["eval_return"]))
-    assert metrics["train_s"] > 0 and hist["alpha"][-1] > 0
+    assert metrics["train_s"] > 0 and 0 < hist["alpha"][-1] < 1.0  # see the alpha test
     obs = env.reset(jax.random.PRNGKey(0)).obs
     det, sto = make_pol(params), make_pol(params, deterministic=False)
     k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
@@ -180,3 +180,31 @@ def test_sac_swings_up_the_thesis_pendulum():
     )
     _, _, metrics = train_sac(env, config)
     assert metrics["eval/episode_reward"] > -400, metrics["history"]["eval_return"]
+
+
+@pytest.mark.compiled
+@pytest.mark.parametrize(
+    "overrides", [{"alpha_learning_rate": 0.0}, {"target_entropy": 50.0}], ids=["lr0", "target50"]
+)
+def test_alpha_learning_rate_and_target_entropy_reach_brax(overrides):
+    """References, by Adam's sign-like steps: with step size 0 log(alpha) never moves, so
+    alpha stays exactly 1; with an entropy target far above any tanh-Gaussian's entropy
+    the alpha-loss gradient is always negative, so log(alpha) only rises, by at most the step
+    size (3e-4) per update (brax's default target lets it fall below 1 on this problem).
+    brax's own trainer is restored afterwards."""
+    import optax
+
+    from jmbrl.agents import sac as sac_module
+
+    env = make("Pendulum-v0")
+    config = dataclasses.replace(TINY, **overrides)
+    with jax.disable_jit(False):
+        _, _, metrics = train_sac(env, config)
+    alpha = metrics["history"]["alpha"][-1]
+    if "alpha_learning_rate" in overrides:
+        assert alpha == 1.0
+    else:
+        updates = TINY.num_timesteps - TINY.min_replay_size  # one update per env step
+        assert 1.05 < alpha <= np.exp(3e-4 * (updates + 10))
+    assert sac_module.brax_sac.optax is optax
+    assert not isinstance(sac_module.brax_sac.sac_losses, sac_module._LossesEntropyShim)
