@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jmbrl.envs.base import FunctionalEnv, check_action_shape
+from jmbrl.utils.fastmath import sincos
 
 __all__ = [
     "PendulumEnv",
@@ -146,9 +147,15 @@ def reward(params: PendulumParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
 
 def observe(params: PendulumParams, x: jax.Array) -> jax.Array:
-    """``x [2] -> (cos theta, sin theta, theta_dot) [3]``."""
+    """``x [2] -> (cos theta, sin theta, theta_dot) [3]``.
+
+    In float32 the sine and cosine come from :func:`jmbrl.utils.fastmath.sincos` (one fused
+    range reduction, under one ulp from the exact values): the observation is the only trig
+    of the env's step, and this makes batched roll-outs about 2x faster (BENCHMARKS.md).
+    """
     del params
-    return jnp.stack([jnp.cos(x[0]), jnp.sin(x[0]), x[1]])
+    sin_theta, cos_theta = sincos(x[0])
+    return jnp.stack([cos_theta, sin_theta, x[1]])
 
 
 def sample_initial_state(params: PendulumParams, key: jax.Array) -> jax.Array:
