@@ -12,7 +12,9 @@ policy by DAgger, and the four closed-loop combinations).
 4. **SNGP policy by DAgger from SAC** (:func:`jmbrl.agents.dagger.dagger` in the true
    environment): round 0 executes the expert (the thesis's initial SAC episodes), later rounds
    the learner with the expert mixed in with probability ``beta0 * beta_decay^r``; every
-   visited state is labelled with the deterministic SAC action; saved in ``policy/``.
+   visited state is labelled with the deterministic SAC action; after each round the learner
+   alone is validated on fresh initial states and the best round's policy is kept
+   (``--keep_best``); saved in ``policy/``.
 5. **Evaluation**: SAC and SNGP policy x environment and SNGP dynamics (its predictive mean,
    or draws with ``--model_rollout sample``), ``eval_episodes`` roll-outs each from the same
    initial states (thesis Figs. 4.6-4.9: ``rollouts_<policy>_<dynamics>.png``).
@@ -51,6 +53,8 @@ class QubeChapter4Config:
     reward: Literal["modified", "original"] = _field("modified", "Qube reward")
     sac: str = _field("", "a stored SAC policy directory (empty: train one)")
     sac_steps: int = _field(150_000, "SAC environment steps when training")
+    sac_alpha_lr: float = _field(3e-4, "SAC entropy-temperature step size (Qube-100: brax's)")
+    sac_target_entropy: float = _field(float("nan"), "SAC entropy target (nan: brax's -0.5)")
     data_rollouts: int = _field(100, "dynamics training roll-outs (thesis: 100)")
     p_sac: float = _field(0.5, "per-step probability of the stochastic SAC action")
     noise_std: float = _field(1.5, "std of the white-noise action (V), clipped to the bound")
@@ -69,6 +73,7 @@ class QubeChapter4Config:
     buffer_size: int = _field(10_000, "DAgger buffer capacity (thesis: 1e4)")
     beta0: float = _field(1.0, "probability of executing the expert in round 0")
     beta_decay: float = _field(0.5, "beta multiplier per round")
+    keep_best: bool = _field(True, "return the round whose learner alone did best")
     pol_layers: int = _field(2, "policy residual layers (thesis: 2 x 128)")
     pol_hidden: int = _field(128, "policy width")
     pol_features: int = _field(256, "policy random Fourier features")
@@ -116,7 +121,12 @@ def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
     from experiments.sac_experiments import QubeSACConfig, run_qube
 
     sac_config = QubeSACConfig(
-        env=config.env, reward=config.reward, steps=config.sac_steps, seed=config.seed
+        env=config.env,
+        reward=config.reward,
+        steps=config.sac_steps,
+        seed=config.seed,
+        alpha_learning_rate=config.sac_alpha_lr,
+        target_entropy=config.sac_target_entropy,
     )
     sac_config.validate()
     sub = RunContext(name=f"{ctx.name}/sac", out_dir=ctx.out_dir / "sac", quiet=ctx.quiet)
@@ -283,6 +293,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         buffer_size=config.buffer_size,
         beta0=config.beta0,
         beta_decay=config.beta_decay,
+        keep_best=config.keep_best,
     )
     out = dagger(
         sac_state,
@@ -356,6 +367,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         },
         "dagger": out.history,
         "dagger_round_s": timings["dagger_s"] / max(rounds, 1),
+        "dagger_best_round": int(out.best_round),
         "timings": timings,
         "initial_states": x0,
         "data_returns_mean": float(data_traj.rewards.sum(axis=1).mean()),

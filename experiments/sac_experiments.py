@@ -104,20 +104,26 @@ class PendulumSACConfig(_SACSettings):
 
 @dataclasses.dataclass(frozen=True)
 class QubeSACConfig(_SACSettings):
-    """Settings of ``qube-sac``.
+    """Settings of ``qube-sac`` (defaults: the thesis's Qube-500 agent, §4.1.3).
 
-    Default: Qube-100-v0 (600 steps of 10 ms) for 150 000 steps, which swings up and holds in
-    all 10 evaluation episodes in about 2.5 minutes here; the original's committed agent and
-    its chapter-4 comparison are on Qube-100 too. The thesis's Qube-500 setting (``--env
-    Qube-500-v0 --steps 480000``) does not swing up with brax's trainer: its entropy
-    temperature (Adam 3e-4, target entropy -0.5) collapses, where the thesis used
-    ``lr_alpha = 5e-5``, which brax does not expose (see :mod:`jmbrl.agents.sac`).
+    Qube-500-v0 (3000 steps of 2 ms), 480 000 steps (240 epochs x 2000), and the thesis's
+    (mushroom-rl's) entropy settings, ``lr_alpha = 5e-5`` and target entropy ``-1``: with
+    them the agent swings up and holds in 10/10 evaluation episodes (about 8.5 minutes here);
+    with brax's fixed ones (3e-4, -0.5) alpha collapses to about 0.006 and it does not swing
+    up in the same budget. ``--env Qube-100-v0 --steps 150000 --alpha_learning_rate 3e-4
+    --target_entropy nan`` (brax's defaults) swings up and holds in 10/10 in about 2 minutes.
     """
 
     env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = _field(
-        "Qube-100-v0", "environment id"
+        "Qube-500-v0", "environment id"
     )
-    steps: int = _field(150_000, "environment-step budget (thesis Qube-500: 480 000)")
+    steps: int = _field(480_000, "environment-step budget (thesis: 240 epochs x 2000)")
+    alpha_learning_rate: float = _field(
+        5e-5, "Adam step size of log(alpha) (thesis Qube-500: 5e-5; brax: 3e-4)"
+    )
+    target_entropy: float = _field(
+        -1.0, "entropy target (thesis/mushroom-rl: -action size = -1; nan: brax's -0.5)"
+    )
     reward: Literal["modified", "original"] = _field(
         "modified", "reward: the thesis's modified one (Appendix C.1) or quanser's"
     )

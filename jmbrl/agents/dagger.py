@@ -170,6 +170,10 @@ class DAggerConfig:
         buffer_size: capacity of the aggregated data set (oldest pairs dropped first).
         beta0, beta_decay: probability of executing the expert, ``beta0 * beta_decay^r``
             in round ``r`` (``beta0 = 0``: pure learner roll-outs).
+        keep_best: after each round's fit, roll the learner alone out from fresh initial
+            states (``episodes_per_round`` episodes) and return the round whose learner did
+            best (Ross et al. 2011 return the best policy on validation), rather than the last
+            fit, which a single bad round of retraining can spoil.
     """
 
     rounds: int = 10
@@ -178,6 +182,7 @@ class DAggerConfig:
     buffer_size: int = 10_000
     beta0: float = 0.0
     beta_decay: float = 0.5
+    keep_best: bool = False
 
     def __post_init__(self):
         if self.rounds < 1 or self.episodes_per_round < 1 or self.horizon < 1:
@@ -189,16 +194,19 @@ class DAggerConfig:
 
 
 class DAggerResult(NamedTuple):
-    """``params`` of the final learner, the final ``buffer`` ``(observations, actions)``,
-    per-round ``history`` (dicts with ``beta``, ``buffer_size``, the learner's fit ``info``
-    and ``executed_return``, the mean return of the round's roll-outs: the learner's, mixed
-    with the expert with probability ``beta``) and the observations
-    each round visited (``visited``, ``[rounds, episodes, horizon, o]``)."""
+    """``params`` of the final learner (with ``keep_best``: of the best round, ``best_round``;
+    else the last), the final ``buffer`` ``(observations, actions)``, per-round ``history``
+    (dicts with ``beta``, ``buffer_size``, the learner's fit ``info``, ``executed_return``,
+    the mean return of the round's roll-outs: the learner's, mixed with the expert with
+    probability ``beta``, and with ``keep_best`` ``learner_return``, the mean return of the
+    learner alone after the round's fit) and the observations each round visited
+    (``visited``, ``[rounds, episodes, horizon, o]``)."""
 
     params: Any
     buffer: tuple[np.ndarray, np.ndarray]
     history: list
     visited: np.ndarray
+    best_round: int = -1
 
 
 def dagger(
@@ -247,6 +255,7 @@ def dagger(
     episodes = jax.jit(jax.vmap(run_episode, in_axes=(None, None, 0, 0)))
     buf_x = buf_u = None
     history, visited = [], []
+    best = None  # (learner return, round, params) with keep_best
     for r in range(config.rounds):
         beta = config.beta0 * config.beta_decay**r
         key, k_x0, k_ep, k_fit = jax.random.split(key, 4)
@@ -268,10 +277,24 @@ def dagger(
             "executed_return": float(np.mean(ret)),
             **info,
         }
+        line = (
+            f"DAgger round {r + 1}/{config.rounds}: beta {beta:.2f}, buffer "
+            f"{entry['buffer_size']}, executed return {entry['executed_return']:.1f}"
+        )
+        if config.keep_best:
+            key, k_x0v, k_epv = jax.random.split(key, 3)
+            _, _, val = episodes(params, 0.0, initial_states(k_x0v, E), jax.random.split(k_epv, E))
+            entry["learner_return"] = float(np.mean(val))
+            line += f", learner alone {entry['learner_return']:.1f}"
+            if best is None or entry["learner_return"] > best[0]:
+                best = (entry["learner_return"], r, params)
         history.append(entry)
         if log is not None:
-            log(
-                f"DAgger round {r + 1}/{config.rounds}: beta {beta:.2f}, buffer "
-                f"{entry['buffer_size']}, executed return {entry['executed_return']:.1f}"
-            )
-    return DAggerResult(params, (buf_x, buf_u), history, np.stack(visited))
+            log(line)
+    if best is not None:
+        params, best_round = best[2], best[1]
+        if log is not None:
+            log(f"DAgger: keeping round {best_round + 1} (learner alone {best[0]:.1f})")
+    else:
+        best_round = config.rounds - 1
+    return DAggerResult(params, (buf_x, buf_u), history, np.stack(visited), best_round)

@@ -30,7 +30,9 @@ What brax's trainer cannot do that the thesis (mushroom-rl) did, and whether it 
   committed Qube-100 agent), and the target entropy is ``-0.5 * action_size`` (mushroom-rl
   and SB3: ``-action_size``). On the pendulum and on Qube-100 the brax defaults solve the
   task; on Qube-500 (3000-step episodes) alpha collapses to about 0.006 and the agent does
-  not swing up in 480 000 steps. So :class:`SACConfig` has ``alpha_learning_rate`` and
+  not swing up in 480 000 steps, while the thesis's ``5e-5`` and ``-1`` swing up and hold in
+  10/10 evaluation episodes (``qube-sac``'s defaults). So it matters, and :class:`SACConfig`
+  has ``alpha_learning_rate`` and
   ``target_entropy``: when either differs from brax's value, :func:`train_sac` swaps brax's
   alpha optimiser and alpha loss for the duration of the call (see :func:`_brax_overrides`;
   the swap checks that brax's source still builds them the way it patches, so a brax upgrade

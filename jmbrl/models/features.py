@@ -36,6 +36,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from jmbrl.utils.fastmath import sincos
+
 __all__ = ["MLPFeatures", "RandomFourierFeatures", "SpectralDense", "SpectralResidualFeatures"]
 
 
@@ -169,4 +171,7 @@ class RandomFourierFeatures(nn.Module):
             "log_amplitude", nn.initializers.constant(jnp.log(self.init_amplitude)), ()
         )
         proj = h @ omega / jnp.exp(log_lengthscale) + phase
-        return jnp.exp(log_amplitude) * jnp.sqrt(2.0 / self.num_features) * jnp.cos(proj)
+        # fused float32 cosine (exact jnp.cos in float64): XLA's own costs ~6 ns an element,
+        # a fifth of a training step at the thesis sizes (jmbrl.utils.fastmath)
+        cos_proj = sincos(proj)[1]
+        return jnp.exp(log_amplitude) * jnp.sqrt(2.0 / self.num_features) * cos_proj

@@ -7,6 +7,8 @@ closed-form roll-outs of a linear system, and the gains of a linear expert.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -179,3 +181,44 @@ def test_beta_one_executes_the_expert():
     closed = A + B @ K_EXPERT
     want = np.stack([np.linalg.matrix_power(closed, t) @ np.asarray(x0[0]) for t in range(5)])
     np.testing.assert_allclose(result.visited[0, 0], want, rtol=1e-12)
+
+
+@pytest.mark.x64
+def test_keep_best_returns_the_round_whose_learner_did_best():
+    """Reference: a learner whose later fits are spoilt on purpose (destabilising gains);
+    the validation return of round 0 (the expert's gains) is the closed-form closed-loop
+    return with ``x_{t+1} = (A + B K) x_t``, and that round's params must come back."""
+    expert = lambda key, x, t: jnp.asarray(K_EXPERT) @ x  # noqa: E731
+    x0s = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    good = _linear_learner()
+    calls = []
+
+    def fit(params, obs, actions, key):
+        calls.append(1)
+        if len(calls) == 1:
+            return good.fit(params, obs, actions, key)
+        return jnp.array([[3.0], [3.0], [0.0]]), {}
+
+    learner = Learner(good.init, fit, good.policy)
+    kwargs = dict(
+        step=lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u,
+        reward=lambda x, u: -(x @ x + 0.1 * u @ u),
+        initial_states=lambda key, n: x0s[:n],
+        key=jax.random.key(0),
+    )
+    config = DAggerConfig(rounds=3, episodes_per_round=2, horizon=8, beta0=1.0, keep_best=True)
+    result = dagger(expert, learner, config=config, **kwargs)
+    assert result.best_round == 0
+    np.testing.assert_allclose(np.asarray(result.params)[:2, 0], K_EXPERT[0], atol=1e-9)
+    closed = A + B @ K_EXPERT
+    want = 0.0
+    for x in np.asarray(x0s):
+        for _ in range(8):
+            u = K_EXPERT @ x
+            want -= x @ x + 0.1 * u @ u
+            x = closed @ x
+    np.testing.assert_allclose(result.history[0]["learner_return"], want / 2, rtol=1e-10)
+    assert all(h["learner_return"] < want / 2 for h in result.history[1:])
+    calls.clear()
+    last = dagger(expert, learner, config=dataclasses.replace(config, keep_best=False), **kwargs)
+    np.testing.assert_allclose(np.asarray(last.params)[:2, 0], [3.0, 3.0])
