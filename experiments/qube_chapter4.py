@@ -358,7 +358,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         else {k: sac_metrics[k] for k in ("mean_return", "n_upright", "train_s", "env_steps")},
         "dynamics": {
             "transitions": int(xs.shape[0]),
-            "data_steps_sac_fraction_target": config.p_sac,
+            "p_sac": config.p_sac,
             "epochs": dyn_fit.epochs,
             "final_train_loss": float(dyn_fit.train_loss[-1]),
             "final_eval_loss": float(dyn_fit.eval_loss[-1]) if dyn_fit.eval_loss.size else None,
