@@ -328,16 +328,14 @@ def rollout_unrolled(env, policy, key, horizon: int, unroll: int):
 
     key_reset, key_policy = jax.random.split(key)
     state = env.reset(key_reset)
-    step_keys = jax.random.split(key_policy, horizon)
 
-    def _step(carry, inputs):
-        step_key, t = inputs
-        action = policy(step_key, carry.obs, t)
+    def _step(carry, t):
+        action = policy(jax.random.fold_in(key_policy, t), carry.obs, t)
         nxt = env.step(carry, action)
         return nxt, (nxt.pipeline_state, nxt.obs, action, nxt.reward, nxt.done)
 
     _, (xs, obs, actions, rewards, dones) = jax.lax.scan(
-        _step, state, (step_keys, jnp.arange(horizon)), unroll=unroll
+        _step, state, jnp.arange(horizon), unroll=unroll
     )
     return Trajectory(
         states=jnp.concatenate([state.pipeline_state[None], xs]),
