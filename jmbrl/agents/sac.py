@@ -487,6 +487,8 @@ def _config_from_dict(values: dict) -> SACConfig:
     if unknown:
         raise ValueError(f"unknown SACConfig keys {unknown}")
     values = dict(values)
+    if values.get("target_entropy", 0.0) is None:  # JSON has no NaN: written as null
+        values["target_entropy"] = math.nan
     if "hidden_layer_sizes" in values:
         values["hidden_layer_sizes"] = tuple(int(h) for h in values["hidden_layer_sizes"])
     return SACConfig(**values)
