@@ -222,3 +222,49 @@ def test_keep_best_returns_the_round_whose_learner_did_best():
     calls.clear()
     last = dagger(expert, learner, config=dataclasses.replace(config, keep_best=False), **kwargs)
     np.testing.assert_allclose(np.asarray(last.params)[:2, 0], [3.0, 3.0])
+
+
+@pytest.mark.compiled
+def test_dagger_with_a_sac_expert_labels_every_visited_state_with_its_action():
+    """Reference: brax's policy network applied directly (``make_policy`` of the checkpoint
+    params, deterministic) to the observation of each state in the buffer (the labels are
+    the expert's even where the learner acted)."""
+    from jmbrl.agents.sac import SACConfig, init_params, make_policy
+    from jmbrl.envs import make, qube
+
+    env = make("Qube-100-v0", reward="modified")
+    p = env.params
+    config = SACConfig(hidden_layer_sizes=(8, 8))
+    sac = make_policy(init_params(config, 6, 1, jax.random.key(1)), config, 6, 1, 5.0)
+    expert = lambda key, x, t: sac(key, qube.observe(p, x), t)  # noqa: E731
+    result = dagger(
+        expert,
+        _linear_learner_on(4),
+        step=lambda x, u: qube.dynamics(p, x, u),
+        reward=lambda x, u: qube.reward(p, x, u),
+        initial_states=lambda key, n: jax.vmap(lambda k: qube.sample_initial_state(p, k))(
+            jax.random.split(key, n)
+        ),
+        config=DAggerConfig(rounds=2, episodes_per_round=2, horizon=30, beta0=0.5),
+        key=jax.random.key(2),
+    )
+    states, labels = result.buffer
+    want = np.stack([np.asarray(sac(None, qube.observe(p, jnp.asarray(x)), 0)) for x in states])
+    np.testing.assert_allclose(labels, want, rtol=1e-5, atol=1e-6)
+    assert np.abs(labels).max() <= 5.0 and np.std(labels) > 0  # scaled to the voltage bound
+    ep = result.visited[1, 0]
+    assert not np.allclose(ep[1:], ep[:-1])  # the system really moved between visited states
+
+
+def _linear_learner_on(n: int):
+    """Least squares on [x, 1] for ``n``-dim states (closed form)."""
+
+    def fit(params, obs, actions, key):
+        X = np.c_[obs, np.ones(len(obs))]
+        W, *_ = np.linalg.lstsq(X, actions, rcond=None)
+        return jnp.asarray(W, jnp.float32), {}
+
+    def policy(params):
+        return lambda key, x, t: jnp.concatenate([x, jnp.ones(1, x.dtype)]) @ params
+
+    return Learner(lambda key: jnp.zeros((n + 1, 1)), fit, policy)
