@@ -43,6 +43,7 @@ class DaggerPendulumConfig:
     epochs_per_round: int = _field(100, "training epochs per round")
     buffer_size: int = _field(10_000, "aggregated data set capacity")
     beta0: float = _field(0.5, "probability of executing the expert in round 0 (halves)")
+    keep_best: bool = _field(True, "return the round whose policy alone did best")
     bandwidth: float = _field(0.0, "mixture kernel bandwidth (0: thesis weights)")
     hidden: int = _field(128, "policy width (thesis: 2 x 128)")
     layers: int = _field(2, "policy residual layers")
@@ -138,6 +139,7 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         horizon=horizon,
         buffer_size=config.buffer_size,
         beta0=config.beta0,
+        keep_best=config.keep_best,
     )
     t0 = time.perf_counter()
     out = dagger(

@@ -195,7 +195,8 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
         f"{ctx.name}: SAC on {env_id}, {config.steps} steps, horizon {horizon}, hidden "
         f"{list(config.hidden_layer_sizes)}, lr {config.learning_rate}, batch "
         f"{config.batch_size}, {config.num_envs} env(s) x {config.grad_updates_per_step} "
-        "update(s) per step"
+        f"update(s) per step, alpha lr {config.alpha_learning_rate}, target entropy "
+        f"{config.target_entropy} (nan: brax's)"
     )
 
     def progress(step, m):
