@@ -42,9 +42,7 @@ class DaggerPendulumConfig:
     episodes_per_round: int = _field(10, "policy roll-outs per round")
     epochs_per_round: int = _field(100, "training epochs per round")
     buffer_size: int = _field(10_000, "aggregated data set capacity")
-    beta0: float = _field(
-        1.0, "probability of executing the expert in round 0 (halves each round)"
-    )
+    beta0: float = _field(1.0, "probability of executing the expert in round 0 (halves each round)")
     keep_best: bool = _field(True, "return the round whose policy alone did best")
     bandwidth: float = _field(0.0, "mixture kernel bandwidth (0: thesis weights)")
     hidden: int = _field(128, "policy width (thesis: 2 x 128)")

@@ -135,8 +135,10 @@ def _load_controllers(path: Path):
     return ctrl, data, env_id
 
 
-def load_policy_spec(kind: str, path: str) -> PolicySpec:
-    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy."""
+def load_policy_spec(kind: str, path: str, env_id: str = "") -> PolicySpec:
+    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy
+    (``env_id``: the environment whose observation a SAC policy sees, if its checkpoint
+    records none)."""
     import jax.numpy as jnp
 
     path = Path(path)
@@ -147,9 +149,9 @@ def load_policy_spec(kind: str, path: str) -> PolicySpec:
             make_policy, params, spec = load_policy(path)
         except (FileNotFoundError, ValueError) as err:
             raise ConfigError(str(err)) from None
-        env_id = spec.get("env_id")
+        env_id = spec.get("env_id") or env_id
         reward = spec.get("extra", {}).get("reward")
-        if env_id is None:
+        if not env_id:
             raise ConfigError(f"SAC checkpoint {path} records no env_id; pass --env")
         env = _env_for(env_id, reward)
         sac = make_policy(params, deterministic=True)
@@ -349,7 +351,7 @@ def summary(returns: np.ndarray, ups: np.ndarray) -> dict:
     "closed-loop roll-outs of a stored policy (sac|sngp|tvlgc|mixture) in env or SNGP dynamics",
 )
 def run(config: EvaluateConfig, ctx: RunContext) -> dict:
-    spec = load_policy_spec(config.policy, config.policy_path)
+    spec = load_policy_spec(config.policy, config.policy_path, config.env)
     env_id = config.env or spec.env_id
     if not env_id:
         raise ConfigError(f"the {config.policy} checkpoint records no environment; pass --env")
