@@ -38,6 +38,11 @@ __all__ = [
 ]
 
 
+def option(default, help_text: str):
+    """A config dataclass field with its ``--help`` text: ``seed: int = option(0, "PRNG seed")``."""
+    return dataclasses.field(default=default, metadata={"help": help_text})
+
+
 class ConfigError(ValueError):
     """A bad experiment name, key or value (the CLI exits with code 2)."""
 

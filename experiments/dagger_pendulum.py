@@ -22,33 +22,29 @@ import time
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, register
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["DaggerPendulumConfig", "run"]
-
-
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
 
 
 @dataclasses.dataclass(frozen=True)
 class DaggerPendulumConfig:
     """Settings of ``dagger-pendulum``."""
 
-    seed: int = _field(0, "PRNG seed")
-    initial_states: int = _field(10, "I2C initial states (local controllers)")
-    alpha: float = _field(5.0, "I2C constant temperature")
-    rounds: int = _field(10, "DAgger rounds")
-    episodes_per_round: int = _field(10, "policy roll-outs per round")
-    epochs_per_round: int = _field(100, "training epochs per round")
-    buffer_size: int = _field(10_000, "aggregated data set capacity")
-    beta0: float = _field(1.0, "probability of executing the expert in round 0 (halves each round)")
-    keep_best: bool = _field(True, "return the round whose policy alone did best")
-    bandwidth: float = _field(0.0, "mixture kernel bandwidth (0: thesis weights)")
-    hidden: int = _field(128, "policy width (thesis: 2 x 128)")
-    layers: int = _field(2, "policy residual layers")
-    num_features: int = _field(256, "random Fourier features")
-    learning_rate: float = _field(1e-3, "Adam step size (thesis: 1e-4 over many more epochs)")
+    seed: int = option(0, "PRNG seed")
+    initial_states: int = option(10, "I2C initial states (local controllers)")
+    alpha: float = option(5.0, "I2C constant temperature")
+    rounds: int = option(10, "DAgger rounds")
+    episodes_per_round: int = option(10, "policy roll-outs per round")
+    epochs_per_round: int = option(100, "training epochs per round")
+    buffer_size: int = option(10_000, "aggregated data set capacity")
+    beta0: float = option(1.0, "probability of executing the expert in round 0 (halves each round)")
+    keep_best: bool = option(True, "return the round whose policy alone did best")
+    bandwidth: float = option(0.0, "mixture kernel bandwidth (0: thesis weights)")
+    hidden: int = option(128, "policy width (thesis: 2 x 128)")
+    layers: int = option(2, "policy residual layers")
+    num_features: int = option(256, "random Fourier features")
+    learning_rate: float = option(1e-3, "Adam step size (thesis: 1e-4 over many more epochs)")
 
     def validate(self) -> None:
         for key in ("initial_states", "rounds", "episodes_per_round", "epochs_per_round"):

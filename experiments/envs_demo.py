@@ -17,27 +17,23 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, register
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["EnvsDemoConfig", "run"]
-
-
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
 
 
 @dataclasses.dataclass(frozen=True)
 class EnvsDemoConfig:
     """Settings of ``envs-demo``."""
 
-    seed: int = _field(0, "PRNG seed of the initial states")
-    num_rollouts: int = _field(4, "roll-outs per environment and policy")
-    pendulum_steps: int = _field(200, "steps of the pendulum roll-outs (horizon 200)")
-    qube_env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = _field(
+    seed: int = option(0, "PRNG seed of the initial states")
+    num_rollouts: int = option(4, "roll-outs per environment and policy")
+    pendulum_steps: int = option(200, "steps of the pendulum roll-outs (horizon 200)")
+    qube_env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = option(
         "Qube-500-v0", "Qube timing variant"
     )
-    qube_reward: Literal["original", "modified"] = _field("original", "Qube reward")
-    qube_steps: int = _field(0, "steps of the Qube roll-outs (0: the variant's horizon)")
+    qube_reward: Literal["original", "modified"] = option("original", "Qube reward")
+    qube_steps: int = option(0, "steps of the Qube roll-outs (0: the variant's horizon)")
 
     def validate(self) -> None:
         for key in ("num_rollouts", "pendulum_steps"):

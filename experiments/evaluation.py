@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, register
+from experiments.core import ConfigError, RunContext, check_finite, option, register
 
 __all__ = [
     "EvaluateConfig",
@@ -45,30 +45,26 @@ __all__ = [
 ]
 
 
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
-
-
 @dataclasses.dataclass(frozen=True)
 class EvaluateConfig:
     """Settings of ``evaluate`` (``--policy KIND PATH --dynamics KIND [PATH]``)."""
 
     companions = {"policy": "policy_path", "dynamics": "dynamics_path"}
 
-    policy: Literal["sac", "sngp", "tvlgc", "mixture"] = _field("sac", "policy kind")
-    policy_path: str = _field("", "policy checkpoint (directory, or controllers.npz)")
-    dynamics: Literal["env", "sngp"] = _field("env", "true environment or learned model")
-    dynamics_path: str = _field("", "dynamics checkpoint directory (for --dynamics sngp)")
-    env: str = _field("", "environment id (default: the one the checkpoint records)")
-    reward: Literal["", "modified", "original"] = _field(
+    policy: Literal["sac", "sngp", "tvlgc", "mixture"] = option("sac", "policy kind")
+    policy_path: str = option("", "policy checkpoint (directory, or controllers.npz)")
+    dynamics: Literal["env", "sngp"] = option("env", "true environment or learned model")
+    dynamics_path: str = option("", "dynamics checkpoint directory (for --dynamics sngp)")
+    env: str = option("", "environment id (default: the one the checkpoint records)")
+    reward: Literal["", "modified", "original"] = option(
         "", "Qube reward (default: the checkpoint's, else modified)"
     )
-    episodes: int = _field(10, "roll-outs (sac/sngp policies; tvlgc/mixture use their x0)")
-    horizon: int = _field(0, "steps per roll-out (0: the environment's horizon)")
-    model_rollout: Literal["mean", "sample"] = _field(
+    episodes: int = option(10, "roll-outs (sac/sngp policies; tvlgc/mixture use their x0)")
+    horizon: int = option(0, "steps per roll-out (0: the environment's horizon)")
+    model_rollout: Literal["mean", "sample"] = option(
         "mean", "under a learned model: its predictive mean, or a draw per step"
     )
-    seed: int = _field(0, "PRNG seed (initial states, draws)")
+    seed: int = option(0, "PRNG seed (initial states, draws)")
 
     def validate(self) -> None:
         if not self.policy_path:

@@ -32,45 +32,41 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, register
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["I2CPendulumConfig", "run"]
 
 ORIGINAL_MEAN_ENV_COST = 138.52  # original-implementation.md §6, same 10-state protocol
 
 
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
-
-
 @dataclasses.dataclass(frozen=True)
 class I2CPendulumConfig:
     """Settings of ``i2c-pendulum``."""
 
-    seed: int = _field(0, "PRNG seed of the initial states")
-    initial_states: int = _field(10, "number of initial states N (thesis: 10)")
-    horizon: int = _field(200, "horizon T")
-    max_iterations: int = _field(100, "iteration limit")
-    threshold: float = _field(1.0, "stop a state when its costs changed less (0: never stop)")
-    temperature: Literal["constant", "polyak", "ml", "kl", "quadratic", "annealing"] = _field(
+    seed: int = option(0, "PRNG seed of the initial states")
+    initial_states: int = option(10, "number of initial states N (thesis: 10)")
+    horizon: int = option(200, "horizon T")
+    max_iterations: int = option(100, "iteration limit")
+    threshold: float = option(1.0, "stop a state when its costs changed less (0: never stop)")
+    temperature: Literal["constant", "polyak", "ml", "kl", "quadratic", "annealing"] = option(
         "constant", "temperature strategy"
     )
-    alpha: float = _field(5.0, "alpha of the constant strategy")
-    kl_epsilon: float = _field(0.1, "KL bound of the kl strategy")
-    dynamics_rule: Literal["cubature", "unscented", "gauss-hermite", "linearization"] = _field(
+    alpha: float = option(5.0, "alpha of the constant strategy")
+    kl_epsilon: float = option(0.1, "KL bound of the kl strategy")
+    dynamics_rule: Literal["cubature", "unscented", "gauss-hermite", "linearization"] = option(
         "cubature", "rule for the dynamics propagation"
     )
-    cost_rule: Literal["gauss-hermite", "cubature", "monte-carlo"] = _field(
+    cost_rule: Literal["gauss-hermite", "cubature", "monte-carlo"] = option(
         "gauss-hermite", "rule for the cost nudge's importance weights"
     )
-    cost_order: int = _field(3, "Gauss-Hermite order (or Monte Carlo samples / 100)")
-    loop: Literal["open", "closed"] = _field(
+    cost_order: int = option(3, "Gauss-Hermite order (or Monte Carlo samples / 100)")
+    loop: Literal["open", "closed"] = option(
         "open", "optimise with the open-loop (thesis) or the closed-loop controller"
     )
-    action_cov: Literal["marginal", "conditional"] = _field(
+    action_cov: Literal["marginal", "conditional"] = option(
         "marginal", "controller covariance: posterior marginal (thesis) or conditional"
     )
-    action_penalty: float = _field(10.0, "weight of the action-bound penalty in the nudge")
+    action_penalty: float = option(10.0, "weight of the action-bound penalty in the nudge")
 
     def validate(self) -> None:
         for key in ("initial_states", "horizon", "max_iterations", "cost_order"):

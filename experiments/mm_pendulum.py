@@ -21,29 +21,25 @@ import dataclasses
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, register
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["MMPendulumConfig", "run"]
-
-
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
 
 
 @dataclasses.dataclass(frozen=True)
 class MMPendulumConfig:
     """Settings of ``mm-pendulum``."""
 
-    seed: int = _field(0, "PRNG seed")
-    initial_states: int = _field(10, "I2C initial states (local controllers)")
-    alpha: float = _field(5.0, "I2C constant temperature")
-    epochs: int = _field(300, "epoch limit")
-    stop_loss: float = _field(1e-3, "stop when train and eval loss are below it (thesis 1e-3)")
-    eval_fraction: float = _field(0.2, "share of the controllers held out for evaluation")
-    hidden: int = _field(128, "policy width (thesis: 2 x 128)")
-    layers: int = _field(2, "policy residual layers")
-    num_features: int = _field(256, "random Fourier features")
-    learning_rate: float = _field(1e-3, "Adam step size (thesis: 1e-4 over more epochs)")
+    seed: int = option(0, "PRNG seed")
+    initial_states: int = option(10, "I2C initial states (local controllers)")
+    alpha: float = option(5.0, "I2C constant temperature")
+    epochs: int = option(300, "epoch limit")
+    stop_loss: float = option(1e-3, "stop when train and eval loss are below it (thesis 1e-3)")
+    eval_fraction: float = option(0.2, "share of the controllers held out for evaluation")
+    hidden: int = option(128, "policy width (thesis: 2 x 128)")
+    layers: int = option(2, "policy residual layers")
+    num_features: int = option(256, "random Fourier features")
+    learning_rate: float = option(1e-3, "Adam step size (thesis: 1e-4 over more epochs)")
 
     def validate(self) -> None:
         for key in ("initial_states", "epochs", "hidden", "layers", "num_features"):

@@ -33,54 +33,50 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, register
+from experiments.core import ConfigError, RunContext, check_finite, option, register
 
 __all__ = ["QubeChapter4Config", "run"]
-
-
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
 
 
 @dataclasses.dataclass(frozen=True)
 class QubeChapter4Config:
     """Settings of ``qube-chapter4``."""
 
-    seed: int = _field(0, "PRNG seed")
-    env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = _field(
+    seed: int = option(0, "PRNG seed")
+    env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = option(
         "Qube-100-v0", "environment id"
     )
-    reward: Literal["modified", "original"] = _field("modified", "Qube reward")
-    sac: str = _field("", "a stored SAC policy directory (empty: train one)")
-    sac_steps: int = _field(150_000, "SAC environment steps when training")
-    sac_alpha_lr: float = _field(3e-4, "SAC entropy-temperature step size (Qube-100: brax's)")
-    sac_target_entropy: float = _field(float("nan"), "SAC entropy target (nan: brax's -0.5)")
-    data_rollouts: int = _field(100, "dynamics training roll-outs (thesis: 100)")
-    p_sac: float = _field(0.5, "per-step probability of the stochastic SAC action")
-    noise_std: float = _field(1.5, "std of the white-noise action (V), clipped to the bound")
-    dyn_layers: int = _field(2, "dynamics residual layers")
-    dyn_hidden: int = _field(128, "dynamics width")
-    dyn_features: int = _field(256, "dynamics random Fourier features")
-    dyn_epochs: int = _field(150, "dynamics epochs (thesis: 500)")
-    dyn_batch: int = _field(2000, "dynamics minibatch")
-    dyn_lr: float = _field(1e-3, "dynamics Adam step size")
-    dyn_lr_schedule: Literal["constant", "cosine"] = _field(
+    reward: Literal["modified", "original"] = option("modified", "Qube reward")
+    sac: str = option("", "a stored SAC policy directory (empty: train one)")
+    sac_steps: int = option(150_000, "SAC environment steps when training")
+    sac_alpha_lr: float = option(3e-4, "SAC entropy-temperature step size (Qube-100: brax's)")
+    sac_target_entropy: float = option(float("nan"), "SAC entropy target (nan: brax's -0.5)")
+    data_rollouts: int = option(100, "dynamics training roll-outs (thesis: 100)")
+    p_sac: float = option(0.5, "per-step probability of the stochastic SAC action")
+    noise_std: float = option(1.5, "std of the white-noise action (V), clipped to the bound")
+    dyn_layers: int = option(2, "dynamics residual layers")
+    dyn_hidden: int = option(128, "dynamics width")
+    dyn_features: int = option(256, "dynamics random Fourier features")
+    dyn_epochs: int = option(150, "dynamics epochs (thesis: 500)")
+    dyn_batch: int = option(2000, "dynamics minibatch")
+    dyn_lr: float = option(1e-3, "dynamics Adam step size")
+    dyn_lr_schedule: Literal["constant", "cosine"] = option(
         "cosine", "dynamics step size: constant, or cosine decay to 1 % over the epochs"
     )
-    rounds: int = _field(10, "DAgger rounds")
-    episodes_per_round: int = _field(5, "roll-outs per DAgger round")
-    epochs_per_round: int = _field(40, "policy training epochs per round")
-    buffer_size: int = _field(10_000, "DAgger buffer capacity (thesis: 1e4)")
-    beta0: float = _field(1.0, "probability of executing the expert in round 0")
-    beta_decay: float = _field(0.5, "beta multiplier per round")
-    keep_best: bool = _field(True, "return the round whose learner alone did best")
-    pol_layers: int = _field(2, "policy residual layers (thesis: 2 x 128)")
-    pol_hidden: int = _field(128, "policy width")
-    pol_features: int = _field(256, "policy random Fourier features")
-    pol_batch: int = _field(256, "policy minibatch")
-    pol_lr: float = _field(1e-3, "policy Adam step size")
-    eval_episodes: int = _field(10, "roll-outs per policy x dynamics combination")
-    model_rollout: Literal["mean", "sample"] = _field(
+    rounds: int = option(10, "DAgger rounds")
+    episodes_per_round: int = option(5, "roll-outs per DAgger round")
+    epochs_per_round: int = option(40, "policy training epochs per round")
+    buffer_size: int = option(10_000, "DAgger buffer capacity (thesis: 1e4)")
+    beta0: float = option(1.0, "probability of executing the expert in round 0")
+    beta_decay: float = option(0.5, "beta multiplier per round")
+    keep_best: bool = option(True, "return the round whose learner alone did best")
+    pol_layers: int = option(2, "policy residual layers (thesis: 2 x 128)")
+    pol_hidden: int = option(128, "policy width")
+    pol_features: int = option(256, "policy random Fourier features")
+    pol_batch: int = option(256, "policy minibatch")
+    pol_lr: float = option(1e-3, "policy Adam step size")
+    eval_episodes: int = option(10, "roll-outs per policy x dynamics combination")
+    model_rollout: Literal["mean", "sample"] = option(
         "mean", "under the SNGP dynamics: predictive mean or a draw per step"
     )
 

@@ -26,38 +26,34 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, register
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["PendulumSACConfig", "QubeSACConfig", "run_pendulum", "run_qube"]
-
-
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
 
 
 @dataclasses.dataclass(frozen=True)
 class _SACSettings:
     """The SAC settings shared by both experiments (defaults: thesis §4.1.3)."""
 
-    seed: int = _field(0, "PRNG seed of training and evaluation")
-    steps: int = _field(480_000, "environment-step budget")
-    horizon: int = _field(0, "episode length (0: the environment's horizon)")
-    hidden_layer_sizes: tuple[int, ...] = _field((64, 64), "hidden units of actor and critics")
-    learning_rate: float = _field(3e-4, "Adam learning rate of actor and critics")
-    tau: float = _field(0.005, "soft target update coefficient")
-    gamma: float = _field(0.99, "discount factor")
-    batch_size: int = _field(256, "minibatch size")
-    min_replay_size: int = _field(3000, "replay pre-fill (initial policy) before training")
-    max_replay_size: int = _field(500_000, "replay capacity")
-    num_envs: int = _field(1, "parallel training environments")
-    grad_updates_per_step: int = _field(1, "gradient steps per training step")
-    reward_scaling: float = _field(1.0, "reward multiplier in the critic target")
-    num_evals: int = _field(20, "evaluations during training (learning-curve points)")
-    eval_episodes: int = _field(10, "final evaluation roll-outs (deterministic policy)")
-    alpha_learning_rate: float = _field(
+    seed: int = option(0, "PRNG seed of training and evaluation")
+    steps: int = option(480_000, "environment-step budget")
+    horizon: int = option(0, "episode length (0: the environment's horizon)")
+    hidden_layer_sizes: tuple[int, ...] = option((64, 64), "hidden units of actor and critics")
+    learning_rate: float = option(3e-4, "Adam learning rate of actor and critics")
+    tau: float = option(0.005, "soft target update coefficient")
+    gamma: float = option(0.99, "discount factor")
+    batch_size: int = option(256, "minibatch size")
+    min_replay_size: int = option(3000, "replay pre-fill (initial policy) before training")
+    max_replay_size: int = option(500_000, "replay capacity")
+    num_envs: int = option(1, "parallel training environments")
+    grad_updates_per_step: int = option(1, "gradient steps per training step")
+    reward_scaling: float = option(1.0, "reward multiplier in the critic target")
+    num_evals: int = option(20, "evaluations during training (learning-curve points)")
+    eval_episodes: int = option(10, "final evaluation roll-outs (deterministic policy)")
+    alpha_learning_rate: float = option(
         3e-4, "Adam step size of log(alpha) (brax: 3e-4; thesis Qube-500: 5e-5)"
     )
-    target_entropy: float = _field(
+    target_entropy: float = option(
         float("nan"), "entropy target (nan: brax's -0.5 * action size; thesis/SB3: -1)"
     )
 
@@ -96,10 +92,10 @@ class _SACSettings:
 class PendulumSACConfig(_SACSettings):
     """Settings of ``pendulum-sac`` (the thesis pendulum, horizon 200)."""
 
-    env: Literal["Pendulum-v0", "GymPendulum-v1"] = _field("Pendulum-v0", "environment id")
-    steps: int = _field(20_000, "environment-step budget")
-    learning_rate: float = _field(1e-3, "Adam learning rate of actor and critics")
-    min_replay_size: int = _field(1000, "replay pre-fill (initial policy) before training")
+    env: Literal["Pendulum-v0", "GymPendulum-v1"] = option("Pendulum-v0", "environment id")
+    steps: int = option(20_000, "environment-step budget")
+    learning_rate: float = option(1e-3, "Adam learning rate of actor and critics")
+    min_replay_size: int = option(1000, "replay pre-fill (initial policy) before training")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,17 +110,17 @@ class QubeSACConfig(_SACSettings):
     --target_entropy nan`` (brax's defaults) swings up and holds in 10/10 in about 2 minutes.
     """
 
-    env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = _field(
+    env: Literal["Qube-100-v0", "Qube-250-v0", "Qube-500-v0"] = option(
         "Qube-500-v0", "environment id"
     )
-    steps: int = _field(480_000, "environment-step budget (thesis: 240 epochs x 2000)")
-    alpha_learning_rate: float = _field(
+    steps: int = option(480_000, "environment-step budget (thesis: 240 epochs x 2000)")
+    alpha_learning_rate: float = option(
         5e-5, "Adam step size of log(alpha) (thesis Qube-500: 5e-5; brax: 3e-4)"
     )
-    target_entropy: float = _field(
+    target_entropy: float = option(
         -1.0, "entropy target (thesis/mushroom-rl: -action size = -1; nan: brax's -0.5)"
     )
-    reward: Literal["modified", "original"] = _field(
+    reward: Literal["modified", "original"] = option(
         "modified", "reward: the thesis's modified one (Appendix C.1) or quanser's"
     )
 

@@ -19,13 +19,9 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, register
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["SNGP1DConfig", "SNGPDynamicsConfig"]
-
-
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
 
 
 def _make_model(kind: str, out_dim: int, hidden: tuple[int, ...], num_features: int):
@@ -58,15 +54,15 @@ def _loss_figure(result):
 class SNGP1DConfig:
     """Settings of ``sngp-1d``."""
 
-    seed: int = _field(0, "PRNG seed (data, init, shuffles)")
-    num_points: int = _field(200, "training points")
-    noise_std: float = _field(0.1, "observation noise std")
-    model: Literal["sngp", "neural-linear", "mlp"] = _field("sngp", "model family")
-    hidden: int = _field(64, "width of the hidden layers")
-    layers: int = _field(2, "number of hidden (residual) layers")
-    num_features: int = _field(128, "random Fourier features")
-    epochs: int = _field(400, "maximum epochs")
-    learning_rate: float = _field(3e-3, "Adam step size")
+    seed: int = option(0, "PRNG seed (data, init, shuffles)")
+    num_points: int = option(200, "training points")
+    noise_std: float = option(0.1, "observation noise std")
+    model: Literal["sngp", "neural-linear", "mlp"] = option("sngp", "model family")
+    hidden: int = option(64, "width of the hidden layers")
+    layers: int = option(2, "number of hidden (residual) layers")
+    num_features: int = option(128, "random Fourier features")
+    epochs: int = option(400, "maximum epochs")
+    learning_rate: float = option(3e-3, "Adam step size")
 
     def validate(self) -> None:
         if self.num_points < 10:
@@ -148,23 +144,23 @@ def run_1d(config: SNGP1DConfig, ctx: RunContext) -> dict:
 class SNGPDynamicsConfig:
     """Settings of ``sngp-dynamics``."""
 
-    seed: int = _field(0, "PRNG seed")
-    env: Literal["pendulum", "qube"] = _field("pendulum", "thesis pendulum or Qube-500-v0")
-    data: Literal["random", "dithered", "swing-up"] = _field(
+    seed: int = option(0, "PRNG seed")
+    env: Literal["pendulum", "qube"] = option("pendulum", "thesis pendulum or Qube-500-v0")
+    data: Literal["random", "dithered", "swing-up"] = option(
         "dithered", "roll-out policy: uniform random actions, swing-up + dither, swing-up"
     )
-    num_rollouts: int = _field(50, "training roll-outs (thesis: 50)")
-    eval_rollouts: int = _field(12, "evaluation roll-outs (thesis: 12)")
-    horizon: int = _field(0, "steps per roll-out (0: the env's horizon)")
-    dither_std: float = _field(0.5, "std of the Gaussian action dither (action units)")
-    model: Literal["sngp", "neural-linear", "mlp"] = _field("sngp", "model family")
-    layers: int = _field(0, "hidden layers (0: thesis default, 5 pendulum / 2 Qube)")
-    hidden: int = _field(128, "width of the hidden layers")
-    num_features: int = _field(256, "random Fourier features")
-    epochs: int = _field(300, "maximum epochs")
-    batch_size: int = _field(2000, "minibatch size")
-    learning_rate: float = _field(1e-3, "Adam step size")
-    stop_loss: float = _field(-10.0, "stop when train and eval loss per point are below it")
+    num_rollouts: int = option(50, "training roll-outs (thesis: 50)")
+    eval_rollouts: int = option(12, "evaluation roll-outs (thesis: 12)")
+    horizon: int = option(0, "steps per roll-out (0: the env's horizon)")
+    dither_std: float = option(0.5, "std of the Gaussian action dither (action units)")
+    model: Literal["sngp", "neural-linear", "mlp"] = option("sngp", "model family")
+    layers: int = option(0, "hidden layers (0: thesis default, 5 pendulum / 2 Qube)")
+    hidden: int = option(128, "width of the hidden layers")
+    num_features: int = option(256, "random Fourier features")
+    epochs: int = option(300, "maximum epochs")
+    batch_size: int = option(2000, "minibatch size")
+    learning_rate: float = option(1e-3, "Adam step size")
+    stop_loss: float = option(-10.0, "stop when train and eval loss per point are below it")
 
     def validate(self) -> None:
         for key in (

@@ -136,7 +136,7 @@ def test_evaluate_rejects_missing_and_mismatched_checkpoints(
     """Every bad path stops with exit code 2 and a message naming the problem."""
     cases = [
         (["--policy", "sac", str(tmp_path / "nowhere")], "nowhere"),
-        (["--policy", "sngp", str(qube_dynamics_dir)], "not a jmbrl SNGP policy"),
+        (["--policy", "sngp", str(qube_dynamics_dir)], "not a jmbrl-sngp-policy checkpoint"),
         (["--policy", "tvlgc", str(tmp_path / "c.npz")], "no I2C controllers"),
         (["--policy", "sac"], "needs a checkpoint path"),
         (["--policy", "sac", str(sac_dir), "--dynamics", "sngp"], "needs a checkpoint path"),

@@ -196,14 +196,11 @@ def load_sngp_policy(path) -> tuple[PolicyModel, dict]:
     """
     from jmbrl.models import checkpoint
 
-    info = checkpoint.read_info(path)
-    if info.get("kind") != POLICY_KIND:
-        raise ValueError(
-            f"checkpoint {path} is not a jmbrl SNGP policy (kind {info.get('kind')!r}; "
-            "expected the policy/ directory written by dagger-pendulum, mm-pendulum or "
-            "qube-chapter4)"
-        )
-    model, variables, extra = checkpoint.load(path)
+    model, variables, extra, info = checkpoint.load_kind(
+        path,
+        POLICY_KIND,
+        "the policy/ directory of dagger-pendulum, mm-pendulum or qube-chapter4",
+    )
     params = PolicyParams(variables, extra["input_whitening"], extra["output_whitening"])
     low, high = float(info["low"]), float(info["high"])
     if not low <= high:

@@ -28,7 +28,7 @@ from jmbrl.models.sngp import SNGP, MLPRegressor, NeuralLinear
 from jmbrl.models.transforms import Whitening
 from jmbrl.utils.io import atomic_write_bytes, atomic_write_json
 
-__all__ = ["load", "read_info", "save"]
+__all__ = ["load", "load_kind", "read_info", "save"]
 
 MODEL_CLASSES = {cls.__name__: cls for cls in (SNGP, NeuralLinear, MLPRegressor)}
 _CONFIG_FIELDS = {"parent", "name"}
@@ -172,3 +172,22 @@ def load(path, expect_class: str | None = None, model: nn.Module | None = None):
             v = Whitening(**{f: jnp.asarray(v[f]) for f in Whitening._fields})
         extra[k] = v
     return model, variables, extra
+
+
+def load_kind(path, kind: str, what: str):
+    """:func:`load` a checkpoint whose ``info["kind"]`` must be ``kind``.
+
+    Returns ``(model, variables, extra, info)``.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        ValueError: another kind of checkpoint (``what`` describes the expected one, e.g.
+            "the model/ directory written by sngp-dynamics"), or mismatched arrays.
+    """
+    info = read_info(path)
+    if info.get("kind") != kind:
+        raise ValueError(
+            f"checkpoint {path} is not a {kind} checkpoint (kind {info.get('kind')!r}; "
+            f"expected {what})"
+        )
+    return (*load(path), info)

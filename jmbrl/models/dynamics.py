@@ -185,13 +185,9 @@ def load_dynamics(path) -> tuple[DynamicsModel, dict]:
     """
     from jmbrl.models import checkpoint
 
-    info = checkpoint.read_info(path)
-    if info.get("kind") != DYNAMICS_KIND:
-        raise ValueError(
-            f"checkpoint {path} is not a jmbrl dynamics model (kind {info.get('kind')!r}; "
-            "expected the model/ directory written by sngp-dynamics or qube-chapter4)"
-        )
-    model, variables, extra = checkpoint.load(path)
+    model, variables, extra, info = checkpoint.load_kind(
+        path, DYNAMICS_KIND, "the model/ or dynamics/ directory of sngp-dynamics or qube-chapter4"
+    )
     for name in ("input_whitening", "target_whitening"):
         if name not in extra:
             raise ValueError(f"dynamics checkpoint {path} lacks its {name}")
