@@ -13,6 +13,10 @@ What is measured (all in one process, on this machine, in this run):
     out_axes=1))`` over split keys: the full :class:`~jmbrl.envs.Trajectory` (brax ``State`` in
     the scan carry, reward, done, observation) in the scan's own time-major ``[T, B, ...]``
     layout, the batch layout ``rollout``'s docstring recommends.
+  - ``env batch-last``: ``rollout(BatchLastEnv(env, B), policy, key, T, initial=False)``:
+    the same brax env and full trajectory, with the ``B`` environments stepped as one set of
+    ``[n, B]`` arrays (``jmbrl.envs.BatchLastEnv``, equal to the vmapped env: tested) instead
+    of ``vmap``'s ``[B, n]``; outputs ``[T, n, B]``.
   - ``dynamics``: the same through ``rollout_dynamics`` with the bare ``dynamics`` and
     ``cost`` of the env module and a key-dependent initial state, to show the overhead of
     the brax ``State`` path.
@@ -47,9 +51,11 @@ What is measured (all in one process, on this machine, in this run):
   16 and 64 envs (steps/s counting env steps, i.e. ``num_envs`` per ``step`` call). The single
   env is measured again at the end to show drift from other load on the machine.
 
-Targets (the issue, on the 2-core machine): pendulum ``env`` at batch 1024 at least 1000x
-gymnasium's single-env step rate (the faster of the single-env measurements is used, the
-stricter choice); Qube ``env`` at batch 1024 at least 1e7 steps/s. Both use the median.
+Targets (the issue, on the 2-core machine): pendulum env roll-outs at batch 1024 at least
+1000x gymnasium's single-env step rate (the faster of the single-env measurements is used, the
+stricter choice); Qube env roll-outs at batch 1024 at least 1e7 steps/s. Both use the median
+and the faster of the two env layouts (``env``, ``env batch-last``), which return the same
+trajectory.
 
 ``--quick`` (batches 1, 64, 1024, short timings, no variants) is a smoke test of well under a
 minute. Timing is sensitive to other processes on the machine: the load average at start and
@@ -367,6 +373,14 @@ def build_batched(spec: EnvSpec, path: str, horizon: int) -> Callable:
 
     if path == "env":
         return jax.vmap(lambda k: rollout(env, obs_policy, k, horizon, initial=False), out_axes=1)
+    if path == "env batch-last":
+        from jmbrl.envs import BatchLastEnv
+
+        def batch_last(keys):
+            batched = BatchLastEnv(env, keys.shape[0])
+            return rollout(batched, obs_policy, keys[0], horizon, initial=False)
+
+        return batch_last
     if path == "env batch-major":
         return jax.vmap(lambda k: rollout(env, obs_policy, k, horizon))
     if path == "dynamics":
@@ -688,7 +702,7 @@ def main(argv: list[str] | None = None) -> int:
     specs = [s for s in ENV_SPECS if s.name in cfg.envs]
     results: list[dict[str, Any]] = []
     for spec in specs:
-        for path in ("env", "dynamics"):
+        for path in ("env", "env batch-last", "dynamics"):
             for batch in cfg.batch_sizes:
                 log(f"{spec.name} {path} batch {batch} x {spec.horizon} steps ...")
                 r = bench_case(spec, path, batch, cfg)
@@ -765,12 +779,18 @@ def main(argv: list[str] | None = None) -> int:
                 return r
         return None
 
+    def find_env(env_name):
+        """The faster of the two env layouts at the target batch (same trajectory)."""
+        found = [r for r in (find(env_name), find(env_name, "env batch-last")) if r]
+        return max(found, key=lambda r: r["steps_per_s"]) if found else None
+
     print("== targets")
-    pend = find("pendulum")
+    pend = find_env("pendulum")
     if pend is not None and gym_best:
         ratio = pend["steps_per_s"] / gym_best
         ok = ratio >= PENDULUM_TARGET_RATIO
         targets["pendulum_ratio"] = {
+            "path": pend["path"],
             "jmbrl_steps_per_s": pend["steps_per_s"],
             "gym_single_steps_per_s": gym_best,
             "ratio": ratio,
@@ -781,7 +801,8 @@ def main(argv: list[str] | None = None) -> int:
             "pass": ok,
         }
         print(
-            f"  pendulum env @ batch {TARGET_BATCH}: {fmt_rate(pend['steps_per_s'])} steps/s / "
+            f"  pendulum {pend['path']} @ batch {TARGET_BATCH}: {fmt_rate(pend['steps_per_s'])} "
+            "steps/s / "
             f"gymnasium single env {fmt_rate(gym_best)} steps/s = {ratio:.0f}x "
             f"(target >= {PENDULUM_TARGET_RATIO:.0f}x): {'PASS' if ok else 'FAIL'}"
         )
@@ -793,17 +814,19 @@ def main(argv: list[str] | None = None) -> int:
             )
     else:
         print(f"  pendulum target: not measured (needs batch {TARGET_BATCH} and pendulum)")
-    qube = find("qube")
+    qube = find_env("qube")
     if qube is not None:
         ok = qube["steps_per_s"] >= QUBE_TARGET_STEPS_PER_S
         targets["qube_steps_per_s"] = {
+            "path": qube["path"],
             "steps_per_s": qube["steps_per_s"],
             "target": QUBE_TARGET_STEPS_PER_S,
             "fraction_of_target": qube["steps_per_s"] / QUBE_TARGET_STEPS_PER_S,
             "pass": ok,
         }
         print(
-            f"  qube env @ batch {TARGET_BATCH}: {fmt_rate(qube['steps_per_s'])} steps/s "
+            f"  qube {qube['path']} @ batch {TARGET_BATCH}: {fmt_rate(qube['steps_per_s'])} "
+            "steps/s "
             f"(target >= {fmt_rate(QUBE_TARGET_STEPS_PER_S)}): {'PASS' if ok else 'FAIL'}"
         )
     else:

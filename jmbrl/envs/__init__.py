@@ -7,7 +7,7 @@
 """
 
 from jmbrl.envs import pendulum, qube
-from jmbrl.envs.base import Env, FunctionalEnv, State
+from jmbrl.envs.base import BatchLastEnv, Env, FunctionalEnv, State
 from jmbrl.envs.pendulum import PendulumEnv, PendulumParams
 from jmbrl.envs.qube import QubeEnv, QubeParams
 from jmbrl.envs.registry import ENV_IDS, make
@@ -23,6 +23,7 @@ from jmbrl.envs.rollout import (
 
 __all__ = [
     "ENV_IDS",
+    "BatchLastEnv",
     "Env",
     "FunctionalEnv",
     "PendulumEnv",

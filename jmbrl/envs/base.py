@@ -13,7 +13,10 @@ wrappers (``EpisodeWrapper``, ``VmapWrapper``, ``AutoResetWrapper``) and trainer
 unchanged. The physical state lives in ``State.pipeline_state``.
 
 Shapes (unbatched; ``vmap`` for batches): ``x [n]``, ``u [m]``, ``obs [o]``, scalars for
-reward and done.
+reward and done. The pure functions index states along their *first* axis (``x[0]``,
+``jnp.stack``), so they also take a trailing batch axis (``x [n, B]``), which
+:class:`BatchLastEnv` uses: ``B`` environments stepped as one set of ``[n, B]`` arrays, the
+layout XLA vectorises best on CPU.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import jax.numpy as jnp
 with contextlib.redirect_stdout(io.StringIO()):
     from brax.envs.base import Env, State
 
-__all__ = ["Env", "FunctionalEnv", "State", "check_action_shape"]
+__all__ = ["BatchLastEnv", "Env", "FunctionalEnv", "State", "check_action_shape"]
 
 
 def check_action_shape(action: Any, action_size: int) -> jax.Array:
@@ -95,7 +98,11 @@ class FunctionalEnv(Env):
         )
 
     def step(self, state: State, action: jax.Array) -> State:
-        action = check_action_shape(action, self.action_size)
+        return self.step_unchecked(state, check_action_shape(action, self.action_size))
+
+    def step_unchecked(self, state: State, action: jax.Array) -> State:
+        """:meth:`step` without the action-shape check; also takes a trailing batch axis
+        (``action [m, B]``, ``pipeline_state [n, B]``), see :class:`BatchLastEnv`."""
         x = state.pipeline_state
         action = action.astype(x.dtype)
         reward = self.reward(self.params, x, action)
@@ -126,3 +133,67 @@ class FunctionalEnv(Env):
     def horizon(self) -> int:
         """Episode length in control steps."""
         return int(self.params.horizon)
+
+
+class BatchLastEnv(Env):
+    """``batch_size`` copies of a jmbrl env stepped at once, with the batch axis *last*.
+
+    ``reset(rng)`` draws ``batch_size`` initial states (exactly those of ``vmap(env.reset)``
+    over ``jax.random.split(rng, batch_size)``) and returns a ``State`` with
+    ``pipeline_state [n, B]``, ``obs [o, B]``, ``reward``/``done [B]`` and
+    ``info["u_applied"] [m, B]``; ``step(state, action [m, B])`` steps all of them with the
+    env's own step, whose pure functions broadcast over the trailing axis. Policies see
+    ``obs [o, B]`` and return ``[m, B]``.
+
+    Why: ``vmap`` of a single-env step computes on ``[B, n]`` arrays, whose tiny minor axis XLA's
+    CPU backend vectorises poorly; ``[n, B]`` makes every state component a contiguous vector
+    (about 1.5x faster pendulum roll-outs at batch 1024, BENCHMARKS.md). Results equal the
+    vmapped env's (tested). Use ``vmap`` (or brax's ``VmapWrapper``) for brax's trainers, which
+    expect the batch first.
+    """
+
+    def __init__(self, env: FunctionalEnv, batch_size: int):
+        if not isinstance(env, FunctionalEnv):
+            raise TypeError(f"BatchLastEnv wraps a jmbrl FunctionalEnv, got {type(env).__name__}")
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.env = env
+        self.batch_size = int(batch_size)
+
+    def reset(self, rng: jax.Array) -> State:
+        states = jax.vmap(self.env.reset)(jax.random.split(rng, self.batch_size))
+        return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), states)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        action = jnp.asarray(action)
+        want = (self.env.action_size, self.batch_size)
+        if action.shape != want:
+            raise ValueError(
+                f"action must have shape {want} (action size, batch) for BatchLastEnv, got "
+                f"{tuple(action.shape)}"
+            )
+        return self.env.step_unchecked(state, action)
+
+    @property
+    def observation_size(self) -> int:
+        return self.env.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    @property
+    def backend(self) -> str:
+        return self.env.backend
+
+    @property
+    def dt(self) -> float:
+        return self.env.dt
+
+    @property
+    def horizon(self) -> int:
+        return self.env.horizon
+
+    @property
+    def params(self):
+        return self.env.params

@@ -216,11 +216,15 @@ class PendulumEnv(FunctionalEnv):
         roll-outs about 1.3x faster on CPU (BENCHMARKS.md). The result is the same as the
         generic step of the pure functions (tested); the gym variant uses the generic step.
         """
+        return self.step_unchecked(state, check_action_shape(action, self.action_size))
+
+    def step_unchecked(self, state, action):
+        """:meth:`step` without the action-shape check (also for ``[.., B]`` batch-last)."""
         if self.params.variant != "thesis":
-            return super().step(state, action)
+            return super().step_unchecked(state, action)
         params = self.params
         x = state.pipeline_state
-        u = check_action_shape(action, self.action_size).astype(x.dtype)
+        u = jnp.asarray(action).astype(x.dtype)
         cos_theta, sin_theta = state.obs[0], state.obs[1]
         reward = -_thesis_cost(params, cos_theta, x[1], u)
         x_next = jax.lax.optimization_barrier(_step_from_sin(params, x, sin_theta, u))
@@ -230,7 +234,7 @@ class PendulumEnv(FunctionalEnv):
             pipeline_state=x_next,
             obs=observe(params, x_next).astype(state.obs.dtype),
             reward=reward.astype(x.dtype),
-            done=jnp.zeros((), dtype=x.dtype),
+            done=jnp.zeros_like(reward, dtype=x.dtype),
             info=info,
         )
 

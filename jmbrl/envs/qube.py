@@ -280,8 +280,9 @@ def reward(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
 
 def terminated(params: QubeParams, x: jax.Array) -> jax.Array:
-    """``True`` when ``x`` is outside the (inclusive) state box."""
-    return jnp.any(jnp.abs(x) > jnp.asarray(params.state_max, dtype=x.dtype))
+    """``True`` when ``x [4, ...]`` is outside the (inclusive) state box (over axis 0)."""
+    box = jnp.asarray(params.state_max, dtype=x.dtype).reshape((4,) + (1,) * (x.ndim - 1))
+    return jnp.any(jnp.abs(x) > box, axis=0)
 
 
 def observe(params: QubeParams, x: jax.Array) -> jax.Array:
