@@ -78,14 +78,17 @@ class EvaluateConfig:
 # ------------------------------------------------------------------------------ loading
 @dataclasses.dataclass(frozen=True)
 class PolicySpec:
-    """A policy on the *state*: ``policy(key, x, t) -> u``; ``env_id``/``reward`` recorded
-    with it (or None); ``x0`` fixed initial states (tvlgc, mixture) or None."""
+    """A policy on the *state*: ``policy(key, x, t) -> u``, or with ``per_row`` (a pytree with
+    one entry per initial state, e.g. the TVLGCs) ``policy(key, x, t, row)``; ``env_id`` /
+    ``reward`` recorded with it (or None); ``x0`` fixed initial states (tvlgc, mixture) or
+    None."""
 
     policy: object
     env_id: str | None
     reward: str | None
     x0: np.ndarray | None
     label: str
+    per_row: object = None
 
 
 def _env_for(env_id: str, reward: str | None):
@@ -171,7 +174,7 @@ def load_policy_spec(kind: str, path: str, env_id: str = "") -> PolicySpec:
         def policy(key, x, t, c):
             return c.as_policy()(key, x, t)
 
-        return PolicySpec((ctrl, policy), env_id, None, x0, "I2C TVLGC")
+        return PolicySpec(policy, env_id, None, x0, "I2C TVLGC", per_row=ctrl)
     from jmbrl.agents.dagger import Mixture, mixture_policy
 
     for name in ("state_mean", "state_cov"):
@@ -214,15 +217,15 @@ def model_step(dm, mode: str = "mean"):
     """``step(key, x, u) -> x_next`` of a :class:`~jmbrl.models.dynamics.DynamicsModel`:
     its predictive mean (``mode="mean"``) or one draw from its predictive Gaussian."""
     import jax
-    import jax.numpy as jnp
 
+    from jmbrl.inference.linalg import cholesky
     from jmbrl.models.dynamics import predict
 
     def step(key, x, u):
         mean, cov = predict(dm, x, u)
         if mode == "mean":
             return mean
-        chol = jnp.linalg.cholesky(cov + 1e-9 * jnp.eye(mean.shape[-1], dtype=mean.dtype))
+        chol = cholesky(cov).factor  # jitter ladder; flagged, not raised, under jit
         return mean + chol @ jax.random.normal(key, mean.shape, mean.dtype)
 
     return step
@@ -252,15 +255,16 @@ def initial_states(env, key, num: int) -> np.ndarray:
     return np.asarray(jax.vmap(lambda k: env.sample_initial_state(env.params, k))(keys))
 
 
-def rollouts(env, policy, step, x0: np.ndarray, key, horizon: int, per_x0_policy=None):
+def rollouts(env, policy, step, x0: np.ndarray, key, horizon: int, per_row=None):
     """Batched :func:`jmbrl.envs.rollout_model` roll-outs from ``x0 [E, n]``; returns numpy
-    ``(Trajectory, returns [E])`` with gym-style returns."""
+    ``(Trajectory, returns [E])`` with gym-style returns. With ``per_row`` (a pytree with a
+    leading ``E`` axis) the policy is ``policy(key, x, t, row)``, mapped with ``x0``."""
     import jax
 
     from jmbrl.envs import episode_returns, rollout_model
 
-    def one(x, k, c=None):
-        pol = policy if c is None else (lambda kk, xx, t: per_x0_policy(kk, xx, t, c))
+    def one(x, k, row=None):
+        pol = policy if per_row is None else (lambda kk, xx, t: policy(kk, xx, t, row))
         return rollout_model(
             step,
             pol,
@@ -272,10 +276,10 @@ def rollouts(env, policy, step, x0: np.ndarray, key, horizon: int, per_x0_policy
         )
 
     keys = jax.random.split(key, x0.shape[0])
-    if per_x0_policy is None:
+    if per_row is None:
         traj = jax.jit(jax.vmap(one))(x0, keys)
     else:
-        traj = jax.jit(jax.vmap(one))(x0, keys, policy)
+        traj = jax.jit(jax.vmap(one))(x0, keys, per_row)
     traj = jax.tree.map(np.asarray, traj)
     check_finite("roll-out states", traj.states)
     return traj, np.asarray(episode_returns(traj.rewards, traj.dones))
@@ -357,13 +361,10 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     step, dyn_info = load_step(config.dynamics, config.dynamics_path, env, config.model_rollout)
     horizon = config.horizon or int(env.horizon)
     key_x0, key_roll = evaluation_keys(config.seed)
-    per_x0 = None
-    policy = spec.policy
     if spec.x0 is not None:
         x0 = spec.x0
-        if config.policy == "tvlgc":
-            policy, per_x0 = spec.policy
-            horizon = min(horizon, int(policy.K.shape[1]))
+        if spec.per_row is not None:  # TVLGCs: no further than their horizon
+            horizon = min(horizon, int(spec.per_row.K.shape[1]))
     else:
         x0 = initial_states(env, key_x0, config.episodes)
     dyn_label = (
@@ -372,7 +373,7 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     ctx.log(
         f"{spec.label} policy on {env_id}, {dyn_label}: {x0.shape[0]} roll-outs x {horizon} steps"
     )
-    traj, returns = rollouts(env, policy, step, x0, key_roll, horizon, per_x0)
+    traj, returns = rollouts(env, spec.policy, step, x0, key_roll, horizon, spec.per_row)
     ups = upright(traj)
     metrics = {
         "policy": config.policy,

@@ -201,7 +201,6 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     from experiments.evaluation import (
         evaluation_keys,
         initial_states,
-        load_policy_spec,
         model_step,
         plot_rollouts,
         rollouts,
@@ -233,7 +232,11 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         raise ConfigError(
             f"SAC checkpoint {sac_dir} was trained on {sac_spec['env_id']}, not {config.env}"
         )
-    sac_state = load_policy_spec("sac", str(sac_dir)).policy
+    sac_det = make_sac(sac_params, deterministic=True)
+
+    def sac_state(key, x, t):  # the expert on the state (SAC acts on observations)
+        return sac_det(key, env.observe(env.params, x), t)
+
     timings["sac_s"] = time.perf_counter() - t0
     ctx.log(f"SAC expert: {sac_dir}")
 

@@ -109,16 +109,16 @@ def _check_shapes(template, loaded, where: str = "") -> None:
         )
 
 
-def _read_meta(path: Path, state: dict | None = None) -> dict:
+def _read_state(path: Path) -> tuple[dict, dict]:
+    """``(state, meta)`` of a checkpoint, reading ``state.msgpack`` once."""
     for name in ("model.json", "state.msgpack"):
         if not (path / name).is_file():
             raise FileNotFoundError(f"no checkpoint at {path}: {name} is missing")
-    if state is None:
-        state = flax.serialization.msgpack_restore((path / "state.msgpack").read_bytes())
+    state = flax.serialization.msgpack_restore((path / "state.msgpack").read_bytes())
     # ``model.json`` is the human-readable copy; the embedded one is authoritative (see save).
     if "meta" in state:
-        return json.loads(state["meta"])
-    return json.loads((path / "model.json").read_text())
+        return state, json.loads(state["meta"])
+    return state, json.loads((path / "model.json").read_text())
 
 
 def read_info(path) -> dict[str, Any]:
@@ -127,7 +127,7 @@ def read_info(path) -> dict[str, Any]:
     Raises:
         FileNotFoundError: the directory or one of its files is missing.
     """
-    return dict(_read_meta(Path(path)).get("info", {}))
+    return dict(_read_state(Path(path))[1].get("info", {}))
 
 
 def load(path, expect_class: str | None = None, model: nn.Module | None = None):
@@ -147,9 +147,12 @@ def load(path, expect_class: str | None = None, model: nn.Module | None = None):
         ValueError: wrong model class, or arrays whose shapes differ from the model's.
     """
     path = Path(path)
-    _read_meta(path)  # the files exist
-    state = flax.serialization.msgpack_restore((path / "state.msgpack").read_bytes())
-    meta = _read_meta(path, state)
+    state, meta = _read_state(path)
+    return _from_state(path, state, meta, expect_class, model)
+
+
+def _from_state(path: Path, state: dict, meta: dict, expect_class=None, model=None):
+    """The ``(model, variables, extra)`` of a read checkpoint (see :func:`load`)."""
     cls_name = meta.get("class")
     if cls_name not in MODEL_CLASSES:
         raise ValueError(f"checkpoint {path} holds unknown model class {cls_name!r}")
@@ -184,10 +187,12 @@ def load_kind(path, kind: str, what: str):
         ValueError: another kind of checkpoint (``what`` describes the expected one, e.g.
             "the model/ directory written by sngp-dynamics"), or mismatched arrays.
     """
-    info = read_info(path)
+    path = Path(path)
+    state, meta = _read_state(path)
+    info = dict(meta.get("info", {}))
     if info.get("kind") != kind:
         raise ValueError(
             f"checkpoint {path} is not a {kind} checkpoint (kind {info.get('kind')!r}; "
             f"expected {what})"
         )
-    return (*load(path), info)
+    return (*_from_state(path, state, meta), info)
