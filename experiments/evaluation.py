@@ -34,14 +34,10 @@ from experiments.core import ConfigError, RunContext, check_finite, option, regi
 __all__ = [
     "EvaluateConfig",
     "load_policy_spec",
-    "evaluation_keys",
-    "initial_states",
     "load_step",
-    "model_step",
     "plot_rollouts",
     "rollouts",
     "run",
-    "upright",
 ]
 
 
@@ -152,12 +148,10 @@ def load_policy_spec(kind: str, path: str, env_id: str = "") -> PolicySpec:
         reward = spec.get("extra", {}).get("reward")
         if not env_id:
             raise ConfigError(f"SAC checkpoint {path} records no env_id; pass --env")
+        from jmbrl.loop import from_observation
+
         env = _env_for(env_id, reward)
-        sac = make_policy(params, deterministic=True)
-
-        def policy(key, x, t):
-            return sac(key, env.observe(env.params, x), t)
-
+        policy = from_observation(env, make_policy(params, deterministic=True))
         return PolicySpec(policy, env_id, reward, None, "SAC")
     if kind == "sngp":
         from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
@@ -195,94 +189,35 @@ def load_policy_spec(kind: str, path: str, env_id: str = "") -> PolicySpec:
 
 def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
     """``(step(key, x, u) -> x_next, info)``: the environment's dynamics or a stored model's."""
-    if kind == "env":
-        return lambda key, x, u: env.dynamics_and_command(env.params, x, u)[0], {}
+    from jmbrl.loop import check_model_fits_env, env_step, model_step
     from jmbrl.models.dynamics import load_dynamics
 
+    if kind == "env":
+        return env_step(env), {}
     try:
         dm, info = load_dynamics(path)
+        check_model_fits_env(dm, env, f"dynamics checkpoint {path} (env {info.get('env_id')})")
     except (FileNotFoundError, ValueError) as err:
         raise ConfigError(str(err)) from None
-    n = int(info.get("state_dim", -1))
-    if n != _state_dim(env):
-        raise ConfigError(
-            f"dynamics checkpoint {path} models {n}-dim states (env {info.get('env_id')}), "
-            f"the environment has {_state_dim(env)}"
-        )
-
     return model_step(dm, model_rollout), info
 
 
-def model_step(dm, mode: str = "mean"):
-    """``step(key, x, u) -> x_next`` of a :class:`~jmbrl.models.dynamics.DynamicsModel`:
-    its predictive mean (``mode="mean"``) or one draw from its predictive Gaussian."""
+def rollouts(env, spec: PolicySpec | object, step, x0: np.ndarray, key, horizon: int):
+    """:func:`jmbrl.loop.evaluate` of a state policy (or a :class:`PolicySpec`, whose
+    per-row policies act each from its own ``x0`` row) from ``x0 [E, n]``; numpy
+    ``(Trajectory, returns [E], success [E])``."""
     import jax
 
-    from jmbrl.inference.linalg import cholesky
-    from jmbrl.models.dynamics import predict
+    from jmbrl.loop import PerState, evaluate
 
-    def step(key, x, u):
-        mean, cov = predict(dm, x, u)
-        if mode == "mean":
-            return mean
-        chol = cholesky(cov).factor  # jitter ladder; flagged, not raised, under jit
-        return mean + chol @ jax.random.normal(key, mean.shape, mean.dtype)
-
-    return step
-
-
-def _state_dim(env) -> int:
-    import jax
-
-    return int(env.sample_initial_state(env.params, jax.random.key(0)).shape[-1])
-
-
-# ----------------------------------------------------------------------------- roll-outs
-def evaluation_keys(seed: int):
-    """``(key_x0, key_rollouts)`` of an evaluation with ``seed`` (``evaluate`` and
-    ``qube-chapter4`` use the same, so a stored policy re-evaluated with the run's seed
-    starts from the same states)."""
-    import jax
-
-    return tuple(jax.random.split(jax.random.key(seed)))
-
-
-def initial_states(env, key, num: int) -> np.ndarray:
-    """``[num, n]`` draws from the environment's initial-state distribution."""
-    import jax
-
-    keys = jax.random.split(key, num)
-    return np.asarray(jax.vmap(lambda k: env.sample_initial_state(env.params, k))(keys))
-
-
-def rollouts(env, policy, step, x0: np.ndarray, key, horizon: int, per_row=None):
-    """Batched :func:`jmbrl.envs.rollout_model` roll-outs from ``x0 [E, n]``; returns numpy
-    ``(Trajectory, returns [E])`` with gym-style returns. With ``per_row`` (a pytree with a
-    leading ``E`` axis) the policy is ``policy(key, x, t, row)``, mapped with ``x0``."""
-    import jax
-
-    from jmbrl.envs import episode_returns, rollout_model
-
-    def one(x, k, row=None):
-        pol = policy if per_row is None else (lambda kk, xx, t: policy(kk, xx, t, row))
-        return rollout_model(
-            step,
-            pol,
-            x,
-            k,
-            horizon,
-            reward=lambda xx, u: env.reward(env.params, xx, u),
-            terminated=lambda xx: env.terminated(env.params, xx),
-        )
-
-    keys = jax.random.split(key, x0.shape[0])
-    if per_row is None:
-        traj = jax.jit(jax.vmap(one))(x0, keys)
-    else:
-        traj = jax.jit(jax.vmap(one))(x0, keys, per_row)
-    traj = jax.tree.map(np.asarray, traj)
-    check_finite("roll-out states", traj.states)
-    return traj, np.asarray(episode_returns(traj.rewards, traj.dones))
+    policy = spec
+    if isinstance(spec, PolicySpec):
+        policy = spec.policy
+        if spec.per_row is not None:
+            policy = PerState(lambda row: lambda k, x, t: spec.policy(k, x, t, row), spec.per_row)
+    ev = jax.tree.map(np.asarray, evaluate(env, policy, x0, key, horizon, step=step))
+    check_finite("roll-out states", ev.trajectory.states)
+    return ev.trajectory, ev.returns, ev.success
 
 
 def _pendulum_like(states: np.ndarray) -> bool:
@@ -294,13 +229,6 @@ def _angle_from_upright(states: np.ndarray) -> np.ndarray:
     if _pendulum_like(states):
         return np.angle(np.exp(1j * states[..., 0]))
     return np.mod(states[..., 1], 2 * np.pi) - np.pi
-
-
-def upright(traj) -> np.ndarray:
-    """Per roll-out: within 0.25 rad of upright over the last 10 % and never ``done``."""
-    angle = _angle_from_upright(traj.states)
-    tail = max(1, traj.actions.shape[1] // 10)
-    return (np.abs(angle[:, -tail:]).max(axis=1) < 0.25) & (traj.dones.max(axis=1) == 0)
 
 
 def plot_rollouts(traj, dt: float, title: str, bound: float | None = None):
@@ -351,13 +279,22 @@ def summary(returns: np.ndarray, ups: np.ndarray) -> dict:
     "closed-loop roll-outs of a stored policy (sac|sngp|tvlgc|mixture) in env or SNGP dynamics",
 )
 def run(config: EvaluateConfig, ctx: RunContext) -> dict:
+    from jmbrl.loop import evaluation_keys, initial_states
+
     spec = load_policy_spec(config.policy, config.policy_path, config.env)
     env_id = config.env or spec.env_id
     if not env_id:
         raise ConfigError(f"the {config.policy} checkpoint records no environment; pass --env")
     if config.env and spec.env_id and config.env != spec.env_id:
-        ctx.log(f"note: the policy was trained on {spec.env_id}, evaluating on {config.env}")
+        raise ConfigError(
+            f"the policy at {config.policy_path} was trained on {spec.env_id}, not {config.env}"
+        )
     env = _env_for(env_id, config.reward or spec.reward)
+    if spec.x0 is not None and spec.x0.shape[-1] != env.state_size:
+        raise ConfigError(
+            f"the controllers at {config.policy_path} act on {spec.x0.shape[-1]}-dim states, "
+            f"{env_id} has {env.state_size}"
+        )
     step, dyn_info = load_step(config.dynamics, config.dynamics_path, env, config.model_rollout)
     horizon = config.horizon or int(env.horizon)
     key_x0, key_roll = evaluation_keys(config.seed)
@@ -373,8 +310,7 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     ctx.log(
         f"{spec.label} policy on {env_id}, {dyn_label}: {x0.shape[0]} roll-outs x {horizon} steps"
     )
-    traj, returns = rollouts(env, spec.policy, step, x0, key_roll, horizon, spec.per_row)
-    ups = upright(traj)
+    traj, returns, ups = rollouts(env, spec, step, x0, key_roll, horizon)
     metrics = {
         "policy": config.policy,
         "policy_path": config.policy_path,
@@ -387,13 +323,13 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     }
     if dyn_info:
         metrics["dynamics_info"] = json.loads(json.dumps(dyn_info, default=str))
-    bound = getattr(env.params, "max_torque", None) or getattr(env.params, "act_max", None)
+    bound = env.action_bound
     fig = plot_rollouts(
         traj,
         float(env.dt),
         f"{x0.shape[0]} roll-outs: {spec.label} policy, {dyn_label}, {env_id}; mean return "
         f"{returns.mean():.1f}",
-        float(bound) if bound is not None else None,
+        bound,
     )
     ctx.save_figure(fig, "rollouts.png")
     ctx.log(

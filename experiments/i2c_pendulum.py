@@ -37,15 +37,23 @@ from experiments.core import RunContext, check_finite, option, register
 __all__ = ["I2CPendulumConfig", "run"]
 
 ORIGINAL_MEAN_ENV_COST = 138.52  # original-implementation.md §6, same 10-state protocol
+# On a learned model I2C plans this many steps past the evaluated episode: a plan that ends
+# with the episode lets its action relax to ~0 at the end, and a model whose upright point is
+# a few hundredths of a radian off then lets the pendulum fall in the episode's last second.
+PLAN_MARGIN = 40
 
 
 @dataclasses.dataclass(frozen=True)
 class I2CPendulumConfig:
     """Settings of ``i2c-pendulum``."""
 
+    companions = {"dynamics": "model"}
+
     seed: int = option(0, "PRNG seed of the initial states")
     initial_states: int = option(10, "number of initial states N (thesis: 10)")
-    horizon: int = option(200, "horizon T")
+    horizon: int = option(
+        0, "planning horizon T (0: the episode; on a learned model the episode + 40 steps)"
+    )
     max_iterations: int = option(100, "iteration limit")
     threshold: float = option(1.0, "stop a state when its costs changed less (0: never stop)")
     temperature: Literal["constant", "polyak", "ml", "kl", "quadratic", "annealing"] = option(
@@ -67,13 +75,30 @@ class I2CPendulumConfig:
         "marginal", "controller covariance: posterior marginal (thesis) or conditional"
     )
     action_penalty: float = option(10.0, "weight of the action-bound penalty in the nudge")
+    dynamics: Literal["true", "sngp"] = option(
+        "true", "plan on the true dynamics or on a learned SNGP model (--model PATH)"
+    )
+    model: str = option("", "the model/ directory of an sngp-dynamics run (--dynamics sngp)")
+    model_mode: Literal["mean", "propagate"] = option(
+        "mean", "plan on the model's predictive mean, or propagate its covariance too"
+    )
+    compare: bool = option(True, "with --dynamics sngp: also plan on the true dynamics")
+    episode: int = option(200, "steps of the closed-loop evaluation in the true environment")
 
     def validate(self) -> None:
-        for key in ("initial_states", "horizon", "max_iterations", "cost_order"):
+        for key in ("initial_states", "max_iterations", "cost_order", "episode"):
             if getattr(self, key) < 1:
                 raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
+        if self.horizon < 0:
+            raise ValueError(f"--horizon must be >= 0 (0: automatic), got {self.horizon}")
         if self.threshold < 0:
             raise ValueError(f"--threshold must be >= 0, got {self.threshold}")
+        if self.alpha <= 0:
+            raise ValueError(f"--alpha must be > 0, got {self.alpha}")
+        if self.dynamics == "sngp" and not self.model:
+            raise ValueError("--dynamics sngp needs --model PATH (the model/ of sngp-dynamics)")
+        if self.dynamics == "true" and self.model:
+            raise ValueError("--model is only used with --dynamics sngp")
 
 
 def _rule(name: str, order: int):
@@ -142,36 +167,50 @@ def _plot_rollouts(states: np.ndarray, actions: np.ndarray, dt: float, bound: fl
     return fig
 
 
-@register(
-    "i2c-pendulum",
-    I2CPendulumConfig,
-    "I2C swing-up of the thesis pendulum from N initial states (true dynamics), plotted",
-)
-def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
+def _plot_model_vs_env(model_traj, env_traj, dt: float):
+    """Each controller's roll-out in the model (left) and in the true env (right): the angle
+    from upright and the action (thesis Figs. 5.9-5.12)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 6), sharex=True, sharey="row")
+    for col, (traj, label) in enumerate(((model_traj, "model"), (env_traj, "true environment"))):
+        t = np.arange(traj.states.shape[1]) * dt
+        theta = np.angle(np.exp(1j * traj.states[..., 0]))
+        for i in range(theta.shape[0]):
+            axes[0, col].plot(t, theta[i], lw=1)
+            axes[1, col].plot(t[:-1], traj.actions[i, :, 0], lw=1)
+        axes[0, col].set_title(f"theta (0 = upright), {label}")
+        axes[1, col].set_title(f"u, {label}")
+        axes[1, col].set_xlabel("t (s)")
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+    fig.suptitle("I2C controllers planned on the learned model, run in the model and the env")
+    fig.tight_layout()
+    return fig
+
+
+def _load_model(path: str, env):
+    from experiments.core import ConfigError
+    from jmbrl.loop import check_model_fits_env
+    from jmbrl.models.dynamics import load_dynamics
+
+    try:
+        dm, info = load_dynamics(path)
+        check_model_fits_env(dm, env, f"the dynamics model at {path}")
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+    if info.get("env_id") not in (None, "Pendulum-v0"):
+        raise ConfigError(
+            f"the dynamics model at {path} was trained on {info['env_id']}, not Pendulum-v0"
+        )
+    return dm, info
+
+
+def _solve(problem, i2c_config, x0, ctx, label: str):
+    """Run the batched I2C solve; ``(result, compile_s, run_s)``."""
     import jax
 
-    from experiments.pendulum_common import closed_loop, initial_states, pendulum_problem
-    from jmbrl.control import I2CConfig, make_i2c
-    from jmbrl.utils.io import atomic_write_bytes
-
-    p, problem = pendulum_problem()
-    bound = float(p.max_torque)
-    i2c_config = I2CConfig(
-        horizon=config.horizon,
-        dynamics_rule=_rule(config.dynamics_rule, config.cost_order),
-        cost_rule=_rule(config.cost_rule, config.cost_order),
-        temperature=_strategy(config),
-        closed_loop=config.loop == "closed",
-        action_cov=config.action_cov,
-        action_penalty=config.action_penalty,
-        max_iterations=config.max_iterations,
-        threshold=config.threshold,
-    )
-    x0 = initial_states(p, jax.random.key(config.seed), config.initial_states)
-    ctx.log(
-        f"i2c-pendulum: {config.initial_states} initial states, T = {config.horizon}, "
-        f"temperature {config.temperature}, up to {config.max_iterations} iterations"
-    )
+    from jmbrl.control import make_i2c
 
     solve = jax.jit(make_i2c(problem, i2c_config))
     t0 = time.perf_counter()
@@ -184,26 +223,80 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
     if not bool(np.all(np.asarray(result.ok))):
         bad = np.flatnonzero(~np.asarray(result.ok)).tolist()
         raise FloatingPointError(
-            f"I2C: a covariance was not positive definite for initial states {bad}"
+            f"I2C ({label}): a covariance was not positive definite for initial states {bad}"
         )
     ctx.log(
-        f"  compile {compile_s:.2f} s, run {run_s:.3f} s, iterations {iterations.min()}-"
-        f"{iterations.max()} ({run_s / max(iterations.max(), 1) * 1e3:.1f} ms per iteration)"
+        f"  {label}: compile {compile_s:.2f} s, run {run_s:.3f} s, iterations "
+        f"{iterations.min()}-{iterations.max()} ({run_s / max(iterations.max(), 1) * 1e3:.1f} ms "
+        f"per iteration), converged {int(np.asarray(result.converged).sum())}/{iterations.size}"
     )
+    return result, compile_s, run_s
 
-    def env_rollout(ctrl, x):
-        return closed_loop(p, problem, ctrl.as_policy(), x, config.horizon)
 
-    env_cost, states, actions = jax.jit(jax.vmap(env_rollout))(result.controller, x0)
-    env_cost, states, actions = (np.asarray(a) for a in (env_cost, states, actions))
+@register(
+    "i2c-pendulum",
+    I2CPendulumConfig,
+    "I2C swing-up of the thesis pendulum from N initial states (true dynamics or an SNGP model)",
+)
+def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
+    import dataclasses as dc
+
+    import jax
+
+    from experiments.pendulum_common import initial_states, pendulum_problem
+    from jmbrl.control import I2CConfig
+    from jmbrl.envs import make
+    from jmbrl.loop import PerState, evaluate, mean_dynamics, model_step
+    from jmbrl.models.dynamics import as_stochastic_dynamics
+    from jmbrl.utils.io import atomic_write_bytes
+
+    p, true_problem = pendulum_problem()
+    env = make("Pendulum-v0")
+    bound = float(env.action_bound)
+    dm = None
+    if config.dynamics == "sngp":
+        dm, _ = _load_model(config.model, env)
+        f = mean_dynamics(dm) if config.model_mode == "mean" else as_stochastic_dynamics(dm)
+        problem = dc.replace(true_problem, dynamics=f)
+    else:
+        problem = true_problem
+    horizon = config.horizon or config.episode + (PLAN_MARGIN if dm is not None else 0)
+    i2c_config = I2CConfig(
+        horizon=horizon,
+        dynamics_rule=_rule(config.dynamics_rule, config.cost_order),
+        cost_rule=_rule(config.cost_rule, config.cost_order),
+        temperature=_strategy(config),
+        closed_loop=config.loop == "closed",
+        action_cov=config.action_cov,
+        action_penalty=config.action_penalty,
+        max_iterations=config.max_iterations,
+        threshold=config.threshold,
+    )
+    x0 = initial_states(p, jax.random.key(config.seed), config.initial_states)
+    where = "the true dynamics" if dm is None else f"the SNGP model ({config.model_mode})"
+    ctx.log(
+        f"i2c-pendulum: {config.initial_states} initial states, T = {horizon}, "
+        f"temperature {config.temperature}, up to {config.max_iterations} iterations, on {where}"
+    )
+    result, compile_s, run_s = _solve(problem, i2c_config, x0, ctx, where)
+    iterations = np.asarray(result.iterations)
+
+    def in_env(res):
+        ev = evaluate(
+            env, PerState(lambda c: c.as_policy(), res.controller), x0, horizon=config.episode
+        )
+        return jax.tree.map(np.asarray, ev)
+
+    ev = in_env(result)
+    env_cost, states, actions = ev.costs, ev.trajectory.states, ev.trajectory.actions
     check_finite("environment roll-outs", states)
-    theta_tail = np.abs(np.angle(np.exp(1j * states[:, -20:, 0])))
-    upright = theta_tail.max(axis=1) < 0.25
+    upright = ev.success
 
     hist = {k: np.asarray(v) for k, v in result.metrics._asdict().items()}
     last = np.maximum(iterations - 1, 0)
     cols = np.arange(config.initial_states)
     metrics = {
+        "dynamics": config.dynamics,
         "env_cost": env_cost,
         "mean_env_cost": float(env_cost.mean()),
         "original_mean_env_cost": ORIGINAL_MEAN_ENV_COST,
@@ -212,6 +305,7 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         "iterations": iterations,
         "converged": np.asarray(result.converged),
         "upright": upright,
+        "n_upright": int(upright.sum()),
         "max_abs_action": float(np.abs(actions).max()),
         "final_alpha": np.asarray(result.alpha),
         "compile_s": compile_s,
@@ -225,6 +319,36 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         f"min {env_cost.min():.2f}, max {env_cost.max():.2f}; upright {int(upright.sum())}/"
         f"{upright.size}; max |u| {np.abs(actions).max():.3f} (bound {bound})"
     )
+    if dm is not None:
+        in_model = jax.tree.map(
+            np.asarray,
+            evaluate(
+                env,
+                PerState(lambda c: c.as_policy(), result.controller),
+                x0,
+                horizon=config.episode,
+                step=model_step(dm, "mean"),
+            ),
+        )
+        metrics["model_cost"] = in_model.costs
+        metrics["mean_model_cost"] = float(in_model.costs.mean())
+        ctx.log(f"  the same controllers in the model: mean cost {in_model.costs.mean():.2f}")
+        ctx.save_figure(
+            _plot_model_vs_env(in_model.trajectory, ev.trajectory, float(p.dt)),
+            "model_vs_env.png",
+        )
+        if config.compare:
+            ref, _, _ = _solve(true_problem, i2c_config, x0, ctx, "the true dynamics")
+            ref_ev = in_env(ref)
+            metrics["true_dynamics_env_cost"] = ref_ev.costs
+            metrics["mean_true_dynamics_env_cost"] = float(ref_ev.costs.mean())
+            metrics["true_dynamics_upright"] = ref_ev.success
+            metrics["cost_ratio"] = float(env_cost.mean() / ref_ev.costs.mean())
+            ctx.log(
+                f"  same I2C on the true dynamics: env cost {ref_ev.costs.mean():.2f}, upright "
+                f"{int(ref_ev.success.sum())}/{ref_ev.success.size}; model-based / true "
+                f"{metrics['cost_ratio']:.3f}"
+            )
     ctx.save_figure(_plot_metrics(hist, iterations), "i2c_metrics.png")
     ctx.save_figure(_plot_rollouts(states, actions, float(p.dt), bound), "i2c_rollouts.png")
     buf = io.BytesIO()

@@ -139,8 +139,9 @@ def _collect(env, sac_stochastic, config, key):
     import jax.numpy as jnp
 
     from jmbrl.envs import rollout_model
+    from jmbrl.loop import env_step
 
-    bound = float(env.params.act_max)
+    bound = env.action_bound
 
     def policy(key, x, t):
         k_mix, k_sac, k_noise = jax.random.split(key, 3)
@@ -154,7 +155,7 @@ def _collect(env, sac_stochastic, config, key):
         k_x0, k_roll = jax.random.split(k)
         x0 = env.sample_initial_state(env.params, k_x0)
         return rollout_model(
-            lambda _, x, u: env.dynamics_and_command(env.params, x, u)[0],
+            env_step(env),
             policy,
             x0,
             k_roll,
@@ -198,25 +199,18 @@ def _summary_markdown(table: dict, quality: float, env_id: str, episodes: int) -
 def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     import jax
 
-    from experiments.evaluation import (
-        evaluation_keys,
-        initial_states,
-        model_step,
-        plot_rollouts,
-        rollouts,
-        summary,
-        upright,
-    )
+    from experiments.evaluation import plot_rollouts, rollouts, summary
     from jmbrl.agents.dagger import DAggerConfig, dagger
     from jmbrl.agents.sac import load_policy
     from jmbrl.agents.sngp_policy import as_policy, policy_model, save_sngp_policy, sngp_learner
     from jmbrl.envs import make
+    from jmbrl.loop import evaluation_keys, from_observation, initial_states, model_step
     from jmbrl.models import SNGP
     from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
     from jmbrl.models.train import TrainConfig
 
     env = make(config.env, reward=config.reward)
-    bound = float(env.params.act_max)
+    bound = env.action_bound
     horizon = int(env.horizon)
     key_data, key_dyn, key_dagger = jax.random.split(jax.random.key(config.seed + 1), 3)
     timings: dict[str, float] = {}
@@ -232,10 +226,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         raise ConfigError(
             f"SAC checkpoint {sac_dir} was trained on {sac_spec['env_id']}, not {config.env}"
         )
-    sac_det = make_sac(sac_params, deterministic=True)
-
-    def sac_state(key, x, t):  # the expert on the state (SAC acts on observations)
-        return sac_det(key, env.observe(env.params, x), t)
+    sac_state = from_observation(env, make_sac(sac_params, deterministic=True))
 
     timings["sac_s"] = time.perf_counter() - t0
     ctx.log(f"SAC expert: {sac_dir}")
@@ -264,7 +255,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         lr_schedule=config.dyn_lr_schedule,
     )
     dm, dyn_fit = fit_dynamics(
-        dyn_model, DynamicsSpec((0, 1), bound), xs, us, xn, dyn_train, key_dyn, log=ctx.log
+        dyn_model, DynamicsSpec(env.angle_dims, bound), xs, us, xn, dyn_train, key_dyn, log=ctx.log
     )
     save_dynamics(ctx.out_dir / "dynamics", dm, env_id=config.env, reward=config.reward)
     one_step = jax.jit(jax.vmap(lambda x, u: predict(dm, x, u)[0]))
@@ -284,7 +275,9 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         max_epochs=config.epochs_per_round,
         log_every=0,
     )
-    learner = sngp_learner(pol_model, 4, pol_train, angle_dims=(0, 1), action_bound=bound)
+    learner = sngp_learner(
+        pol_model, env.state_size, pol_train, angle_dims=env.angle_dims, action_bound=bound
+    )
     dcfg = DAggerConfig(
         rounds=config.rounds,
         episodes_per_round=config.episodes_per_round,
@@ -323,8 +316,8 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     table, figures = {}, {}
     for pol_name, (policy, pol_label) in policies.items():
         for dyn_name, step in steps.items():
-            traj, returns = rollouts(env, policy, step, x0, key_roll, horizon)
-            table[f"{pol_name}/{dyn_name}"] = summary(returns, upright(traj))
+            traj, returns, ups = rollouts(env, policy, step, x0, key_roll, horizon)
+            table[f"{pol_name}/{dyn_name}"] = summary(returns, ups)
             dyn_label = "environment" if dyn_name == "env" else "SNGP dynamics"
             figures[f"rollouts_{pol_name}_{dyn_name}.png"] = plot_rollouts(
                 traj,

@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register
+from experiments.core import ConfigError, RunContext, check_finite, option, register
 
 __all__ = ["SNGP1DConfig", "SNGPDynamicsConfig"]
 
@@ -146,8 +146,19 @@ class SNGPDynamicsConfig:
 
     seed: int = option(0, "PRNG seed")
     env: Literal["pendulum", "qube"] = option("pendulum", "thesis pendulum or Qube-500-v0")
-    data: Literal["random", "dithered", "swing-up"] = option(
-        "dithered", "roll-out policy: uniform random actions, swing-up + dither, swing-up"
+    data: Literal["noise", "random", "policy", "dithered", "swing-up"] = option(
+        "noise",
+        "roll-out policy: smooth random actions, uniform random actions, a stored policy "
+        "(--policy PATH) + dither, the hand-written swing-up + dither, the swing-up alone",
+    )
+    starts: Literal["env", "spread"] = option(
+        "spread", "initial states: the env's reset, or spread over angle and velocity"
+    )
+    noise_std: float = option(1.5, "--data noise: std of the smooth actions (clipped)")
+    noise_correlation: float = option(0.9, "--data noise: AR(1) correlation of the actions")
+    policy: str = option("", "--data policy: the stored policy (a directory, or .npz)")
+    policy_kind: Literal["sngp", "sac", "tvlgc", "mixture"] = option(
+        "sngp", "--data policy: the kind of the stored policy"
     )
     num_rollouts: int = option(50, "training roll-outs (thesis: 50)")
     eval_rollouts: int = option(12, "evaluation roll-outs (thesis: 12)")
@@ -177,45 +188,80 @@ class SNGPDynamicsConfig:
             raise ValueError("--horizon and --layers must be >= 0")
         if self.dither_std < 0:
             raise ValueError(f"--dither_std must be >= 0, got {self.dither_std}")
+        if self.noise_std <= 0:
+            raise ValueError(f"--noise_std must be > 0, got {self.noise_std}")
+        if not 0 <= self.noise_correlation < 1:
+            raise ValueError(f"--noise_correlation must be in [0, 1), got {self.noise_correlation}")
+        if (self.data == "policy") != bool(self.policy):
+            raise ValueError("--data policy and --policy PATH go together")
+        if self.starts == "spread" and self.env != "pendulum":
+            raise ValueError("--starts spread is defined for the pendulum only")
 
 
-def _data_policy(config: SNGPDynamicsConfig, env):
-    import jax
-    import jax.numpy as jnp
-
-    from jmbrl.envs import PendulumEnv, pendulum, qube
-
-    if isinstance(env, PendulumEnv):
-        bound = env.params.max_torque
-
-        def controller(obs):
-            return pendulum.swing_up_policy(env.params, obs)
-    else:
-        bound = env.params.act_max
-
-        def controller(obs):
-            return qube.swing_up_policy(env.params, obs)
-
-    def policy(key, obs, t):
-        del t
-        if config.data == "random":
-            return jax.random.uniform(key, (1,), obs.dtype, -bound, bound)
-        u = controller(obs)
-        if config.data == "dithered":
-            u = u + config.dither_std * jax.random.normal(key, (1,), obs.dtype)
-        return jnp.clip(u, -bound, bound)
-
-    return policy, bound
-
-
-def _collect(env, policy, key, num: int, horizon: int):
+def _spread_states(key, num: int):
+    """Pendulum starts spread over the state space: theta ~ U[-pi, pi), theta_dot ~ U[-6, 6]."""
     import jax
 
-    from jmbrl.envs import rollout
+    k1, k2 = jax.random.split(key)
+    theta = jax.random.uniform(k1, (num,), minval=-np.pi, maxval=np.pi)
+    return jax.numpy.stack([theta, jax.random.uniform(k2, (num,), minval=-6.0, maxval=6.0)], 1)
 
-    fn = jax.jit(jax.vmap(lambda k: rollout(env, policy, k, horizon)))
-    traj = fn(jax.random.split(key, num))
-    return jax.tree.map(np.asarray, traj)
+
+def _data_policy(config: SNGPDynamicsConfig, env, env_id: str):
+    """``(state policy or PerState, fixed x0 or None, dither (std, correlation), label)``."""
+    from jmbrl.envs import PendulumEnv, pendulum, qube, zero_policy
+    from jmbrl.loop import from_observation, uniform
+
+    if config.data == "noise":
+        return (
+            zero_policy(env.action_size),
+            None,
+            (config.noise_std, config.noise_correlation),
+            "smooth noise",
+        )
+    if config.data == "random":
+        return uniform(env), None, (0.0, 0.0), "uniform random actions"
+    if config.data == "policy":
+        from experiments.evaluation import load_policy_spec
+        from jmbrl.loop import PerState
+
+        spec = load_policy_spec(config.policy_kind, config.policy, env_id)
+        if spec.env_id not in (None, env_id):
+            raise ConfigError(
+                f"the policy at {config.policy} is for {spec.env_id}, the data env is {env_id}"
+            )
+        policy = (
+            spec.policy
+            if spec.per_row is None
+            else PerState(lambda row: lambda k, x, t: spec.policy(k, x, t, row), spec.per_row)
+        )
+        return policy, spec.x0, (config.dither_std, 0.0), f"{spec.label} + dither"
+    module = pendulum if isinstance(env, PendulumEnv) else qube
+    policy = from_observation(env, lambda k, obs, t: module.swing_up_policy(env.params, obs))
+    std = config.dither_std if config.data == "dithered" else 0.0
+    return policy, None, (std, 0.0), config.data
+
+
+def _collect(config, env, env_id: str, key, num: int, horizon: int):
+    import jax
+
+    from jmbrl.loop import PerState, collect
+
+    policy, fixed_x0, (std, corr), label = _data_policy(config, env, env_id)
+    k_x0, k_roll = jax.random.split(key)
+    x0 = None
+    if fixed_x0 is not None:  # controllers, each from its own initial state: cycle them
+        rows = np.arange(num) % fixed_x0.shape[0]
+        x0 = fixed_x0[rows]
+        policy = PerState(policy.make, jax.tree.map(lambda a: a[rows], policy.rows))
+    elif config.starts == "spread":
+        x0 = _spread_states(k_x0, num)
+    if isinstance(policy, PerState) and x0 is None:
+        raise ConfigError("a per-state policy needs its initial states")
+    _, traj = collect(
+        env, policy, k_roll, num, horizon, x0=x0, dither_std=std, dither_correlation=corr
+    )
+    return jax.tree.map(np.asarray, traj), label
 
 
 def _state_error(pred: np.ndarray, true: np.ndarray, angle_dims) -> np.ndarray:
@@ -257,23 +303,21 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     env_id = "Pendulum-v0" if config.env == "pendulum" else "Qube-500-v0"
     env = make(env_id)
     horizon = config.horizon or env.horizon
-    policy, bound = _data_policy(config, env)
+    bound = env.action_bound
     key_train, key_eval, key_fit = jax.random.split(jax.random.key(config.seed), 3)
+    train, label = _collect(config, env, env_id, key_train, config.num_rollouts, horizon)
+    evals, _ = _collect(config, env, env_id, key_eval, config.eval_rollouts, horizon)
     ctx.log(
-        f"collecting {config.num_rollouts} + {config.eval_rollouts} roll-outs x {horizon} "
-        f"steps ({config.data} policy)"
+        f"collected {config.num_rollouts} + {config.eval_rollouts} roll-outs x {horizon} "
+        f"steps ({label}, starts: {config.starts if config.data != 'policy' else 'policy'})"
     )
-    train = _collect(env, policy, key_train, config.num_rollouts, horizon)
-    evals = _collect(env, policy, key_eval, config.eval_rollouts, horizon)
     check_finite("training roll-outs", train.states)
     n = train.states.shape[-1]
     xs = train.states[:, :-1].reshape(-1, n)
     us = train.actions.reshape(-1, train.actions.shape[-1])
     xs_next = train.states[:, 1:].reshape(-1, n)
 
-    spec = DynamicsSpec(
-        angle_dims=(0,) if config.env == "pendulum" else (0, 1), action_bound=float(bound)
-    )
+    spec = DynamicsSpec(angle_dims=env.angle_dims, action_bound=float(bound))
     layers = config.layers or (5 if config.env == "pendulum" else 2)
     model = _make_model(config.model, n, (config.hidden,) * layers, config.num_features)
     train_config = TrainConfig(

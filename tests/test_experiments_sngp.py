@@ -59,7 +59,7 @@ def test_sngp_dynamics_checkpoint_reproduces_one_step_predictions(tmp_path):
         assert (out / name).exists()
     dm, info = load_dynamics(out / "model")
     assert dm.spec == DynamicsSpec((0,), 2.0)
-    assert info["env_id"] == "Pendulum-v0" and info["data"] == "dithered"
+    assert info["env_id"] == "Pendulum-v0" and info["data"] == "noise"
     # the raw checkpoint holds the same arrays
     _, variables, extra = checkpoint.load(out / "model")
     chex.assert_trees_all_equal(variables, dm.variables)

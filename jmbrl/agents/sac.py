@@ -175,15 +175,15 @@ class SACConfig:
 
 # ------------------------------------------------------------------------------ actions
 def action_scale(env: Env) -> float:
-    """The physical action bound of a jmbrl env (pendulum ``max_torque``, Qube ``act_max``)."""
+    """The physical action bound of a jmbrl env (``env.action_bound``; brax wrappers are
+    looked through via ``unwrapped``)."""
     env = getattr(env, "unwrapped", env)
-    params = getattr(env, "params", None)
-    for name in ("max_torque", "act_max"):
-        if hasattr(params, name):
-            return float(getattr(params, name))
-    raise ValueError(
-        f"cannot tell the action bound of {type(env).__name__}; pass action_scale= explicitly"
-    )
+    try:
+        return float(env.action_bound)
+    except (AttributeError, NotImplementedError):
+        raise ValueError(
+            f"cannot tell the action bound of {type(env).__name__}; pass action_scale= explicitly"
+        ) from None
 
 
 class ScaledActionWrapper(Wrapper):

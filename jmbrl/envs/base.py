@@ -83,6 +83,56 @@ class FunctionalEnv(Env):
     def sample_initial_state(self, params, key) -> jax.Array:
         raise NotImplementedError
 
+    def angle_from_upright(self, params, x) -> jax.Array:
+        """The pendulum's angle from upright, wrapped to ``[-pi, pi)``: ``x [n, ...] -> [...]``."""
+        raise NotImplementedError
+
+    # -- facts about the env (one place, instead of duck typing over params) ---------------
+    def dynamics(self, params, x, u) -> jax.Array:
+        """One control step ``x [n], u [m] -> x_next [n]`` (the command clipped or limited as
+        the env does; :meth:`dynamics_and_command` also returns that command)."""
+        return self.dynamics_and_command(params, x, u)[0]
+
+    @property
+    def state_size(self) -> int:
+        """``n``, the size of the physical state ``pipeline_state``."""
+        raise NotImplementedError
+
+    @property
+    def action_bound(self) -> float:
+        """Actions are clipped to ``[-action_bound, action_bound]`` (per dimension)."""
+        raise NotImplementedError
+
+    @property
+    def angle_dims(self) -> tuple[int, ...]:
+        """The state dimensions that are angles (models encode them as sin/cos)."""
+        raise NotImplementedError
+
+    #: Success: within ``upright_tolerance`` rad of upright over the last ``upright_fraction``
+    #: of the episode and never ``done`` (:meth:`success`).
+    upright_tolerance: float = 0.25
+    upright_fraction: float = 0.1
+
+    def success(self, states, dones=None):
+        """The env's one definition of a successful episode (swung up and held there).
+
+        Args:
+            states: ``[..., T + 1, n]`` (numpy or jax) states of roll-outs.
+            dones: optional ``[..., T]`` done flags (any ``done`` fails the episode).
+
+        Returns:
+            bool ``[...]``: within :attr:`upright_tolerance` of upright over the last
+            :attr:`upright_fraction` of the ``T`` steps (at least one) and never ``done``.
+        """
+        states = jnp.asarray(states)
+        steps = states.shape[-2] - 1
+        tail = max(1, int(round(steps * self.upright_fraction)))
+        angle = self.angle_from_upright(self.params, jnp.moveaxis(states[..., -tail:, :], -1, 0))
+        ok = jnp.max(jnp.abs(angle), axis=-1) < self.upright_tolerance
+        if dones is not None:
+            ok = ok & (jnp.max(jnp.asarray(dones), axis=-1) == 0)
+        return ok
+
     # -- brax Env interface ---------------------------------------------------------------
     def reset(self, rng: jax.Array) -> State:
         x = self.sample_initial_state(self.params, rng)
@@ -199,3 +249,15 @@ class BatchLastEnv(Env):
     @property
     def params(self):
         return self.env.params
+
+    @property
+    def state_size(self) -> int:
+        return self.env.state_size
+
+    @property
+    def action_bound(self) -> float:
+        return self.env.action_bound
+
+    @property
+    def angle_dims(self) -> tuple[int, ...]:
+        return self.env.angle_dims

@@ -62,11 +62,10 @@ class JmbrlGymEnv(gymnasium.Env):
         params = self.env.params
         if isinstance(self.env, PendulumEnv):
             high = np.array([1.0, 1.0, _pendulum_speed_bound(params)], dtype=np.float32)
-            act_max = float(params.max_torque)
         else:
             # The original's declared bounds (not enforced, as there).
             high = np.array([1.0, 1.0, 1.0, 1.0, 30.0, 40.0], dtype=np.float32)
-            act_max = float(params.act_max)
+        act_max = self.env.action_bound
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(
             -act_max, act_max, shape=(self.env.action_size,), dtype=np.float32

@@ -253,6 +253,22 @@ class PendulumEnv(FunctionalEnv):
     def sample_initial_state(self, params, key):
         return sample_initial_state(params, key)
 
+    def angle_from_upright(self, params, x):
+        del params
+        return jnp.mod(x[0] + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+    @property
+    def state_size(self) -> int:
+        return 2
+
+    @property
+    def action_bound(self) -> float:
+        return float(self.params.max_torque)
+
+    @property
+    def angle_dims(self) -> tuple[int, ...]:
+        return (0,)
+
     @property
     def observation_size(self) -> int:
         return 3

@@ -376,6 +376,22 @@ class QubeEnv(FunctionalEnv):
     def sample_initial_state(self, params, key):
         return sample_initial_state(params, key)
 
+    def angle_from_upright(self, params, x):
+        del params
+        return _al_mod(x[1])
+
+    @property
+    def state_size(self) -> int:
+        return 4
+
+    @property
+    def action_bound(self) -> float:
+        return float(self.params.act_max)
+
+    @property
+    def angle_dims(self) -> tuple[int, ...]:
+        return (0, 1)
+
     @property
     def observation_size(self) -> int:
         return 6

@@ -155,29 +155,18 @@ def rollout_dynamics(
 ) -> Trajectory:
     """Roll out pure dynamics ``x_next = dynamics(x, u)`` from ``x0 [n]``.
 
-    The policy sees the state itself. ``cost(x, u)`` (pre-step state) gives
-    ``rewards = -cost``; without it the rewards are zero. Bind params with
-    ``functools.partial(qube.dynamics, params)``. ``initial`` as in :func:`rollout`.
+    :func:`rollout_model` with a step that ignores its key and ``rewards = -cost(x, u)``
+    (pre-step state; zero without ``cost``). The policy sees the state itself. Bind params
+    with ``functools.partial(qube.dynamics, params)``. ``initial`` as in :func:`rollout`.
     """
-    horizon = _check_horizon(horizon)
-    x0 = jnp.asarray(x0)
-    step_keys = jax.random.split(key, horizon)
-
-    def _step(x, inputs):
-        step_key, t = inputs
-        u = policy(step_key, x, t)
-        r = -cost(x, u) if cost is not None else jnp.zeros((), dtype=x.dtype)
-        x_next = dynamics(x, u).astype(x.dtype)
-        return x_next, (x_next, u, jnp.asarray(r, dtype=x.dtype))
-
-    _, (xs, actions, rewards) = jax.lax.scan(_step, x0, (step_keys, jnp.arange(horizon)))
-    states = jnp.concatenate([x0[None], xs]) if initial else xs
-    return Trajectory(
-        states=states,
-        observations=states,
-        actions=actions,
-        rewards=rewards,
-        dones=jnp.zeros_like(rewards),
+    return rollout_model(
+        lambda k, x, u: dynamics(x, u),
+        policy,
+        x0,
+        key,
+        horizon,
+        reward=None if cost is None else (lambda x, u: -cost(x, u)),
+        initial=initial,
     )
 
 
@@ -187,22 +176,30 @@ def rollout_model(
     x0: jax.Array,
     key: jax.Array,
     horizon: int,
-    reward: Callable[[jax.Array, jax.Array], jax.Array],
+    reward: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
     terminated: Callable[[jax.Array], jax.Array] | None = None,
     observe: Callable[[jax.Array], jax.Array] | None = None,
+    initial: bool = True,
 ) -> Trajectory:
-    """Roll a policy out through any (possibly stochastic) state model, with the env's
-    reward and ``done`` conventions (:class:`jmbrl.envs.base.FunctionalEnv`): the reward
-    and ``done = terminated(x_t)`` of step ``t`` are taken on the pre-step state.
+    """The state-space roll-out: a policy on the state through any (possibly stochastic)
+    model, with the env's reward and ``done`` conventions
+    (:class:`jmbrl.envs.base.FunctionalEnv`): the reward and ``done = terminated(x_t)`` of
+    step ``t`` are taken on the pre-step state.
+
+    Key scheme (the same as :func:`rollout`'s): ``key_model, key_policy = split(key)``; step
+    ``t`` gives the policy ``fold_in(key_policy, t)`` and the model ``fold_in(key_model, t)``.
+    So from ``x0 = env.reset(key_model).pipeline_state`` a stochastic policy sees the same keys
+    here as in ``rollout(env, policy, key, T)``.
 
     Args:
         step: ``step(key, x [n], u [m]) -> x_next [n]``: the true dynamics (ignore the
             key) or a learned model (its mean, or a draw from its predictive).
         policy: ``policy(key, x [n], t) -> u [m]`` on the *state*.
-        x0: ``[n]``.
-        reward: ``reward(x, u) -> []``.
+        x0: ``[n]`` (or ``[n, B]`` for batch-last dynamics and policies).
+        reward: ``reward(x, u) -> []`` (default: zero rewards).
         terminated: ``terminated(x) -> bool []`` (default: never).
         observe: ``observe(x) -> [o]`` for ``observations`` (default: the states).
+        initial: prepend ``x0`` to ``states`` / ``observations`` (else ``x_1 .. x_T``).
 
     Returns:
         :class:`Trajectory` with ``states [T+1, n]`` and ``dones [T]``; mask with
@@ -210,19 +207,20 @@ def rollout_model(
     """
     horizon = _check_horizon(horizon)
     x0 = jnp.asarray(x0)
+    key_model, key_policy = jax.random.split(key)
 
-    def _step(x, inputs):
-        k, t = inputs
-        k_pol, k_dyn = jax.random.split(k)
-        u = policy(k_pol, x, t)
-        r = jnp.asarray(reward(x, u), x.dtype)
-        done = jnp.zeros((), x.dtype) if terminated is None else jnp.asarray(terminated(x), x.dtype)
-        x_next = step(k_dyn, x, u).astype(x.dtype)
+    def _step(x, t):
+        # Keys derived inside the loop (as in rollout): XLA drops them for a policy or model
+        # that ignores its key.
+        u = policy(jax.random.fold_in(key_policy, t), x, t)
+        zero = jnp.zeros_like(x[0])
+        r = zero if reward is None else jnp.asarray(reward(x, u), x.dtype)
+        done = zero if terminated is None else jnp.asarray(terminated(x), x.dtype)
+        x_next = step(jax.random.fold_in(key_model, t), x, u).astype(x.dtype)
         return x_next, (x_next, u, r, done)
 
-    keys = jax.random.split(key, horizon)
-    _, (xs, us, rs, ds) = jax.lax.scan(_step, x0, (keys, jnp.arange(horizon)))
-    states = jnp.concatenate([x0[None], xs])
+    _, (xs, us, rs, ds) = jax.lax.scan(_step, x0, jnp.arange(horizon))
+    states = jnp.concatenate([x0[None], xs]) if initial else xs
     obs = states if observe is None else jax.vmap(observe)(states)
     return Trajectory(states, obs, us, rs, ds)
 

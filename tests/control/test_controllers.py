@@ -203,15 +203,15 @@ def test_as_policy_in_rollout_dynamics():
 @pytest.mark.x64
 def test_stochastic_policy_in_rollout_dynamics():
     """Reference: a NumPy loop with u_t = K_t x_t + k_t + L_t eps_t, L_t =
-    np.linalg.cholesky(cov_t), eps_t = jax.random.normal of the rollout's step keys."""
+    np.linalg.cholesky(cov_t), eps_t = jax.random.normal of the roll-out's policy keys."""
     ctrl = random_controller(16)
     x0 = np.array([0.2, 0.1, -0.4])
     key = jax.random.key(3)
     traj = rollout_dynamics(linear_dynamics, ctrl.as_policy(False), jnp.asarray(x0), key, T)
-    step_keys = jax.random.split(key, T)  # as rollout_dynamics splits them
+    key_policy = jax.random.split(key)[1]  # the roll-outs' key scheme (rollout_model)
     xs, us = [x0], []
     for t in range(T):
-        eps = np.asarray(jax.random.normal(step_keys[t], (M,), jnp.float64))
+        eps = np.asarray(jax.random.normal(jax.random.fold_in(key_policy, t), (M,), jnp.float64))
         u = np_mean(ctrl, t, xs[-1]) + np.linalg.cholesky(np.asarray(ctrl.cov[t])) @ eps
         us.append(u)
         xs.append(A @ xs[-1] + B @ u)

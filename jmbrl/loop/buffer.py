@@ -1,0 +1,87 @@
+"""A fixed-capacity transition buffer: a pytree with a jittable FIFO ``add``."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jmbrl.loop.collect import Transitions
+
+__all__ = ["TransitionBuffer"]
+
+
+class TransitionBuffer(NamedTuple):
+    """The last ``capacity`` transitions (first in, first out), in a ring.
+
+    Attributes:
+        states, actions, next_states: ``[C, n]``, ``[C, m]``, ``[C, n]`` storage.
+        size: ``[]`` int32, the number of valid rows (at most ``C``).
+        insert: ``[]`` int32, the row the next transition goes to (the oldest once full).
+
+    Example::
+
+        buf = TransitionBuffer.create(10_000, state_dim=2, action_dim=1)
+        buf = jax.jit(TransitionBuffer.add)(buf, data)     # data: Transitions [k]
+        xs, us, xs_next = buf.ordered()                   # oldest first, numpy
+    """
+
+    states: jax.Array
+    actions: jax.Array
+    next_states: jax.Array
+    size: jax.Array
+    insert: jax.Array
+
+    @classmethod
+    def create(cls, capacity: int, state_dim: int, action_dim: int, dtype=jnp.float32):
+        if int(capacity) < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        c = int(capacity)
+        zero = jnp.zeros((), jnp.int32)
+        return cls(
+            jnp.zeros((c, state_dim), dtype),
+            jnp.zeros((c, action_dim), dtype),
+            jnp.zeros((c, state_dim), dtype),
+            zero,
+            zero,
+        )
+
+    @property
+    def capacity(self) -> int:
+        return int(self.states.shape[0])
+
+    def add(self, data: Transitions) -> TransitionBuffer:
+        """Append ``k`` transitions (``data.states [k, n]`` ...); the oldest fall out once
+        full. ``k`` may exceed the capacity (then only the last ``C`` stay). Jittable."""
+        k = int(data.states.shape[0])
+        c = self.capacity
+        n, m = self.states.shape[1], self.actions.shape[1]
+        if data.states.shape != (k, n) or data.next_states.shape != (k, n):
+            raise ValueError(
+                f"states and next_states must have shape [k, {n}], got "
+                f"{tuple(data.states.shape)} and {tuple(data.next_states.shape)}"
+            )
+        if data.actions.shape != (k, m):
+            raise ValueError(f"actions must have shape [{k}, {m}], got {tuple(data.actions.shape)}")
+        kept = min(k, c)  # static: scatter indices must be distinct
+        idx = (self.insert + (k - kept) + jnp.arange(kept)) % c
+
+        def put(store, new):
+            return store.at[idx].set(jnp.asarray(new)[k - kept :].astype(store.dtype))
+
+        return TransitionBuffer(
+            put(self.states, data.states),
+            put(self.actions, data.actions),
+            put(self.next_states, data.next_states),
+            jnp.minimum(self.size + k, c).astype(jnp.int32),
+            ((self.insert + k) % c).astype(jnp.int32),
+        )
+
+    def ordered(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(states [S, n], actions [S, m], next_states [S, n])`` of the ``S = size`` valid
+        transitions, oldest first (numpy; outside ``jit``, as ``S`` is data-dependent)."""
+        size, insert, c = int(self.size), int(self.insert), self.capacity
+        idx = np.arange(size) if size < c else (insert + np.arange(c)) % c
+        return tuple(np.asarray(a)[idx] for a in (self.states, self.actions, self.next_states))

@@ -1,0 +1,64 @@
+"""Returns and success of a state policy from fixed initial states, in the env or a model."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jmbrl.envs.rollout import Trajectory, episode_returns
+from jmbrl.loop.collect import collect
+
+__all__ = ["Evaluation", "evaluate", "evaluation_keys", "initial_states"]
+
+
+class Evaluation(NamedTuple):
+    """Attributes:
+    returns: ``[E]`` gym-style returns (nothing after the first ``done``);
+    success: ``[E]`` bool, the env's :meth:`~jmbrl.envs.base.FunctionalEnv.success`;
+    trajectory: the :class:`~jmbrl.envs.rollout.Trajectory` ``[E, ...]``."""
+
+    returns: jax.Array
+    success: jax.Array
+    trajectory: Trajectory
+
+    @property
+    def costs(self) -> jax.Array:
+        """``-returns`` (the pendulum's cumulative cost)."""
+        return -self.returns
+
+
+def evaluation_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """``(key_x0, key_rollouts)`` of an evaluation with ``seed``: every comparison made with
+    the same seed starts from the same states and draws the same keys."""
+    return tuple(jax.random.split(jax.random.key(seed)))
+
+
+def initial_states(env, key: jax.Array, num: int) -> jax.Array:
+    """``[num, n]`` draws from the env's initial-state distribution (``split(key, num)``)."""
+    keys = jax.random.split(key, int(num))
+    return jax.vmap(lambda k: env.sample_initial_state(env.params, k))(keys)
+
+
+def evaluate(
+    env, policy, x0, key: jax.Array | None = None, horizon: int | None = None, step=None
+) -> Evaluation:
+    """Roll ``policy`` out from every ``x0 [E, n]`` and score it.
+
+    Args:
+        env: the jmbrl env whose reward, ``done`` and success are used.
+        policy: a state policy or a :class:`~jmbrl.loop.PerState` (one per initial state).
+        x0: ``[E, n]`` initial states (the same for every comparison).
+        key: roll-out key (default ``key(0)``; matters for stochastic policies and models).
+        horizon: steps (default: the env's).
+        step: model step (default: the true dynamics).
+
+    Returns:
+        :class:`Evaluation`.
+    """
+    x0 = jnp.asarray(x0)
+    key = jax.random.key(0) if key is None else key
+    _, traj = collect(env, policy, key, x0.shape[0], horizon, x0=x0, step=step)
+    returns = episode_returns(traj.rewards, traj.dones)
+    return Evaluation(returns, env.success(traj.states, traj.dones), traj)

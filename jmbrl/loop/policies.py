@@ -1,0 +1,71 @@
+"""Policies on the state, ``policy(key, x [n], t) -> u [m]``, and the adapters to them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["PerState", "dithered", "from_observation", "uniform"]
+
+Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+class PerState(NamedTuple):
+    """One policy per initial state: ``make(row)`` is the policy of ``row``, a slice of
+    ``rows`` (a pytree with a leading axis, one entry per initial state; e.g. the I2C
+    controllers, ``PerState(lambda c: c.as_policy(), result.controller)``)."""
+
+    make: Callable[[Any], Policy]
+    rows: Any
+
+    @property
+    def size(self) -> int:
+        return int(jax.tree.leaves(self.rows)[0].shape[0])
+
+
+def from_observation(env, obs_policy: Policy) -> Policy:
+    """A policy on observations (``obs_policy(key, obs, t)``, e.g. SAC's) as a state policy:
+    ``policy(key, x, t) = obs_policy(key, env.observe(env.params, x), t)``."""
+
+    def policy(key, x, t):
+        return obs_policy(key, env.observe(env.params, x), t)
+
+    return policy
+
+
+def uniform(env=None, *, low=None, high=None, action_dim: int | None = None) -> Policy:
+    """Uniform random actions in ``[low, high]`` (default ``+-env.action_bound``), ``[m]``."""
+    if env is not None:
+        low = -env.action_bound if low is None else low
+        high = env.action_bound if high is None else high
+        action_dim = env.action_size if action_dim is None else action_dim
+    if low is None or high is None or action_dim is None:
+        raise ValueError("uniform needs an env, or low, high and action_dim")
+    if not float(jnp.min(jnp.asarray(high) - jnp.asarray(low))) > 0:
+        raise ValueError(f"uniform needs low < high, got low {low}, high {high}")
+
+    def policy(key, x, t):
+        del t
+        return jax.random.uniform(key, (action_dim,), x.dtype, low, high)
+
+    return policy
+
+
+def dithered(policy: Policy, noise: jax.Array, bound: float | None = None) -> Policy:
+    """``policy`` plus a noise sequence ``noise [T, m]`` (white or coloured, see
+    :func:`jmbrl.loop.noise_sequence`), clipped to ``+-bound``: ``u_t = clip(pi(x_t) + e_t)``.
+
+    Dither belongs to an *episode* (a smooth sequence has memory), so it is a sequence, drawn
+    per episode by :func:`jmbrl.loop.collect` (its ``dither_std``/``dither_correlation``).
+    """
+    noise = jnp.asarray(noise)
+    horizon = noise.shape[0]
+
+    def noisy(key, x, t):
+        u = policy(key, x, t) + noise[jnp.clip(t, 0, horizon - 1)].astype(x.dtype)
+        return u if bound is None else jnp.clip(u, -bound, bound)
+
+    return noisy
