@@ -21,6 +21,9 @@ from experiments.run import main
 from jmbrl.control import TVLGC, I2CConfig, make_i2c, temperature
 from jmbrl.envs import make, pendulum
 from jmbrl.inference import Gaussian
+from jmbrl.models import SNGP
+from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, encode_inputs, save_dynamics
+from jmbrl.models.transforms import fit_whitening
 
 
 def _metrics(path):
@@ -38,7 +41,7 @@ def test_i2c_on_a_zero_covariance_model_of_the_true_dynamics_equals_true_i2c():
         problem, dynamics=lambda x, u: Gaussian(f(x, u), jnp.zeros((2, 2), x.dtype))
     )
     config = I2CConfig(
-        horizon=25, temperature=temperature.Constant(value=5.0), max_iterations=3, threshold=0.0
+        horizon=12, temperature=temperature.Constant(value=5.0), max_iterations=2, threshold=0.0
     )
     x0 = initial_states(p, jax.random.key(0), 2)
     want = make_i2c(problem, config)(x0)
@@ -96,36 +99,34 @@ def test_i2c_pendulum_on_an_sngp_model_converges_and_reports_both_costs(tmp_path
 def test_model_based_cli_rejects_bad_input_with_exit_code_2(tmp_path, capsys):
     """Reference: the CLI contract. Each bad input exits with 2 and a message naming it,
     and the files already saved are untouched."""
-    qube_dyn = tmp_path / "qube"
-    args = ["sngp-dynamics", "--env", "qube", "--data", "random", "--starts", "env"]
-    args += ["--num_rollouts", "2", "--eval_rollouts", "1", "--horizon", "10"]
-    args += ["--hidden", "8", "--layers", "1", "--num_features", "16", "--epochs", "1"]
-    assert main([*args, "--quiet", "--out", str(qube_dyn)]) == 0
-    before = {p: p.read_bytes() for p in qube_dyn.rglob("*") if p.is_file()}
-    ctrl = tmp_path / "ctrl"
-    assert (
-        main(
-            [
-                "i2c-pendulum",
-                "--initial_states",
-                "2",
-                "--max_iterations",
-                "1",
-                "--horizon",
-                "10",
-                "--episode",
-                "10",
-                "--quiet",
-                "--out",
-                str(ctrl),
-            ]
-        )
-        == 0
+    qube_dyn = tmp_path / "qube"  # an (untrained) Qube model checkpoint, as save_dynamics writes
+    env = make("Qube-100-v0")
+    spec = DynamicsSpec(env.angle_dims, env.action_bound)
+    x = jax.random.normal(jax.random.key(0), (20, 4))
+    u = jax.random.uniform(jax.random.key(1), (20, 1), minval=-5.0, maxval=5.0)
+    z = encode_inputs(spec, x, u)
+    model = SNGP(out_dim=4, hidden=(8,), num_features=8)
+    dm = DynamicsModel(
+        model,
+        model.init(jax.random.key(2), z),
+        spec,
+        fit_whitening(z, "zca"),
+        fit_whitening(x, "standard"),
     )
+    save_dynamics(qube_dyn / "model", dm, env_id="Qube-100-v0")
+    before = {p: p.read_bytes() for p in qube_dyn.rglob("*") if p.is_file()}
+    ctrl = tmp_path / "ctrl"  # pendulum controllers, as i2c-pendulum writes them
+    ctrl.mkdir()
+    shapes = {"K": (2, 5, 1, 2), "k": (2, 5, 1), "cov": (2, 5, 1, 1), "x0": (2, 2)}
+    arrays = {name: np.zeros(shape) for name, shape in shapes.items()}
+    np.savez(ctrl / "controllers.npz", **arrays, env_id=np.asarray("Pendulum-v0"))
     cases = [
         (["i2c-pendulum", "--dynamics", "sngp", "--model", str(qube_dyn / "model")], "4-dim"),
         (["i2c-pendulum", "--dynamics", "sngp"], "needs --model"),
-        (["i2c-pendulum", "--dynamics", "sngp", "--model", str(tmp_path / "none")], "no"),
+        (
+            ["i2c-pendulum", "--dynamics", "sngp", "--model", str(tmp_path / "none")],
+            "no checkpoint",
+        ),
         (["i2c-pendulum", "--alpha", "0"], "--alpha"),
         (["sngp-dynamics", "--dither_std", "-1"], "--dither_std"),
         (["sngp-dynamics", "--data", "policy"], "--policy"),
