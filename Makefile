@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.bench_envs --cores 1 --no-variants --out runs/bench/envs-1core.json $(ARGS)
 	$(PY) -m benchmarks.bench_models --out runs/bench/models.json
 	$(PY) -m benchmarks.bench_i2c --out runs/bench/i2c.json
+	$(PY) -m benchmarks.bench_i2c_model --out runs/bench/i2c_model.json
 	$(PY) -m benchmarks.bench_sac --quick --out runs/bench/sac.json
 	$(PY) -m benchmarks.bench_policies --out runs/bench/policies.json
 

@@ -14,9 +14,12 @@ Measured, float32, on this machine:
 * **Prediction inside one I2C pass**: 10 initial states x 7 sigma points x 200 sequential
   steps, i.e. a ``lax.scan`` of 200 steps whose body predicts the 70 points at once and feeds
   the means back (the dependency structure of a filter pass), with the pendulum model.
+* **One pass's predictions in one call**: the same 14 000 points (10 x 7 x 200) predicted by
+  one call, mean and covariance, with the pendulum model (thesis size).
 
-Targets (issue 4): an epoch <= 0.12 s (the original PyTorch model, float32, 2 threads:
-0.12-0.16 s) and one I2C pass of predictions <= 26 ms (10x faster than the original's 0.26 s).
+Targets: faster than the thesis's PyTorch model, float32 with 2 threads on this kind of
+machine (measured for the model-based issue: 108-157 ms an epoch, 37-45 ms for the 14 000
+predictions), i.e. an epoch <= 108 ms and the 14 000 predictions <= 37 ms.
 """
 
 from __future__ import annotations
@@ -35,8 +38,9 @@ from jmbrl.models import SNGP
 from jmbrl.models.train import _split_variables, make_epoch_fn
 from jmbrl.utils.io import atomic_write_json
 
-TARGET_EPOCH_S = 0.12
-TARGET_PASS_S = 0.026
+TARGET_EPOCH_S = 0.108
+TARGET_PREDICT_S = 0.037
+PREDICT_POINTS = 14_000  # 10 initial states x 7 cubature points x 200 steps
 
 
 def _time(fn, *args, reps: int) -> tuple[float, float, list[float]]:
@@ -101,6 +105,20 @@ def bench_i2c_pass(reps: int, states: int = 10, points: int = 7, steps: int = 20
     }
 
 
+def bench_prediction(reps: int, points: int = PREDICT_POINTS) -> dict:
+    """Mean and covariance of ``points`` inputs in one call (pendulum model, thesis size)."""
+    model = SNGP(out_dim=2, hidden=(128,) * 5, num_features=256)
+    variables = model.init(jax.random.key(0), jnp.zeros((1, 4)))
+    z = jax.random.normal(jax.random.key(1), (points, 4))
+    compile_s, median, times = _time(model.apply, variables, z, reps=reps)
+    return {
+        "case": f"{points} points, 5x128, 256 features",
+        "compile_s": compile_s,
+        "predict_s": median,
+        "best_predict_s": min(times),
+    }
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
@@ -127,14 +145,21 @@ def main(argv=None) -> int:
             f"  target <= {TARGET_EPOCH_S * 1e3:.0f} ms: {ok}"
         )
     p = bench_i2c_pass(reps * 3)
-    ok = "PASS" if p["pass_s"] <= TARGET_PASS_S else "FAIL"
     print(
         f"  I2C pass ({p['case']}): compile {p['compile_s']:.2f} s, {p['pass_s'] * 1e3:.2f} ms"
-        f" (best {p['best_pass_s'] * 1e3:.2f})  target <= {TARGET_PASS_S * 1e3:.0f} ms: {ok}"
+        f" (best {p['best_pass_s'] * 1e3:.2f})"
+    )
+    q = bench_prediction(reps * 3)
+    ok = "PASS" if q["predict_s"] <= TARGET_PREDICT_S else "FAIL"
+    print(
+        f"  one call ({q['case']}): compile {q['compile_s']:.2f} s, {q['predict_s'] * 1e3:.2f} ms"
+        f" (best {q['best_predict_s'] * 1e3:.2f})  target <= {TARGET_PREDICT_S * 1e3:.0f} ms: {ok}"
     )
     info["load_average_end"] = os.getloadavg()
     if args.out:
-        atomic_write_json(args.out, {"machine": info, "training": rows, "i2c_pass": p})
+        atomic_write_json(
+            args.out, {"machine": info, "training": rows, "i2c_pass": p, "prediction": q}
+        )
         print(f"wrote {args.out}")
     return 0
 
