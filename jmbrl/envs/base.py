@@ -122,11 +122,11 @@ class FunctionalEnv(Env):
 
         Returns:
             bool ``[...]``: within :attr:`upright_tolerance` of upright over the last
-            :attr:`upright_fraction` of the ``T`` steps (at least one) and never ``done``.
+            ``max(1, floor(T * upright_fraction))`` states and never ``done``.
         """
         states = jnp.asarray(states)
         steps = states.shape[-2] - 1
-        tail = max(1, int(round(steps * self.upright_fraction)))
+        tail = max(1, int(steps * self.upright_fraction))  # floor: 20 of 200, 2 of 25
         angle = self.angle_from_upright(self.params, jnp.moveaxis(states[..., -tail:, :], -1, 0))
         ok = jnp.max(jnp.abs(angle), axis=-1) < self.upright_tolerance
         if dones is not None:

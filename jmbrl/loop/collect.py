@@ -41,6 +41,13 @@ class Transitions(NamedTuple):
         )
 
 
+def _check_noise(std, correlation) -> None:
+    if not std >= 0:  # also NaN
+        raise ValueError(f"noise std must be >= 0, got {std}")
+    if not 0.0 <= correlation < 1.0:
+        raise ValueError(f"noise correlation must be in [0, 1), got {correlation}")
+
+
 def noise_sequence(key, horizon: int, action_dim: int, std: float, correlation: float = 0.0):
     """A stationary AR(1) (discrete Ornstein-Uhlenbeck) noise sequence ``[T, m]``.
 
@@ -48,11 +55,10 @@ def noise_sequence(key, horizon: int, action_dim: int, std: float, correlation: 
     every ``e_t`` has standard deviation ``std`` and ``corr(e_t, e_{t+k}) = c^k``. ``c = 0`` is
     white noise; ``c`` near 1 gives smooth actions that pump energy into a pendulum.
     """
-    if std < 0:
-        raise ValueError(f"noise std must be >= 0, got {std}")
-    if not 0.0 <= correlation < 1.0:
-        raise ValueError(f"noise correlation must be in [0, 1), got {correlation}")
+    _check_noise(std, correlation)
     w = std * jax.random.normal(key, (int(horizon), int(action_dim)))
+    if w.shape[0] == 1:  # a zero-length scan fails with jit disabled
+        return w
     scale = jnp.sqrt(1.0 - correlation**2)
 
     def ar(e, w_t):
@@ -94,7 +100,11 @@ def collect(
             the dithered action is clipped to ``+-env.action_bound``.
 
     Returns:
-        ``(Transitions [E * T], Trajectory [E, ...])``.
+        ``(Transitions [E * T], Trajectory [E, ...])``; the trajectory's ``observations`` are
+        ``env.observe`` of its states.
+
+    Each call compiles its roll-out afresh (the policy is a new closure each time; about a
+    second for the pendulum): collect many episodes per call rather than few per call.
     """
     episodes = int(episodes)
     if episodes < 1:
@@ -120,8 +130,7 @@ def collect(
             )
     if rows is not None and (jax.tree.leaves(rows)[0].shape[0] != episodes):
         raise ValueError(f"the PerState policy has {policy.size} rows for {episodes} episodes")
-    if dither_std < 0:
-        raise ValueError(f"dither_std must be >= 0, got {dither_std}")
+    _check_noise(dither_std, dither_correlation)
 
     def one(k, start, row):
         key_noise, key_roll = jax.random.split(k)
@@ -141,6 +150,7 @@ def collect(
             horizon,
             reward=lambda x, u: env.reward(env.params, x, u),
             terminated=lambda x: env.terminated(env.params, x),
+            observe=lambda x: env.observe(env.params, x),
         )
 
     keys = jax.random.split(key, episodes)

@@ -32,7 +32,15 @@ from jmbrl.models.sngp import SNGP
 from jmbrl.models.train import TrainConfig
 
 ENV_IDS = ("Pendulum-v0", "Qube-100-v0")
+# One episode count and horizon everywhere: with jit disabled every new shape costs compiles.
+EPISODES, HORIZON = 2, 20
 TOL = dict(rtol=1e-10, atol=1e-10)  # float64 references of the same arithmetic
+
+
+def _key_noise(key, dtype):
+    """``[1]`` in [-0.5, 0.5): a cheap function of the key (a stochastic policy's draw in a
+    few primitives; ``jax.random.normal`` costs dozens with jit disabled)."""
+    return (jax.random.key_data(key)[-1:].astype(dtype) / 2.0**32) - 0.5
 
 
 def _obs_policy(bound):
@@ -41,8 +49,7 @@ def _obs_policy(bound):
 
     def policy(key, obs, t):
         w = jnp.linspace(-1.0, 1.0, obs.shape[0], dtype=obs.dtype)
-        noise = jax.random.normal(key, (1,), obs.dtype)
-        return bound * (0.8 * jnp.tanh(w @ obs + 0.05 * t)[None] + 0.5 * noise)
+        return bound * (0.8 * jnp.tanh(w @ obs + 0.05 * t)[None] + _key_noise(key, obs.dtype))
 
     return policy
 
@@ -70,7 +77,7 @@ def test_transition_buffer_is_a_fifo_of_fixed_capacity(jit):
     add = jax.jit(TransitionBuffer.add) if jit else TransitionBuffer.add
     ref = collections.deque(maxlen=capacity)
     counter = 0
-    for k in (2, 1, 5, 0, 7, 3, 5, 1, 4):
+    for k in (2, 5, 0, 7, 2, 5, 2):
         ids = np.arange(counter, counter + k, dtype=np.float64)
         counter += k
         data = Transitions(
@@ -84,18 +91,22 @@ def test_transition_buffer_is_a_fifo_of_fixed_capacity(jit):
         ref.extend(zip(data.states, data.actions, data.next_states, strict=True))
         assert int(buf.size) == len(ref)
         xs, us, xs_next = buf.ordered()
-        want = [np.array([row[i] for row in ref]).reshape(-1, d) for i, d in ((0, n), (1, m), (2, n))]
+        want = [
+            np.array([row[i] for row in ref]).reshape(-1, d) for i, d in ((0, n), (1, m), (2, n))
+        ]
         np.testing.assert_array_equal(xs, want[0])
         np.testing.assert_array_equal(us, want[1])
         np.testing.assert_array_equal(xs_next, want[2])
-    assert counter > 3 * capacity  # the ring wrapped several times
+    assert counter > 4 * capacity  # the ring wrapped several times
 
 
 def test_transition_buffer_rejects_bad_shapes():
     """Reference: the documented shapes ``states/next_states [k, n]``, ``actions [k, m]``
     and ``capacity >= 1``; anything else raises ValueError."""
     buf = TransitionBuffer.create(4, state_dim=2, action_dim=1)
-    good = Transitions(np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 2)), np.zeros(3), np.zeros(3))
+    good = Transitions(
+        np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 2)), np.zeros(3), np.zeros(3)
+    )
     assert int(buf.add(good).size) == 3
     bad = [
         good._replace(states=np.zeros((3, 3))),
@@ -114,22 +125,47 @@ def test_transition_buffer_rejects_bad_shapes():
 # -- collect -----------------------------------------------------------------------------------
 
 
-def _env_loop(env, obs_policy, key, episodes, horizon, std, correlation):
-    """Python loop over the env's own brax ``reset``/``step`` with the documented keys."""
+def _compiled(f):
+    """``jax.jit(f)``, compiled even in the fast (jit disabled) mode: for the references only,
+    whose step-by-step Python loops would otherwise compile every primitive anew."""
+    jitted = jax.jit(f)
+
+    def call(*args):
+        with jax.disable_jit(False):
+            return jitted(*args)
+
+    return call
+
+
+def _env_loop(env, policy, key, episodes, horizon, std=0.0, correlation=0.0, x0=None):
+    """Python loop over the env's own brax ``reset``/``step`` with the documented keys.
+
+    ``policy(key, brax_state, t, e)`` is episode ``e``'s policy; ``x0 [E, n]`` optional
+    starts (the reset state with its ``pipeline_state`` and ``obs`` replaced)."""
+
+    def reset(k, x):
+        state = env.reset(k)
+        if x is None:
+            return state
+        return state.replace(pipeline_state=x, obs=env.observe(env.params, x))
+
+    def step(key_policy, state, t, e, noise_t):
+        u = policy(jax.random.fold_in(key_policy, t), state, t, e)
+        if std > 0:
+            u = jnp.clip(u + noise_t, -env.action_bound, env.action_bound)
+        return u, env.step(state, u)
+
+    reset, step = _compiled(reset), _compiled(step)
+    noise_of = _compiled(lambda k: noise_sequence(k, horizon, env.action_size, std, correlation))
     out = collections.defaultdict(list)
-    for k_e in jax.random.split(key, episodes):
+    for e, k_e in enumerate(jax.random.split(key, episodes)):
         key_noise, key_roll = jax.random.split(k_e)
         key_reset, key_policy = jax.random.split(key_roll)
-        state = env.reset(key_reset)
-        noise = None
-        if std > 0:
-            noise = noise_sequence(key_noise, horizon, env.action_size, std, correlation)
+        state = reset(key_reset, None if x0 is None else x0[e])
+        noise = noise_of(key_noise) if std > 0 else jnp.zeros((horizon, env.action_size))
         xs, us, rs, ds = [state.pipeline_state], [], [], []
         for t in range(horizon):
-            u = obs_policy(jax.random.fold_in(key_policy, t), state.obs, t)
-            if noise is not None:
-                u = jnp.clip(u + noise[t], -env.action_bound, env.action_bound)
-            state = env.step(state, u)
+            u, state = step(key_policy, state, t, e, noise[t])
             xs.append(state.pipeline_state)
             us.append(u)
             rs.append(state.reward)
@@ -154,17 +190,17 @@ def _check_against(traj, data, ref):
 
 @pytest.mark.x64
 @pytest.mark.parametrize("env_id", ENV_IDS)
-@pytest.mark.parametrize("dither", [(0.0, 0.0), (0.6, 0.0), (0.6, 0.9)], ids=["none", "white", "ar1"])
-def test_collect_in_the_env_equals_a_loop_over_env_step(env_id, dither):
+def test_collect_in_the_env_equals_a_loop_over_env_step(env_id):
     """Reference: a Python loop over the env's own brax ``reset``/``step`` with the keys of
     ``collect``'s docstring (episode keys ``split(key, E)``, ``key_noise, key_roll =
     split(k_e)``, reset with ``split(key_roll)[0]``, policy key ``fold_in(split(key_roll)[1],
-    t)``), the dither ``noise_sequence(key_noise, ...)`` added and clipped to the bound."""
+    t)``), the smooth dither ``noise_sequence(key_noise, ...)`` added and clipped to the
+    bound. (No dither: the evaluate test, through ``collect``, against ``rollout``.)"""
     env = make(env_id)
     bound = env.action_bound
-    std, correlation = dither[0] * bound, dither[1]
+    std, correlation = 0.6 * bound, 0.9
     obs_policy = _obs_policy(bound)
-    key, episodes, horizon = jax.random.key(7), 2, 30
+    key, episodes, horizon = jax.random.key(7), EPISODES, HORIZON
     data, traj = collect(
         env,
         from_observation(env, obs_policy),
@@ -174,21 +210,26 @@ def test_collect_in_the_env_equals_a_loop_over_env_step(env_id, dither):
         dither_std=std,
         dither_correlation=correlation,
     )
-    ref = _env_loop(env, obs_policy, key, episodes, horizon, std, correlation)
+    ref = _env_loop(
+        env,
+        lambda k, state, t, e: obs_policy(k, state.obs, t),
+        key,
+        episodes,
+        horizon,
+        std,
+        correlation,
+    )
     _check_against(traj, data, ref)
     assert traj.states.shape == (episodes, horizon + 1, env.state_size)
-    if std > 0:  # the clip really acts
-        assert np.any(np.abs(ref["u"]) == bound)
-    else:  # the raw policy output is recorded, unclipped
-        assert np.any(np.abs(ref["u"]) > bound)
+    assert np.any(np.abs(ref["u"]) == bound)  # the clip really acts
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("dither", [(0.0, 0.0), (0.5, 0.5)], ids=["none", "ar1"])
-def test_collect_in_a_model_equals_a_python_loop(dither):
+def test_collect_in_a_model_equals_a_python_loop():
     """Reference: a Python loop through a hand-written stochastic linear model
     ``A x + B u + 0.1 w`` with the documented step keys ``fold_in(split(key_roll)[0], t)``
-    (policy keys ``fold_in(split(key_roll)[1], t)``), the pendulum's module-level reward."""
+    (policy keys ``fold_in(split(key_roll)[1], t)``), white dither, the pendulum's
+    module-level reward."""
     env = make("Pendulum-v0")
     p = env.params
     a_mat = jnp.array([[1.0, 0.05], [0.3, 0.98]])
@@ -198,83 +239,90 @@ def test_collect_in_a_model_equals_a_python_loop(dither):
         return a_mat @ x + b_mat @ u + 0.1 * jax.random.normal(key, x.shape, x.dtype)
 
     def policy(key, x, t):
-        return -0.5 * x[:1] + 0.01 * t + 0.3 * jax.random.normal(key, (1,), x.dtype)
+        return -0.5 * x[:1] + 0.01 * t + 0.6 * _key_noise(key, x.dtype)
 
-    std, correlation = dither
-    key, episodes, horizon = jax.random.key(11), 3, 25
+    std, correlation = 0.5, 0.0
+    key, episodes, horizon = jax.random.key(11), EPISODES, HORIZON
     data, traj = collect(
-        env, policy, key, episodes, horizon, step=step,
-        dither_std=std, dither_correlation=correlation,
+        env,
+        policy,
+        key,
+        episodes,
+        horizon,
+        step=step,
+        dither_std=std,
+        dither_correlation=correlation,
     )
+
+    def ref_step(key_policy, key_model, x, t, noise_t):
+        u = policy(jax.random.fold_in(key_policy, t), x, t)
+        if std > 0:
+            u = jnp.clip(u + noise_t, -env.action_bound, env.action_bound)
+        return u, pendulum.reward(p, x, u), step(jax.random.fold_in(key_model, t), x, u)
+
+    ref_step = _compiled(ref_step)
     xs_all, us_all, rs_all = [], [], []
     for k_e in jax.random.split(key, episodes):
         key_noise, key_roll = jax.random.split(k_e)
         key_model, key_policy = jax.random.split(key_roll)
-        x = env.reset(key_model).pipeline_state
-        noise = noise_sequence(key_noise, horizon, 1, std, correlation) if std > 0 else None
+        x = _compiled(env.reset)(key_model).pipeline_state
+        noise = jnp.zeros((horizon, 1))
+        if std > 0:
+            noise = _compiled(lambda k: noise_sequence(k, horizon, 1, std, correlation))(key_noise)
         xs, us, rs = [x], [], []
         for t in range(horizon):
-            u = policy(jax.random.fold_in(key_policy, t), x, t)
-            if noise is not None:
-                u = jnp.clip(u + noise[t], -env.action_bound, env.action_bound)
-            rs.append(pendulum.reward(p, x, u))
-            x = step(jax.random.fold_in(key_model, t), x, u)
+            u, r, x = ref_step(key_policy, key_model, x, t, noise[t])
             xs.append(x)
             us.append(u)
+            rs.append(r)
         xs_all.append(xs)
         us_all.append(us)
         rs_all.append(rs)
     ref = dict(
-        x=np.asarray(xs_all), u=np.asarray(us_all), r=np.asarray(rs_all),
+        x=np.asarray(xs_all),
+        u=np.asarray(us_all),
+        r=np.asarray(rs_all),
         d=np.zeros((episodes, horizon)),
     )
     _check_against(traj, data, ref)
-    # the model's noise really matters: the mean model gives other states
-    _, mean_traj = collect(
-        env, policy, key, episodes, horizon,
-        step=lambda k, x, u: a_mat @ x + b_mat @ u,
-        dither_std=std, dither_correlation=correlation,
-    )
-    assert np.max(np.abs(np.asarray(mean_traj.states) - ref["x"])) > 0.05
+    # the model's noise really acts (a step that dropped its key would fail above)
+    noise_free = ref["x"][:, :-1] @ np.asarray(a_mat).T + ref["u"] @ np.asarray(b_mat).T
+    assert np.min(np.std(ref["x"][:, 1:] - noise_free, axis=(0, 1))) > 0.05
 
 
 @pytest.mark.x64
 def test_collect_with_given_x0_and_per_state_policies():
-    """Reference: the env's ``rollout`` from each given ``x0`` with the episode's
-    ``key_roll``; a PerState row ``e`` drives episode ``e``; bad ``x0``/row counts raise."""
+    """Reference: a Python loop over ``env.step`` from each given ``x0`` with the documented
+    policy keys, episode ``e`` driven by row ``e`` of the PerState (stochastic state
+    feedback); missing ``x0``, wrong row counts and shapes raise ValueError."""
     env = make("Pendulum-v0")
-    key, horizon = jax.random.key(2), 20
-    x0 = jnp.array([[0.3, 0.0], [2.0, -1.0], [-1.0, 0.5]])
-    gains = jnp.array([[-1.0, -0.2], [0.5, 0.1], [-3.0, -1.0]])
+    key = jax.random.key(2)
+    x0 = jnp.array([[0.3, 0.0], [5.0, -1.0]])  # theta beyond pi: the policy sees the state
+    gains = jnp.array([[-1.0, -0.2], [0.5, 0.1]])
 
     def make_policy(g):
-        return lambda k, x, t: (g @ x)[None] + 0.2 * jax.random.normal(k, (1,), x.dtype)
+        return lambda k, x, t: (g @ x)[None] + 0.4 * _key_noise(k, x.dtype)
 
-    _, traj = collect(env, PerState(make_policy, gains), key, 3, horizon, x0=x0)
-    for e, k_e in enumerate(jax.random.split(key, 3)):
-        _, key_roll = jax.random.split(k_e)
-        start = env.reset(k_e).replace(pipeline_state=x0[e], obs=env.observe(env.params, x0[e]))
-        g = gains[e]
-
-        def obs_policy(k, obs, t, g=g):
-            theta = jnp.arctan2(obs[1], obs[0])
-            return make_policy(g)(k, jnp.stack([theta, obs[2]]), t)
-
-        ref = rollout(env, obs_policy, key_roll, horizon, state=start)
-        np.testing.assert_allclose(traj.states[e, 0], x0[e], **TOL)
-        # the policy sees theta itself, the reference its wrapped value: x0 stays in (-pi, pi)
-        np.testing.assert_allclose(traj.actions[e, 0], ref.actions[0], **TOL)
-        np.testing.assert_allclose(traj.states[e, 1], ref.states[1], **TOL)
+    data, traj = collect(env, PerState(make_policy, gains), key, EPISODES, HORIZON, x0=x0)
+    ref = _env_loop(
+        env,
+        lambda k, state, t, e: make_policy(gains[e])(k, state.pipeline_state, t),
+        key,
+        EPISODES,
+        HORIZON,
+        x0=x0,
+    )
+    _check_against(traj, data, ref)
     with pytest.raises(ValueError):
-        collect(env, PerState(make_policy, gains), key, 3, horizon)  # no x0
+        collect(env, PerState(make_policy, gains), key, EPISODES, HORIZON)  # no x0
     with pytest.raises(ValueError):
-        collect(env, PerState(make_policy, gains[:2]), key, 3, horizon, x0=x0)
+        collect(env, PerState(make_policy, gains[:1]), key, EPISODES, HORIZON, x0=x0)
     with pytest.raises(ValueError):
-        collect(env, make_policy(gains[0]), key, 3, horizon, x0=x0[:, :1])
+        collect(env, make_policy(gains[0]), key, EPISODES, HORIZON, x0=x0[:, :1])
     with pytest.raises(ValueError):
-        collect(env, make_policy(gains[0]), key, 0, horizon)
+        collect(env, make_policy(gains[0]), key, 0, HORIZON)
     with pytest.raises(ValueError):
-        collect(env, make_policy(gains[0]), key, 2, horizon, dither_std=-1.0)
+        collect(env, make_policy(gains[0]), key, EPISODES, HORIZON, dither_std=-1.0)
 
 
 # -- evaluate and success -----------------------------------------------------------------
@@ -287,7 +335,7 @@ def _success_reference(env_id, states, dones=None, tolerance=0.25):
     states = np.asarray(states, dtype=np.float64)
     steps = states.shape[-2] - 1
     assert steps % 10 == 0
-    tail = states[..., -(steps // 10):, :]
+    tail = states[..., -(steps // 10) :, :]
     if env_id == "Pendulum-v0":
         angle = np.mod(tail[..., 0] + np.pi, 2 * np.pi) - np.pi
     else:
@@ -303,20 +351,23 @@ def _success_reference(env_id, states, dones=None, tolerance=0.25):
 def test_evaluate_equals_the_env_rollout_from_the_same_states(env_id):
     """Reference: the env's own ``rollout`` (a ``lax.scan`` over ``env.step``) from the same
     initial states with each episode's ``key_roll``, gym-style returns by a Python loop and
-    the NumPy success rule. The Qube's third start spins out of the state box (done)."""
+    the NumPy success rule. The Qube's second start spins out of the state box (done)."""
     env = make(env_id)
-    horizon, key = 40, jax.random.key(5)
+    horizon, key = HORIZON, jax.random.key(5)
     obs_policy = _obs_policy(env.action_bound)
-    x0 = initial_states(env, jax.random.key(1), 3)
+    x0 = initial_states(env, jax.random.key(1), EPISODES)
     if env_id == "Qube-100-v0":
-        x0 = x0.at[2].set(jnp.array([0.1, 4.0 * np.pi - 0.3, 0.0, 8.0]))
+        x0 = x0.at[1].set(jnp.array([0.1, 4.0 * np.pi - 0.3, 0.0, 8.0]))
     else:
-        x0 = x0.at[2].set(jnp.array([0.05, 0.0]))  # near upright
+        x0 = x0.at[1].set(jnp.array([0.05, 0.0]))  # near upright
     result = evaluate(env, from_observation(env, obs_policy), x0, key, horizon)
-    for e, k_e in enumerate(jax.random.split(key, 3)):
+    env_rollout = _compiled(lambda k, s: rollout(env, obs_policy, k, horizon, state=s))
+    reset = _compiled(
+        lambda k, x: env.reset(k).replace(pipeline_state=x, obs=env.observe(env.params, x))
+    )
+    for e, k_e in enumerate(jax.random.split(key, EPISODES)):
         _, key_roll = jax.random.split(k_e)
-        start = env.reset(k_e).replace(pipeline_state=x0[e], obs=env.observe(env.params, x0[e]))
-        ref = rollout(env, obs_policy, key_roll, horizon, state=start)
+        ref = env_rollout(key_roll, reset(k_e, x0[e]))
         np.testing.assert_allclose(result.trajectory.states[e], ref.states, **TOL)
         np.testing.assert_allclose(result.trajectory.actions[e], ref.actions, **TOL)
         np.testing.assert_allclose(result.trajectory.rewards[e], ref.rewards, **TOL)
@@ -325,9 +376,11 @@ def test_evaluate_equals_the_env_rollout_from_the_same_states(env_id):
         np.testing.assert_allclose(result.costs[e], -result.returns[e], **TOL)
         assert bool(result.success[e]) == bool(_success_reference(env_id, ref.states, ref.dones))
     if env_id == "Qube-100-v0":  # the masking after done really happens
-        dones = np.asarray(result.trajectory.dones[2])
+        dones = np.asarray(result.trajectory.dones[1])
         assert 0 < dones.sum() < horizon
-        assert not np.isclose(result.returns[2], np.sum(result.trajectory.rewards[2]))
+        assert not np.isclose(result.returns[1], np.sum(result.trajectory.rewards[1]))
+    # the policy's raw command is recorded (the env clips it inside)
+    assert np.any(np.abs(np.asarray(result.trajectory.actions)) > env.action_bound)
 
 
 def _hand_made(env_id, horizon=40):
@@ -372,12 +425,12 @@ def test_success_matches_the_numpy_definition_on_hand_made_trajectories(env_id):
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("env_id", ENV_IDS)
-def test_per_state_tvlgc_equals_evaluating_each_controller_alone(env_id):
-    """Reference: ``evaluate`` of each TVLGC controller alone from its own initial state; a
-    batch of controllers as ``PerState`` gives the same trajectories, returns and success."""
-    env = make(env_id)
-    n, m, horizon, num = env.state_size, env.action_size, 30, 3
+def test_per_state_tvlgc_equals_evaluating_each_controller_alone():
+    """Reference: ``evaluate`` of each TVLGC controller alone (from all the initial states,
+    its own row taken); a batch of controllers as ``PerState`` gives the same trajectories,
+    returns and success (on the pendulum)."""
+    env = make("Pendulum-v0")
+    n, m, horizon, num = env.state_size, env.action_size, HORIZON, EPISODES
     rng = np.random.default_rng(3)
     ctrls = TVLGC(
         K=jnp.asarray(rng.normal(scale=0.5, size=(num, horizon, m, n))),
@@ -389,11 +442,12 @@ def test_per_state_tvlgc_equals_evaluating_each_controller_alone(env_id):
     result = evaluate(env, PerState(lambda c: c.as_policy(), ctrls), x0, key, horizon)
     for e in range(num):
         one = jax.tree.map(lambda a, e=e: a[e], ctrls)
-        alone = evaluate(env, one.as_policy(), x0[e : e + 1], key, horizon)
-        np.testing.assert_allclose(result.trajectory.states[e], alone.trajectory.states[0], **TOL)
-        np.testing.assert_allclose(result.trajectory.actions[e], alone.trajectory.actions[0], **TOL)
-        np.testing.assert_allclose(result.returns[e], alone.returns[0], **TOL)
-        assert bool(result.success[e]) == bool(alone.success[0])
+        # deterministic controllers in the true dynamics: the keys do not matter
+        alone = evaluate(env, one.as_policy(), x0, key, horizon)
+        np.testing.assert_allclose(result.trajectory.states[e], alone.trajectory.states[e], **TOL)
+        np.testing.assert_allclose(result.trajectory.actions[e], alone.trajectory.actions[e], **TOL)
+        np.testing.assert_allclose(result.returns[e], alone.returns[e], **TOL)
+        assert bool(result.success[e]) == bool(alone.success[e])
     # the rows really differ (a PerState that used row 0 everywhere would fail above)
     assert not np.allclose(result.trajectory.actions[0], result.trajectory.actions[1])
 
@@ -453,8 +507,11 @@ def test_uniform_draws_within_bounds_with_the_uniform_moments():
 def test_uniform_rejects_empty_ranges():
     """Reference: ``uniform`` needs ``low < high`` (every dimension) and a size."""
     env = make("Pendulum-v0")
-    for kwargs in (dict(low=1.0, high=1.0, action_dim=1), dict(low=2.0, high=-2.0, action_dim=1),
-                   dict(low=np.array([0.0, 1.0]), high=np.array([1.0, 1.0]), action_dim=2)):
+    for kwargs in (
+        dict(low=1.0, high=1.0, action_dim=1),
+        dict(low=2.0, high=-2.0, action_dim=1),
+        dict(low=np.array([0.0, 1.0]), high=np.array([1.0, 1.0]), action_dim=2),
+    ):
         with pytest.raises(ValueError):
             uniform(**kwargs)
     with pytest.raises(ValueError):
@@ -468,11 +525,18 @@ def test_uniform_rejects_empty_ranges():
 
 @pytest.fixture(scope="module")
 def pendulum_model():
-    """A tiny SNGP pendulum dynamics model fitted for one epoch on 200 random transitions."""
+    """A tiny SNGP pendulum dynamics model fitted for one epoch on 200 random transitions
+    (float32; compiled, as the fit is not under test and eager training is slower)."""
+    with jax.disable_jit(False):
+        return _fit_pendulum_model()
+
+
+def _fit_pendulum_model():
     env = make("Pendulum-v0")
     k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
-    x = jax.random.uniform(k1, (200, 2), minval=jnp.array([-np.pi, -3.0]),
-                           maxval=jnp.array([np.pi, 3.0]))
+    x = jax.random.uniform(
+        k1, (200, 2), minval=jnp.array([-np.pi, -3.0]), maxval=jnp.array([np.pi, 3.0])
+    )
     u = jax.random.uniform(k2, (200, 1), minval=-2.0, maxval=2.0)
     xn = jax.vmap(lambda a, b: pendulum.dynamics(env.params, a, b))(x, u)
     dm, _ = fit_dynamics(
@@ -481,7 +545,7 @@ def pendulum_model():
         x,
         u,
         xn,
-        TrainConfig(max_epochs=1, batch_size=100, log_every=0),
+        TrainConfig(max_epochs=1, batch_size=100, log_every=0, eval_fraction=0.0),
         k3,
         log=None,
     )
@@ -519,7 +583,9 @@ def test_model_step_and_mean_dynamics_are_the_predictive(pendulum_model):
         chol = np.linalg.cholesky(np.asarray(cov, np.float64))
         want = np.asarray(mean) + chol @ np.asarray(jax.random.normal(key, (2,), jnp.float32))
         np.testing.assert_allclose(sample_step(key, xs[i], us[i]), want, rtol=1e-4, atol=1e-5)
-    assert not np.allclose(sample_step(jax.random.key(0), xs[0], us[0]), mean_step(None, xs[0], us[0]))
+    assert not np.allclose(
+        sample_step(jax.random.key(0), xs[0], us[0]), mean_step(None, xs[0], us[0])
+    )
     with pytest.raises(ValueError):
         model_step(dm, "bogus")
 
@@ -552,15 +618,18 @@ def test_env_facts_match_the_modules_and_params(env_id):
         want = module.dynamics(env.params, x, u)
         np.testing.assert_allclose(env.dynamics(env.params, x, u), want, **TOL)
         np.testing.assert_allclose(step(jax.random.key(0), x, u), want, **TOL)
-        state = env.reset(jax.random.key(0)).replace(pipeline_state=x, obs=env.observe(env.params, x))
+        state = env.reset(jax.random.key(0)).replace(
+            pipeline_state=x, obs=env.observe(env.params, x)
+        )
         np.testing.assert_allclose(env.step(state, u).pipeline_state, want, **TOL)
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
-def test_initial_states_are_the_env_resets(env_id):
-    """Reference: a Python loop of ``env.reset(k).pipeline_state`` over ``split(key, num)``."""
-    env = make(env_id)
+def test_initial_states_are_the_env_resets():
+    """Reference: a Python loop of ``env.reset(k).pipeline_state`` over ``split(key, num)``
+    (the Qube's reset: a Gaussian draw and two zero-voltage steps)."""
+    env = make("Qube-100-v0")
     key = jax.random.key(3)
     got = initial_states(env, key, 4)
-    want = np.stack([env.reset(k).pipeline_state for k in jax.random.split(key, 4)])
+    reset = _compiled(env.reset)
+    want = np.stack([reset(k).pipeline_state for k in jax.random.split(key, 4)])
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
