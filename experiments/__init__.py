@@ -8,6 +8,7 @@ from experiments import (  # noqa: F401  (importing registers them)
     envs_demo,
     evaluation,
     i2c_pendulum,
+    mbrl_pendulum,
     mm_pendulum,
     qube_chapter4,
     sac_experiments,

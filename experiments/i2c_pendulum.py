@@ -34,7 +34,7 @@ import numpy as np
 
 from experiments.core import RunContext, check_finite, option, register
 
-__all__ = ["I2CPendulumConfig", "run"]
+__all__ = ["I2CPendulumConfig", "plot_model_vs_env", "run", "save_controllers"]
 
 ORIGINAL_MEAN_ENV_COST = 138.52  # original-implementation.md §6, same 10-state protocol
 # On a learned model I2C plans this many steps past the evaluated episode: a plan that ends
@@ -84,6 +84,9 @@ class I2CPendulumConfig:
     )
     compare: bool = option(True, "with --dynamics sngp: also plan on the true dynamics")
     episode: int = option(200, "steps of the closed-loop evaluation in the true environment")
+    replan_every: int = option(
+        0, "receding horizon: re-plan from the reached state every K steps (0: plan once)"
+    )
 
     def validate(self) -> None:
         for key in ("initial_states", "max_iterations", "cost_order", "episode"):
@@ -91,6 +94,11 @@ class I2CPendulumConfig:
                 raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
         if self.horizon < 0:
             raise ValueError(f"--horizon must be >= 0 (0: automatic), got {self.horizon}")
+        if self.replan_every < 0 or (self.replan_every and self.episode % self.replan_every):
+            raise ValueError(
+                f"--replan_every must be 0 or divide --episode ({self.episode}), got "
+                f"{self.replan_every}"
+            )
         if self.threshold < 0:
             raise ValueError(f"--threshold must be >= 0, got {self.threshold}")
         if self.alpha <= 0:
@@ -167,7 +175,33 @@ def _plot_rollouts(states: np.ndarray, actions: np.ndarray, dt: float, bound: fl
     return fig
 
 
-def _plot_model_vs_env(model_traj, env_traj, dt: float):
+def save_controllers(path, result, x0, env_cost) -> None:
+    """Write the closed-loop TVLGCs of an I2C ``result``, their ``x0``, the smoothed state
+    marginals (for the mixture) and ``env_cost`` atomically as ``evaluate`` reads them."""
+    import jax
+
+    from jmbrl.utils.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    ctrl = jax.tree.map(np.asarray, result.controller)
+    n = ctrl.K.shape[-1]
+    bounds = {k: v for k, v in (("low", ctrl.low), ("high", ctrl.high)) if v is not None}
+    np.savez(
+        buf,
+        K=ctrl.K,
+        k=ctrl.k,
+        cov=ctrl.cov,
+        **bounds,
+        x0=np.asarray(x0),
+        state_mean=np.asarray(result.posterior.mean[..., :n]),
+        state_cov=np.asarray(result.posterior.cov[..., :n, :n]),
+        env_cost=np.asarray(env_cost),
+        env_id=np.asarray("Pendulum-v0"),
+    )
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_model_vs_env(model_traj, env_traj, dt: float):
     """Each controller's roll-out in the model (left) and in the true env (right): the angle
     from upright and the action (thesis Figs. 5.9-5.12)."""
     import matplotlib.pyplot as plt
@@ -246,9 +280,8 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
     from experiments.pendulum_common import initial_states, pendulum_problem
     from jmbrl.control import I2CConfig
     from jmbrl.envs import make
-    from jmbrl.loop import PerState, evaluate, mean_dynamics, model_step
+    from jmbrl.loop import Evaluation, PerState, evaluate, mean_dynamics, model_step
     from jmbrl.models.dynamics import as_stochastic_dynamics
-    from jmbrl.utils.io import atomic_write_bytes
 
     p, true_problem = pendulum_problem()
     env = make("Pendulum-v0")
@@ -287,7 +320,26 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         )
         return jax.tree.map(np.asarray, ev)
 
+    def receding(prob, label):
+        from jmbrl.loop.mpc import make_receding_horizon
+
+        t0 = time.perf_counter()
+        run_mpc = jax.jit(
+            make_receding_horizon(prob, i2c_config, env, config.episode, config.replan_every)
+        )
+        out = jax.tree.map(np.asarray, run_mpc(x0))
+        ctx.log(
+            f"  receding horizon on {label}, re-planned every {config.replan_every} steps: "
+            f"{time.perf_counter() - t0:.1f} s, plans converged {int(out.converged.sum())}/"
+            f"{out.converged.size}, env cost {-out.returns.mean():.2f}, upright "
+            f"{int(out.success.sum())}/{out.success.size}"
+        )
+        return Evaluation(out.returns, out.success, out.trajectory), out
+
     ev = in_env(result)
+    mpc = None
+    if config.replan_every:
+        ev, mpc = receding(problem, where)
     env_cost, states, actions = ev.costs, ev.trajectory.states, ev.trajectory.actions
     check_finite("environment roll-outs", states)
     upright = ev.success
@@ -304,6 +356,7 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         "posterior_cost": hist["posterior_cost"][last, cols],
         "iterations": iterations,
         "converged": np.asarray(result.converged),
+        "replan_every": config.replan_every,
         "upright": upright,
         "n_upright": int(upright.sum()),
         "max_abs_action": float(np.abs(actions).max()),
@@ -334,12 +387,14 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         metrics["mean_model_cost"] = float(in_model.costs.mean())
         ctx.log(f"  the same controllers in the model: mean cost {in_model.costs.mean():.2f}")
         ctx.save_figure(
-            _plot_model_vs_env(in_model.trajectory, ev.trajectory, float(p.dt)),
+            plot_model_vs_env(in_model.trajectory, ev.trajectory, float(p.dt)),
             "model_vs_env.png",
         )
         if config.compare:
             ref, _, _ = _solve(true_problem, i2c_config, x0, ctx, "the true dynamics")
             ref_ev = in_env(ref)
+            if config.replan_every:
+                ref_ev, _ = receding(true_problem, "the true dynamics")
             metrics["true_dynamics_env_cost"] = ref_ev.costs
             metrics["mean_true_dynamics_env_cost"] = float(ref_ev.costs.mean())
             metrics["true_dynamics_upright"] = ref_ev.success
@@ -349,23 +404,10 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
                 f"{int(ref_ev.success.sum())}/{ref_ev.success.size}; model-based / true "
                 f"{metrics['cost_ratio']:.3f}"
             )
+    if mpc is not None:
+        metrics["replan_converged"] = mpc.converged
+        metrics["replan_iterations"] = mpc.iterations
     ctx.save_figure(_plot_metrics(hist, iterations), "i2c_metrics.png")
     ctx.save_figure(_plot_rollouts(states, actions, float(p.dt), bound), "i2c_rollouts.png")
-    buf = io.BytesIO()
-    ctrl = jax.tree.map(np.asarray, result.controller)
-    n = ctrl.K.shape[-1]
-    bounds = {k: v for k, v in (("low", ctrl.low), ("high", ctrl.high)) if v is not None}
-    np.savez(
-        buf,
-        K=ctrl.K,
-        k=ctrl.k,
-        cov=ctrl.cov,
-        **bounds,
-        x0=np.asarray(x0),
-        state_mean=np.asarray(result.posterior.mean[..., :n]),
-        state_cov=np.asarray(result.posterior.cov[..., :n, :n]),
-        env_cost=env_cost,
-        env_id=np.asarray("Pendulum-v0"),
-    )
-    atomic_write_bytes(ctx.out_dir / "controllers.npz", buf.getvalue())
+    save_controllers(ctx.out_dir / "controllers.npz", result, x0, env_cost)
     return metrics

@@ -151,41 +151,60 @@ class SNGPDynamicsConfig:
         "roll-out policy: smooth random actions, uniform random actions, a stored policy "
         "(--policy PATH) + dither, the hand-written swing-up + dither, the swing-up alone",
     )
-    starts: Literal["env", "spread"] = option(
-        "spread", "initial states: the env's reset, or spread over angle and velocity"
+    starts: Literal["auto", "env", "spread"] = option(
+        "auto",
+        "initial states: the env's reset, or spread over angle and velocity (auto: spread for "
+        "the pendulum's noise/random data, else the env's)",
     )
-    noise_std: float = option(1.5, "--data noise: std of the smooth actions (clipped)")
+    noise_std: float = option(2.0, "--data noise: std of the smooth actions (then clipped)")
     noise_correlation: float = option(0.9, "--data noise: AR(1) correlation of the actions")
     policy: str = option("", "--data policy: the stored policy (a directory, or .npz)")
     policy_kind: Literal["sngp", "sac", "tvlgc", "mixture"] = option(
         "sngp", "--data policy: the kind of the stored policy"
     )
-    num_rollouts: int = option(50, "training roll-outs (thesis: 50)")
+    num_rollouts: int = option(0, "training roll-outs (0: pendulum 100, Qube 50 as the thesis)")
     eval_rollouts: int = option(12, "evaluation roll-outs (thesis: 12)")
-    horizon: int = option(0, "steps per roll-out (0: the env's horizon)")
+    horizon: int = option(0, "steps per roll-out (0: pendulum 50, Qube the env's horizon)")
     dither_std: float = option(0.5, "std of the Gaussian action dither (action units)")
     model: Literal["sngp", "neural-linear", "mlp"] = option("sngp", "model family")
-    layers: int = option(0, "hidden layers (0: thesis default, 5 pendulum / 2 Qube)")
-    hidden: int = option(128, "width of the hidden layers")
-    num_features: int = option(256, "random Fourier features")
-    epochs: int = option(300, "maximum epochs")
-    batch_size: int = option(2000, "minibatch size")
+    layers: int = option(0, "hidden layers (0: 2; the thesis used 5 for the pendulum)")
+    hidden: int = option(0, "width of the hidden layers (0: pendulum 64, Qube 128)")
+    num_features: int = option(0, "random Fourier features (0: pendulum 128, Qube 256)")
+    epochs: int = option(0, "maximum epochs (0: pendulum 100, Qube 300)")
+    batch_size: int = option(0, "minibatch size (0: pendulum 256, Qube 2000)")
     learning_rate: float = option(1e-3, "Adam step size")
     stop_loss: float = option(-10.0, "stop when train and eval loss per point are below it")
 
+    def resolved(self) -> SNGPDynamicsConfig:
+        """The config with every automatic (0 / auto) value replaced by the env's default:
+        for the pendulum the settings that make I2C on the model work (BENCHMARKS.md, "I2C on
+        a learned model"), for the Qube the thesis's."""
+        pend = self.env == "pendulum"
+        auto = {
+            "num_rollouts": 100 if pend else 50,
+            "horizon": 50 if pend else 0,
+            "layers": 2,
+            "hidden": 64 if pend else 128,
+            "num_features": 128 if pend else 256,
+            "epochs": 100 if pend else 300,
+            "batch_size": 256 if pend else 2000,
+        }
+        changes = {k: v for k, v in auto.items() if getattr(self, k) == 0}
+        if self.starts == "auto":
+            spread = pend and self.data in ("noise", "random")
+            changes["starts"] = "spread" if spread else "env"
+        return dataclasses.replace(self, **changes)
+
     def validate(self) -> None:
-        for key in (
-            "num_rollouts",
-            "eval_rollouts",
-            "hidden",
-            "num_features",
-            "epochs",
-            "batch_size",
-        ):
-            if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
-        if self.horizon < 0 or self.layers < 0:
-            raise ValueError("--horizon and --layers must be >= 0")
+        if self.eval_rollouts < 1:
+            raise ValueError(f"--eval_rollouts must be >= 1, got {self.eval_rollouts}")
+        for key in ("num_rollouts", "horizon", "layers", "hidden", "num_features", "epochs"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"--{key} must be >= 0 (0: the env's default)")
+        if self.batch_size < 0:
+            raise ValueError(
+                f"--batch_size must be >= 0 (0: the env's default), got {self.batch_size}"
+            )
         if self.dither_std < 0:
             raise ValueError(f"--dither_std must be >= 0, got {self.dither_std}")
         if self.noise_std <= 0:
@@ -298,6 +317,8 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
 
     from jmbrl.envs import make
     from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
+
+    config = config.resolved()
     from jmbrl.models.train import TrainConfig
 
     env_id = "Pendulum-v0" if config.env == "pendulum" else "Qube-500-v0"
@@ -318,7 +339,7 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     xs_next = train.states[:, 1:].reshape(-1, n)
 
     spec = DynamicsSpec(angle_dims=env.angle_dims, action_bound=float(bound))
-    layers = config.layers or (5 if config.env == "pendulum" else 2)
+    layers = config.layers
     model = _make_model(config.model, n, (config.hidden,) * layers, config.num_features)
     train_config = TrainConfig(
         learning_rate=config.learning_rate,
@@ -366,6 +387,7 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
         "epochs": result.epochs,
         "train_s": result.train_s,
         "num_transitions": int(xs.shape[0]),
+        "settings": dataclasses.asdict(config),
     }
     ctx.log(
         f"one-step RMSE {np.round(eval_rmse, 4).tolist()}, ±2σ coverage {coverage:.1%}, "
