@@ -141,6 +141,22 @@ def _load_state(path: Path):
         raise ConfigError(f"{path} is not a readable mbrl-pendulum state: {err}") from None
 
 
+def _check_resume_config(run_dir: Path, config: MBRLPendulumConfig) -> None:
+    """The resumed run must have the same settings (``iterations`` and ``budget`` may grow)."""
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())["config"]
+    except (OSError, KeyError, ValueError) as err:
+        raise ConfigError(f"--resume {run_dir}: cannot read its config.json: {err}") from None
+    now = dataclasses.asdict(config)
+    free = {"resume", "iterations", "budget"}
+    differ = sorted(k for k in now if k not in free and saved.get(k) != now[k])
+    if differ:
+        raise ConfigError(
+            f"--resume {run_dir} ran with other settings: "
+            + ", ".join(f"--{k} {saved.get(k)} (now {now[k]})" for k in differ)
+        )
+
+
 def _learning_curve(history: list):
     import matplotlib.pyplot as plt
 
@@ -237,6 +253,7 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
     ctx.log(f"mbrl-pendulum: reference (I2C on the true dynamics) cost {ref_cost:.2f}")
 
     if config.resume:
+        _check_resume_config(Path(config.resume), config)
         start, data, controller, history = _load_state(Path(config.resume) / "state.npz")
         buffer = add(buffer, Transitions(*(jnp.asarray(a) for a in data), None, None))
         ctx.log(f"resumed {config.resume} after iteration {start} ({len(data[0])} transitions)")

@@ -1,0 +1,143 @@
+"""``mbrl-pendulum`` and receding-horizon I2C on tiny settings.
+
+References: the loop's own accounting re-derived (exploration plus episodes x 200 real steps
+per iteration); ``evaluate`` on the stored controllers of an iteration (the env's own
+roll-out) reproduces that iteration's evaluation cost; a run killed mid-way and resumed ends
+with the uninterrupted run's result; receding-horizon I2C against a Python loop of plain I2C
+solves and roll-outs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.pendulum_common import initial_states, pendulum_problem
+from experiments.run import main
+from jmbrl.control import I2CConfig, make_i2c, temperature
+from jmbrl.envs import make, rollout_model
+from jmbrl.loop.mpc import make_receding_horizon, shift_controller
+
+TINY = ["--explore_episodes", "20", "--explore_horizon", "20", "--episodes", "2"]
+TINY += ["--initial_states", "2", "--epochs", "3", "--layers", "1", "--hidden", "16"]
+TINY += ["--num_features", "16", "--budget", "1200", "--solved_cost", "1"]
+
+
+def _metrics(path):
+    return json.loads((path / "metrics.json").read_text())
+
+
+@pytest.mark.compiled
+def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp_path):
+    full = tmp_path / "full"
+    assert main(["mbrl-pendulum", *TINY, "--iterations", "2", "--quiet", "--out", str(full)]) == 0
+    got = _metrics(full)
+    assert got["env_steps"] == [400 + 400, 400 + 800]  # exploration + 2 episodes x 200 each
+    assert got["solved"] is False and got["solved_at_env_steps"] is None  # cost bar of 1
+    assert len(got["eval_cost"]) == 2 and len(got["history"][0]["eval_costs"]) == 2
+    for name in ("learning_curve.png", "model_vs_env.png", "state.npz"):
+        assert (full / name).is_file(), name
+    # the stored acting policy of iteration 2 reproduces its evaluation through `evaluate`
+    ev = tmp_path / "ev"
+    args = ["evaluate", "--policy", "tvlgc", str(full / "iter_2" / "controllers.npz")]
+    assert main([*args, "--horizon", "200", "--quiet", "--out", str(ev)]) == 0
+    np.testing.assert_allclose(
+        -np.asarray(_metrics(ev)["returns"]), got["history"][1]["eval_costs"], rtol=1e-5
+    )
+    # kill a run as soon as its first iteration is saved, then resume it
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "experiments.run", "mbrl-pendulum", *TINY, "--iterations", "2"]
+    env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}  # compiled, as here
+    proc = subprocess.Popen([*cmd, "--quiet", "--out", str(killed)], env=env)
+    try:
+        deadline = time.time() + 300
+        while not (killed / "state.npz").exists() and proc.poll() is None:
+            assert time.time() < deadline, "no state.npz after 300 s"
+            time.sleep(0.2)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not (killed / "metrics.json").exists() or proc.returncode == 0
+    resumed = tmp_path / "resumed"
+    args = ["mbrl-pendulum", *TINY, "--iterations", "2", "--resume", str(killed)]
+    assert main([*args, "--quiet", "--out", str(resumed)]) == 0
+    again = _metrics(resumed)
+    assert again["env_steps"] == got["env_steps"]
+    np.testing.assert_allclose(again["eval_cost"], got["eval_cost"], rtol=1e-6)
+    # a resume with other settings is refused before any work
+    args = ["mbrl-pendulum", *TINY, "--iterations", "2", "--epochs", "4", "--resume", str(full)]
+    assert main([*args, "--quiet", "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_mbrl_pendulum_rejects_bad_options(tmp_path, capsys):
+    """Reference: the CLI contract (exit code 2, the key named)."""
+    cases = [
+        (["--budget", "100"], "exceeds --budget"),
+        (["--dither_std", "-1"], "--dither_std"),
+        (["--resume", str(tmp_path)], "no state.npz"),
+        (["--noise_correlation", "1"], "--noise_correlation"),
+    ]
+    for case, message in cases:
+        assert main(["mbrl-pendulum", *case, "--quiet", "--out", str(tmp_path / "o")]) == 2
+        assert message in capsys.readouterr().err, case
+
+
+def test_shift_controller_against_numpy_indexing():
+    """Reference: NumPy indexing ``a[:, min(t + s, T - 1)]``."""
+    from jmbrl.control import TVLGC
+
+    rng = np.random.default_rng(0)
+    ctrl = TVLGC(
+        *(jnp.asarray(rng.normal(size=s)) for s in ((2, 6, 1, 2), (2, 6, 1), (2, 6, 1, 1)))
+    )
+    got = shift_controller(ctrl, 4)
+    idx = np.minimum(np.arange(6) + 4, 5)
+    for a, b in zip(got[:3], ctrl[:3], strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b)[:, idx])
+
+
+@pytest.mark.compiled
+@pytest.mark.x64
+def test_receding_horizon_equals_a_python_loop_of_plans_and_rollouts():
+    """Reference: plain I2C solves and env roll-outs chained in Python: plan from x0, act 4
+    steps, plan from the reached state warm-started from the shifted plan, act 4 steps."""
+    p, problem = pendulum_problem()
+    env = make("Pendulum-v0")
+    config = I2CConfig(
+        horizon=10, temperature=temperature.Constant(value=5.0), max_iterations=3, threshold=0.0
+    )
+    x0 = initial_states(p, jax.random.key(0), 2)
+    got = jax.jit(make_receding_horizon(problem, config, env, 8, 4))(x0)
+    solve = make_i2c(problem, config)
+
+    def act(ctrl, x):
+        return jax.vmap(
+            lambda c, xi: rollout_model(
+                lambda k, s, u: env.dynamics(env.params, s, u),
+                c.as_policy(),
+                xi,
+                jax.random.key(0),
+                4,
+                reward=partial(env.reward, env.params),
+            )
+        )(ctrl, x)
+
+    first = solve(x0)
+    a = act(first.controller, x0)
+    second = solve(a.states[:, -1], None, shift_controller(first.controller, 4))
+    b = act(second.controller, a.states[:, -1])
+    want = jnp.concatenate([a.states, b.states[:, 1:]], axis=1)
+    np.testing.assert_allclose(got.trajectory.states, want, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(got.returns, a.rewards.sum(1) + b.rewards.sum(1), rtol=1e-9)
+    np.testing.assert_array_equal(
+        got.iterations, np.stack([first.iterations, second.iterations], 1)
+    )
