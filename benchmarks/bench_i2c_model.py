@@ -95,11 +95,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 10 only, fewer repetitions")
     parser.add_argument("--sizes", default="10,100", help="comma list of N")
-    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
     sizes = [10] if args.quick else [int(s) for s in args.sizes.split(",")]
-    reps = 2 if args.quick else 5
+    reps = 2 if args.quick else 3
     from experiments.pendulum_common import pendulum_problem
 
     _, true_problem = pendulum_problem()

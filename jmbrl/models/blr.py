@@ -70,11 +70,18 @@ def posterior_factor(raw: jax.Array) -> jax.Array:
 
 
 def predict(post: BLRPosterior, phi: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Posterior predictive of one feature vector ``phi [D]``: ``(mean [d_y], cov [d_y, d_y])``."""
+    """Posterior predictive of feature vectors ``phi [..., D]``: ``(mean [..., d_y],
+    cov [..., d_y, d_y])``.
+
+    Written for any leading batch shape (not ``vmap``-ed over points): the batch becomes one
+    ``[B, D] @ [D, D]`` product whose rows are squared and summed, where ``vmap`` of the
+    one-point form left XLA a ``[D, B]`` layout and an extra transpose and reduction pass
+    (the head took 35 of 65 ms for 14 000 points, against 13 ms now; BENCHMARKS.md).
+    """
     mean = phi @ post.mean
-    lphi = post.chol.T @ phi
-    scale = 1.0 + lphi @ lphi
-    return mean, scale * jnp.diag(post.noise_var)
+    lphi = phi @ post.chol
+    scale = 1.0 + jnp.sum(lphi * lphi, axis=-1)
+    return mean, scale[..., None, None] * jnp.diag(post.noise_var)
 
 
 def expected_log_likelihood(post: BLRPosterior, phi: jax.Array, y: jax.Array) -> jax.Array:

@@ -51,6 +51,13 @@ def _top_right_singular(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     return vt[0], s[0]
 
 
+
+def elu(x: jax.Array) -> jax.Array:
+    """ELU, ``x`` for ``x > 0`` else ``exp(x) - 1``: ``flax.linen.elu`` up to a few float32
+    ulps near 0, written with ``exp`` because XLA's CPU ``expm1`` costs about a fifth of the
+    five 128-wide residual layers' time at 14 000 points (BENCHMARKS.md)."""
+    return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
+
 class SpectralDense(nn.Module):
     """A dense layer whose kernel's spectral norm is kept at most ``norm_bound``.
 
@@ -107,7 +114,7 @@ class SpectralResidualFeatures(nn.Module):
     hidden: Sequence[int] = (128, 128)
     norm_bound: float = 0.95
     n_power_iterations: int = 1
-    activation: Callable[[jax.Array], jax.Array] = nn.elu
+    activation: Callable[[jax.Array], jax.Array] = elu
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -126,7 +133,7 @@ class MLPFeatures(nn.Module):
     """Plain MLP features (the ablation without spectral norm and skip): ``x -> h``."""
 
     hidden: Sequence[int] = (128, 128)
-    activation: Callable[[jax.Array], jax.Array] = nn.elu
+    activation: Callable[[jax.Array], jax.Array] = elu
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:

@@ -67,10 +67,7 @@ class _HeadModel(nn.Module):
     def __call__(self, x: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
         phi = self.features(x, train)
         post = self.posterior(phi.shape[-1])
-        predict = blr.predict
-        for _ in range(phi.ndim - 1):
-            predict = jax.vmap(predict, in_axes=(None, 0))
-        return predict(post, phi)
+        return blr.predict(post, phi)
 
     def loss(self, x: jax.Array, y: jax.Array, num_data: int, train: bool = True) -> jax.Array:
         """Per-point negative ELBO of the batch ``x [n, d_in]``, ``y [n, d_y]``."""
