@@ -17,6 +17,16 @@ true environment. Writes
   ``converged``, ``upright``, ``max_abs_action``, ``compile_s``, ``run_s``,
   ``per_iteration_s`` and the per-iteration histories.
 
+With ``--dynamics sngp --model PATH`` (the ``model/`` of ``sngp-dynamics``) I2C plans on the
+learned model: on its predictive mean (default) or with its covariance propagated
+(``--model_mode propagate``, which loses most states: BENCHMARKS.md explains why), over the
+episode plus 40 steps. It then also writes ``model_vs_env.png`` (every controller in the
+model and in the true env, thesis Figs. 5.9-5.12) and adds ``model_cost``,
+``true_dynamics_env_cost`` (the same I2C on the true dynamics from the same states, unless
+``--compare false``), ``cost_ratio`` and ``n_upright`` to the metrics. ``--replan_every K``
+re-plans every K steps from the reached state (receding horizon, :mod:`jmbrl.loop.mpc`).
+``upright`` is the env's ``success``.
+
 The default temperature is the constant ``alpha = 5``: with the thesis's Polyak rule and the
 thesis threshold 1 the optimisation stops early (mean environment cost about 142 here, against
 the original implementation's 138.5), while ``alpha = 5`` reaches about 132 in 9-14 iterations.

@@ -4,9 +4,15 @@
 band, which widens in the gap and away from the data (distance awareness). Metrics:
 ``test_rmse``, ``coverage_2sigma`` (held-out points inside +-2 sigma), ``gap_std_ratio``.
 
-``sngp-dynamics`` — roll-outs of the pendulum or the Qube (random actions, the swing-up
-controller with dithering, or the plain controller) train a delta-state SNGP with whitened
-inputs and targets; plots of the symlog loss curves (thesis Fig. 4.1/5.2), the one-step fit
+``sngp-dynamics`` — roll-outs of the pendulum or the Qube train a delta-state SNGP with
+whitened inputs and targets. Data (``--data``): ``noise`` (default; smooth AR(1) random
+actions, no planner and no hand-written controller), ``random`` (uniform actions), ``policy``
+(a stored ``sngp``/``sac``/``tvlgc``/``mixture`` policy plus white dither, the thesis's two
+regimes of §5.2.1), ``dithered`` / ``swing-up`` (the hand-written energy pump with or without
+dither). Starts (``--starts``): the env's reset or, for the pendulum's noise and random data,
+spread over angle and velocity. The pendulum's defaults (100 x 50 steps, 2 x 64, 128
+features, 100 epochs, batch 256) are the ones I2C on the model works with (BENCHMARKS.md);
+the Qube's are the thesis's; plots of the symlog loss curves (thesis Fig. 4.1/5.2), the one-step fit
 on an evaluation episode and the open-loop roll-out of the model against the environment
 from the same actions (Fig. 4.2/4.3/5.3). The model is saved in ``model/`` (a checkpoint
 :func:`jmbrl.models.dynamics.load_dynamics` reads; ``evaluate --dynamics sngp PATH`` uses it).
