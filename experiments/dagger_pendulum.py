@@ -92,7 +92,7 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
     from jmbrl.agents.dagger import DAggerConfig, dagger, mixture_from_i2c, mixture_policy
     from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy, sngp_learner
     from jmbrl.control import I2CConfig, make_i2c, temperature
-    from jmbrl.envs import pendulum
+    from jmbrl.envs import PendulumEnv, pendulum
     from jmbrl.models import SNGP
     from jmbrl.models.train import TrainConfig
 
@@ -128,7 +128,7 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         max_epochs=config.epochs_per_round,
         log_every=0,
     )
-    learner = sngp_learner(model, 2, train, angle_dims=(0,), action_bound=bound)
+    learner = sngp_learner(model, 2, train, angle_dims=PendulumEnv().angle_dims, action_bound=bound)
     dcfg = DAggerConfig(
         rounds=config.rounds,
         episodes_per_round=config.episodes_per_round,

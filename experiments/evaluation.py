@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -72,119 +71,23 @@ class EvaluateConfig:
 
 
 # ------------------------------------------------------------------------------ loading
-@dataclasses.dataclass(frozen=True)
-class PolicySpec:
-    """A policy on the *state*: ``policy(key, x, t) -> u``, or with ``per_row`` (a pytree with
-    one entry per initial state, e.g. the TVLGCs) ``policy(key, x, t, row)``; ``env_id`` /
-    ``reward`` recorded with it (or None); ``x0`` fixed initial states (tvlgc, mixture) or
-    None."""
+def load_policy_spec(kind: str, path: str, env_id: str = ""):
+    """:func:`jmbrl.loop.stored.load_stored_policy` with its errors as CLI errors (exit 2)."""
+    from jmbrl.loop.stored import load_stored_policy
 
-    policy: object
-    env_id: str | None
-    reward: str | None
-    x0: np.ndarray | None
-    label: str
-    per_row: object = None
+    try:
+        return load_stored_policy(kind, path, env_id)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(str(err)) from None
 
 
 def _env_for(env_id: str, reward: str | None):
-    from jmbrl.envs import ENV_IDS, make
+    from jmbrl.loop.stored import env_for
 
-    if env_id not in ENV_IDS:
-        raise ConfigError(f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_IDS)}")
-    if env_id.startswith("Qube"):
-        return make(env_id, reward=reward or "modified")
-    return make(env_id)
-
-
-def _load_controllers(path: Path):
-    import jax.numpy as jnp
-
-    from jmbrl.control import TVLGC
-
-    if not path.is_file():
-        raise ConfigError(
-            f"no I2C controllers at {path} (expected controllers.npz written by i2c-pendulum)"
-        )
     try:
-        data = dict(np.load(path, allow_pickle=False))
-    except Exception as err:  # a truncated or foreign file: many numpy error types
-        raise ConfigError(f"{path} is not a readable .npz file: {err}") from None
-    missing = [k for k in ("K", "k", "cov", "x0") if k not in data]
-    if missing:
-        raise ConfigError(f"{path} lacks the arrays {missing} of I2C controllers")
-    K, k = data["K"], data["k"]
-    if K.ndim != 4 or k.shape != K.shape[:3] or data["x0"].shape != (K.shape[0], K.shape[-1]):
-        raise ConfigError(
-            f"{path}: inconsistent controller shapes K {K.shape}, k {k.shape}, "
-            f"x0 {data['x0'].shape} (expected [C, T, m, n], [C, T, m], [C, n])"
-        )
-    ctrl = TVLGC(
-        jnp.asarray(K),
-        jnp.asarray(k),
-        jnp.asarray(data["cov"]),
-        jnp.asarray(data["low"]) if "low" in data else None,
-        jnp.asarray(data["high"]) if "high" in data else None,
-    )
-    env_id = str(data["env_id"]) if "env_id" in data else "Pendulum-v0"
-    return ctrl, data, env_id
-
-
-def load_policy_spec(kind: str, path: str, env_id: str = "") -> PolicySpec:
-    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy
-    (``env_id``: the environment whose observation a SAC policy sees, if its checkpoint
-    records none)."""
-    import jax.numpy as jnp
-
-    path = Path(path)
-    if kind == "sac":
-        from jmbrl.agents.sac import load_policy
-
-        try:
-            make_policy, params, spec = load_policy(path)
-        except (FileNotFoundError, ValueError) as err:
-            raise ConfigError(str(err)) from None
-        env_id = spec.get("env_id") or env_id
-        reward = spec.get("extra", {}).get("reward")
-        if not env_id:
-            raise ConfigError(f"SAC checkpoint {path} records no env_id; pass --env")
-        from jmbrl.loop import from_observation
-
-        env = _env_for(env_id, reward)
-        policy = from_observation(env, make_policy(params, deterministic=True))
-        return PolicySpec(policy, env_id, reward, None, "SAC")
-    if kind == "sngp":
-        from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
-
-        try:
-            pm, info = load_sngp_policy(path)
-        except (FileNotFoundError, ValueError) as err:
-            raise ConfigError(str(err)) from None
-        return PolicySpec(as_policy(pm), info.get("env_id"), info.get("reward"), None, "SNGP")
-    ctrl, data, env_id = _load_controllers(path)
-    x0 = np.asarray(data["x0"])
-    if kind == "tvlgc":
-        # controller i acts from its own initial state: the batch axis is the controller's
-        def policy(key, x, t, c):
-            return c.as_policy()(key, x, t)
-
-        return PolicySpec(policy, env_id, None, x0, "I2C TVLGC", per_row=ctrl)
-    from jmbrl.agents.dagger import Mixture, mixture_policy
-
-    for name in ("state_mean", "state_cov"):
-        if name not in data:
-            raise ConfigError(
-                f"{path} lacks {name}: re-run i2c-pendulum (older files hold the controllers "
-                "only, not the state marginals the mixture weights need)"
-            )
-    mix = Mixture(
-        ctrl,
-        jnp.asarray(data["state_mean"]),
-        jnp.asarray(data["state_cov"]),
-        jnp.zeros((ctrl.K.shape[0],), jnp.asarray(data["state_mean"]).dtype),
-        jnp.asarray(0.0),
-    )
-    return PolicySpec(mixture_policy(mix), env_id, None, x0, "mixture of I2C controllers")
+        return env_for(env_id, reward)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
 def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
@@ -202,19 +105,16 @@ def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
     return model_step(dm, model_rollout), info
 
 
-def rollouts(env, spec: PolicySpec | object, step, x0: np.ndarray, key, horizon: int):
-    """:func:`jmbrl.loop.evaluate` of a state policy (or a :class:`PolicySpec`, whose
-    per-row policies act each from its own ``x0`` row) from ``x0 [E, n]``; numpy
-    ``(Trajectory, returns [E], success [E])``."""
+def rollouts(env, spec, step, x0: np.ndarray, key, horizon: int):
+    """:func:`jmbrl.loop.evaluate` of a state policy (or a
+    :class:`~jmbrl.loop.stored.StoredPolicy`, whose per-row policies act each from its own
+    ``x0`` row) from ``x0 [E, n]``; numpy ``(Trajectory, returns [E], success [E])``."""
     import jax
 
-    from jmbrl.loop import PerState, evaluate
+    from jmbrl.loop import evaluate
+    from jmbrl.loop.stored import StoredPolicy
 
-    policy = spec
-    if isinstance(spec, PolicySpec):
-        policy = spec.policy
-        if spec.per_row is not None:
-            policy = PerState(lambda row: lambda k, x, t: spec.policy(k, x, t, row), spec.per_row)
+    policy = spec.as_loop_policy() if isinstance(spec, StoredPolicy) else spec
     ev = jax.tree.map(np.asarray, evaluate(env, policy, x0, key, horizon, step=step))
     check_finite("roll-out states", ev.trajectory.states)
     return ev.trajectory, ev.returns, ev.success

@@ -248,19 +248,13 @@ def _data_policy(config: SNGPDynamicsConfig, env, env_id: str):
         return uniform(env), None, (0.0, 0.0), "uniform random actions"
     if config.data == "policy":
         from experiments.evaluation import load_policy_spec
-        from jmbrl.loop import PerState
 
         spec = load_policy_spec(config.policy_kind, config.policy, env_id)
         if spec.env_id not in (None, env_id):
             raise ConfigError(
                 f"the policy at {config.policy} is for {spec.env_id}, the data env is {env_id}"
             )
-        policy = (
-            spec.policy
-            if spec.per_row is None
-            else PerState(lambda row: lambda k, x, t: spec.policy(k, x, t, row), spec.per_row)
-        )
-        return policy, spec.x0, (config.dither_std, 0.0), f"{spec.label} + dither"
+        return spec.as_loop_policy(), spec.x0, (config.dither_std, 0.0), f"{spec.label} + dither"
     module = pendulum if isinstance(env, PendulumEnv) else qube
     policy = from_observation(env, lambda k, obs, t: module.swing_up_policy(env.params, obs))
     std = config.dither_std if config.data == "dithered" else 0.0

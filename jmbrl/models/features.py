@@ -51,12 +51,12 @@ def _top_right_singular(w: jax.Array) -> tuple[jax.Array, jax.Array]:
     return vt[0], s[0]
 
 
-
 def elu(x: jax.Array) -> jax.Array:
     """ELU, ``x`` for ``x > 0`` else ``exp(x) - 1``: ``flax.linen.elu`` up to a few float32
     ulps near 0, written with ``exp`` because XLA's CPU ``expm1`` costs about a fifth of the
     five 128-wide residual layers' time at 14 000 points (BENCHMARKS.md)."""
     return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
+
 
 class SpectralDense(nn.Module):
     """A dense layer whose kernel's spectral norm is kept at most ``norm_bound``.

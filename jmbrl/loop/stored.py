@@ -1,0 +1,135 @@
+"""Stored policies (SAC, SNGP, I2C controllers, their mixture) loaded as state policies.
+
+``load_stored_policy(kind, path, env_id)`` returns a :class:`StoredPolicy` whose ``policy``
+follows the loop's contract ``policy(key, x, t) -> u`` (or, for controllers that each act
+from their own initial state, ``policy(key, x, t, row)`` with ``per_row`` the stacked
+controllers; :meth:`StoredPolicy.as_loop_policy` wraps that in a
+:class:`~jmbrl.loop.PerState`). A missing file raises ``FileNotFoundError``, a file of the
+wrong kind or shape ``ValueError``, each naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["StoredPolicy", "env_for", "load_controllers", "load_stored_policy"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StoredPolicy:
+    """A policy on the *state*: ``policy(key, x, t) -> u``, or with ``per_row`` (a pytree with
+    one entry per initial state, e.g. the TVLGCs) ``policy(key, x, t, row)``; ``env_id`` /
+    ``reward`` recorded with it (or None); ``x0`` fixed initial states (tvlgc, mixture) or
+    None."""
+
+    policy: object
+    env_id: str | None
+    reward: str | None
+    x0: np.ndarray | None
+    label: str
+    per_row: object = None
+
+    def as_loop_policy(self):
+        """The policy as :func:`jmbrl.loop.collect` / :func:`~jmbrl.loop.evaluate` take it."""
+        if self.per_row is None:
+            return self.policy
+        from jmbrl.loop.policies import PerState
+
+        return PerState(lambda row: lambda k, x, t: self.policy(k, x, t, row), self.per_row)
+
+
+def env_for(env_id: str, reward: str | None):
+    from jmbrl.envs import ENV_IDS, make
+
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_IDS)}")
+    if env_id.startswith("Qube"):
+        return make(env_id, reward=reward or "modified")
+    return make(env_id)
+
+
+def load_controllers(path: Path):
+    import jax.numpy as jnp
+
+    from jmbrl.control import TVLGC
+
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no I2C controllers at {path} (expected controllers.npz written by i2c-pendulum)"
+        )
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except Exception as err:  # a truncated or foreign file: many numpy error types
+        raise ValueError(f"{path} is not a readable .npz file: {err}") from None
+    missing = [k for k in ("K", "k", "cov", "x0") if k not in data]
+    if missing:
+        raise ValueError(f"{path} lacks the arrays {missing} of I2C controllers")
+    K, k = data["K"], data["k"]
+    if K.ndim != 4 or k.shape != K.shape[:3] or data["x0"].shape != (K.shape[0], K.shape[-1]):
+        raise ValueError(
+            f"{path}: inconsistent controller shapes K {K.shape}, k {k.shape}, "
+            f"x0 {data['x0'].shape} (expected [C, T, m, n], [C, T, m], [C, n])"
+        )
+    ctrl = TVLGC(
+        jnp.asarray(K),
+        jnp.asarray(k),
+        jnp.asarray(data["cov"]),
+        jnp.asarray(data["low"]) if "low" in data else None,
+        jnp.asarray(data["high"]) if "high" in data else None,
+    )
+    env_id = str(data["env_id"]) if "env_id" in data else "Pendulum-v0"
+    return ctrl, data, env_id
+
+
+def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
+    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy
+    (``env_id``: the environment whose observation a SAC policy sees, if its checkpoint
+    records none)."""
+    import jax.numpy as jnp
+
+    path = Path(path)
+    if kind == "sac":
+        from jmbrl.agents.sac import load_policy
+
+        make_policy, params, spec = load_policy(path)
+        env_id = spec.get("env_id") or env_id
+        reward = spec.get("extra", {}).get("reward")
+        if not env_id:
+            raise ValueError(f"SAC checkpoint {path} records no env_id; pass --env")
+        from jmbrl.loop import from_observation
+
+        env = env_for(env_id, reward)
+        policy = from_observation(env, make_policy(params, deterministic=True))
+        return StoredPolicy(policy, env_id, reward, None, "SAC")
+    if kind == "sngp":
+        from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
+
+        pm, info = load_sngp_policy(path)
+        return StoredPolicy(as_policy(pm), info.get("env_id"), info.get("reward"), None, "SNGP")
+    ctrl, data, env_id = load_controllers(path)
+    x0 = np.asarray(data["x0"])
+    if kind == "tvlgc":
+        # controller i acts from its own initial state: the batch axis is the controller's
+        def policy(key, x, t, c):
+            return c.as_policy()(key, x, t)
+
+        return StoredPolicy(policy, env_id, None, x0, "I2C TVLGC", per_row=ctrl)
+    from jmbrl.agents.dagger import Mixture, mixture_policy
+
+    for name in ("state_mean", "state_cov"):
+        if name not in data:
+            raise ValueError(
+                f"{path} lacks {name}: re-run i2c-pendulum (older files hold the controllers "
+                "only, not the state marginals the mixture weights need)"
+            )
+    mix = Mixture(
+        ctrl,
+        jnp.asarray(data["state_mean"]),
+        jnp.asarray(data["state_cov"]),
+        jnp.zeros((ctrl.K.shape[0],), jnp.asarray(data["state_mean"]).dtype),
+        jnp.asarray(0.0),
+    )
+    return StoredPolicy(mixture_policy(mix), env_id, None, x0, "mixture of I2C controllers")
