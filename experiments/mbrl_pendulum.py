@@ -36,6 +36,7 @@ import io
 import json
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -51,6 +52,9 @@ class MBRLPendulumConfig:
     seed: int = option(0, "PRNG seed of the whole loop")
     explore_episodes: int = option(100, "iteration 0: exploration episodes")
     explore_horizon: int = option(50, "iteration 0: steps per exploration episode")
+    explore_starts: Literal["spread", "env"] = option(
+        "spread", "iteration 0: starts spread over angle and velocity, or the env's reset"
+    )
     noise_std: float = option(2.0, "iteration 0: std of the smooth random actions (clipped)")
     noise_correlation: float = option(0.9, "iteration 0: AR(1) correlation of the actions")
     episodes: int = option(10, "real episodes of the acting policy per iteration")
@@ -260,13 +264,14 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
     else:
         t0 = time.perf_counter()
         k_x0, k_roll = jax.random.split(jax.random.fold_in(root, 0))
+        spread = config.explore_starts == "spread"
         explore, _ = collect(
             env,
             zero_policy(env.action_size),
             k_roll,
             config.explore_episodes,
             config.explore_horizon,
-            x0=_spread_states(k_x0, config.explore_episodes),
+            x0=_spread_states(k_x0, config.explore_episodes) if spread else None,
             dither_std=config.noise_std,
             dither_correlation=config.noise_correlation,
         )
@@ -302,7 +307,8 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
         controller = result.controller
         times["i2c_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        rows = np.arange(config.episodes) % config.initial_states
+        # the episodes cycle through the N initial states over the iterations
+        rows = (np.arange(config.episodes) + (k - 1) * config.episodes) % config.initial_states
         acting = PerState(lambda c: c.as_policy(), jax.tree.map(lambda a, r=rows: a[r], controller))
         new, _ = collect(
             env, acting, k_act, config.episodes, episode, x0=x0[rows], dither_std=config.dither_std
