@@ -19,13 +19,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import platform
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
+from benchmarks.bench_models import _time, machine_info
 from jmbrl.control import I2CConfig, make_i2c, temperature
 from jmbrl.envs import make, pendulum
 from jmbrl.loop import mean_dynamics
@@ -72,16 +70,7 @@ def bench(problem, n: int, iterations: int, reps: int) -> dict:
     )
     keys = jax.random.split(jax.random.key(0), n)
     x0 = jax.vmap(lambda k: pendulum.sample_initial_state(p, k))(keys)
-    t0 = time.perf_counter()
-    compiled = jax.jit(make_i2c(problem, config)).lower(x0).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(x0))  # warm-up
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(x0))
-        times.append(time.perf_counter() - t)
-    run_s = statistics.median(times)
+    compile_s, run_s, times = _time(make_i2c(problem, config), x0, reps=reps)
     return {
         "n": n,
         "iterations": iterations,
@@ -115,13 +104,7 @@ def main(argv=None) -> int:
                 dataclasses.replace(true_problem, dynamics=as_stochastic_dynamics(dm)),
             )
         )
-    info = {
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-        "load_average": os.getloadavg(),
-    }
+    info = machine_info()
     print(f"bench_i2c_model: jax {jax.__version__}, {os.cpu_count()} cores, T = {HORIZON}")
     rows = []
     for n in sizes:

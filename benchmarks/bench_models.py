@@ -43,6 +43,17 @@ TARGET_PREDICT_S = 0.037
 PREDICT_POINTS = 14_000  # 10 initial states x 7 cubature points x 200 steps
 
 
+def machine_info() -> dict:
+    """When and where a benchmark ran (for its JSON)."""
+    return {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+        "load_average": os.getloadavg(),
+    }
+
+
 def _time(fn, *args, reps: int) -> tuple[float, float, list[float]]:
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
@@ -125,13 +136,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
     reps = 3 if args.quick else 10
-    info = {
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-        "load_average": os.getloadavg(),
-    }
+    info = machine_info()
     print(f"bench_models: jax {jax.__version__}, {os.cpu_count()} cores, float32")
     rows = [
         bench_training("pendulum dynamics 5x128", 4, 2, 5, reps),
