@@ -139,13 +139,14 @@ def _collect(env, sac_stochastic, config, key):
     import jax.numpy as jnp
 
     from jmbrl.envs import rollout_model
-    from jmbrl.loop import env_step
+    from jmbrl.loop import env_step, from_observation
 
     bound = env.action_bound
+    sac_state = from_observation(env, sac_stochastic)
 
     def policy(key, x, t):
         k_mix, k_sac, k_noise = jax.random.split(key, 3)
-        u_sac = sac_stochastic(k_sac, env.observe(env.params, x), t)
+        u_sac = sac_state(k_sac, x, t)
         u_noise = jnp.clip(
             config.noise_std * jax.random.normal(k_noise, (1,), x.dtype), -bound, bound
         )
