@@ -1,7 +1,7 @@
 """``mbrl-pendulum``: the closed model-based loop of thesis Fig. 5.1 on the thesis pendulum.
 
-Iteration 0 explores: smooth random actions (no planner, no hand-written controller) from
-starts spread over the state space. Then each iteration
+Iteration 0 explores: 5 episodes of 100 steps of smooth random actions (no planner, no
+hand-written controller) from the env's own reset, the pendulum hanging. Then each iteration
 
 1. fits the SNGP dynamics on all data so far (afresh, with the iteration's key);
 2. runs I2C on the model's mean from the ``N`` evaluation initial states, planning
@@ -9,7 +9,8 @@ starts spread over the state space. Then each iteration
 3. acts with the I2C controllers themselves (each from its own initial state): they are the
    planner's output, and distilling them into one policy (DAgger, ``dagger-pendulum``) would
    add its own error before the loop has shown it works;
-4. runs them, dithered, in the true environment for ``episodes`` episodes — the only real
+4. runs them (optionally dithered) in the true environment for ``episodes`` episodes (one by
+   default, cycling through the initial states over the iterations) — the only real
    interaction: every step is counted and added to the data;
 5. evaluates them (deterministic) from the ``N`` initial states; these episodes are counted
    apart and never enter the data.
@@ -50,17 +51,17 @@ class MBRLPendulumConfig:
     """Settings of ``mbrl-pendulum``."""
 
     seed: int = option(0, "PRNG seed of the whole loop")
-    explore_episodes: int = option(100, "iteration 0: exploration episodes")
-    explore_horizon: int = option(50, "iteration 0: steps per exploration episode")
+    explore_episodes: int = option(5, "iteration 0: exploration episodes")
+    explore_horizon: int = option(100, "iteration 0: steps per exploration episode")
     explore_starts: Literal["spread", "env"] = option(
-        "spread", "iteration 0: starts spread over angle and velocity, or the env's reset"
+        "env", "iteration 0: the env's reset (hanging), or starts spread over the state space"
     )
     noise_std: float = option(2.0, "iteration 0: std of the smooth random actions (clipped)")
     noise_correlation: float = option(0.9, "iteration 0: AR(1) correlation of the actions")
-    episodes: int = option(10, "real episodes of the acting policy per iteration")
+    episodes: int = option(1, "real episodes of the acting policy per iteration")
     dither_std: float = option(0.0, "white dither on the acting policy's actions")
-    iterations: int = option(5, "iteration limit")
-    budget: int = option(10_000, "real env steps, exploration included")
+    iterations: int = option(20, "iteration limit")
+    budget: int = option(4_000, "real env steps, exploration included")
     initial_states: int = option(10, "evaluation initial states N (the thesis's 10)")
     layers: int = option(2, "SNGP hidden layers")
     hidden: int = option(64, "SNGP width")
