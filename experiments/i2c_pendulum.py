@@ -46,7 +46,7 @@ from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["I2CPendulumConfig", "plot_model_vs_env", "run", "save_controllers"]
 
-ORIGINAL_MEAN_ENV_COST = 138.52  # original-implementation.md §6, same 10-state protocol
+ORIGINAL_MEAN_ENV_COST = 138.52  # docs/original-implementation.md §6, same 10-state protocol
 # On a learned model I2C plans this many steps past the evaluated episode: a plan that ends
 # with the episode lets its action relax to ~0 at the end, and a model whose upright point is
 # a few hundredths of a radian off then lets the pendulum fall in the episode's last second.
@@ -325,9 +325,7 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
     iterations = np.asarray(result.iterations)
 
     def in_env(res):
-        ev = evaluate(
-            env, PerState(lambda c: c.as_policy(), res.controller), x0, horizon=config.episode
-        )
+        ev = evaluate(env, PerState.controllers(res.controller), x0, horizon=config.episode)
         return jax.tree.map(np.asarray, ev)
 
     def receding(prob, label):
@@ -387,7 +385,7 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
             np.asarray,
             evaluate(
                 env,
-                PerState(lambda c: c.as_policy(), result.controller),
+                PerState.controllers(result.controller),
                 x0,
                 horizon=config.episode,
                 step=model_step(dm, "mean"),

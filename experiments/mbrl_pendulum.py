@@ -201,14 +201,12 @@ def _learning_curve(history: list):
     "the closed MBRL loop on the pendulum: data -> SNGP -> I2C on the model -> act -> data",
 )
 def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
-    import dataclasses as dc
-
     import jax
     import jax.numpy as jnp
 
     from experiments.i2c_pendulum import plot_model_vs_env, save_controllers
     from experiments.pendulum_common import initial_states, pendulum_problem
-    from experiments.sngp_demo import _spread_states
+    from experiments.sngp_demo import _spread_states, _state_error
     from jmbrl.control import I2CConfig, make_i2c, temperature
     from jmbrl.envs import make, zero_policy
     from jmbrl.loop import (
@@ -250,10 +248,8 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
     add = jax.jit(TransitionBuffer.add)
 
     # the reference: the same I2C on the true dynamics from the same states (not data)
-    reference = make_i2c(true_problem, i2c_config)(x0)
-    ref_eval = evaluate(
-        env, PerState(lambda c: c.as_policy(), reference.controller), x0, horizon=episode
-    )
+    reference = jax.jit(make_i2c(true_problem, i2c_config))(x0)
+    ref_eval = evaluate(env, PerState.controllers(reference.controller), x0, horizon=episode)
     ref_cost = float(jnp.mean(ref_eval.costs))
     ctx.log(f"mbrl-pendulum: reference (I2C on the true dynamics) cost {ref_cost:.2f}")
 
@@ -299,7 +295,7 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
         dm, fit_result = fit_dynamics(model, spec, xs, us, xn, train, k_fit, log=None)
         times["fit_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        problem = dc.replace(true_problem, dynamics=mean_dynamics(dm))
+        problem = dataclasses.replace(true_problem, dynamics=mean_dynamics(dm))
         start_ctrl = controller if config.warm_start else None
         result = jax.jit(make_i2c(problem, i2c_config))(x0, None, start_ctrl)
         jax.block_until_ready(result)
@@ -310,21 +306,20 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
         t0 = time.perf_counter()
         # the episodes cycle through the N initial states over the iterations
         rows = (np.arange(config.episodes) + (k - 1) * config.episodes) % config.initial_states
-        acting = PerState(lambda c: c.as_policy(), jax.tree.map(lambda a, r=rows: a[r], controller))
+        acting = PerState.controllers(jax.tree.map(lambda a, r=rows: a[r], controller))
         new, _ = collect(
             env, acting, k_act, config.episodes, episode, x0=x0[rows], dither_std=config.dither_std
         )
         check_finite("collected transitions", new.states)
         pred = jax.vmap(lambda x, u, d=dm: predict(d, x, u)[0])(new.states, new.actions)
-        err = np.array(pred - new.next_states)
-        err[:, 0] = np.mod(err[:, 0] + np.pi, 2 * np.pi) - np.pi
+        err = _state_error(np.array(pred), np.asarray(new.next_states), env.angle_dims)
         model_rmse = np.sqrt(np.mean(err**2, axis=0))
         buffer = add(buffer, new)
         times["act_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ev = jax.tree.map(
             np.asarray,
-            evaluate(env, PerState(lambda c: c.as_policy(), controller), x0, horizon=episode),
+            evaluate(env, PerState.controllers(controller), x0, horizon=episode),
         )
         times["eval_s"] = time.perf_counter() - t0
         cost = float(ev.costs.mean())
@@ -361,7 +356,7 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
     if history:
         ctx.save_figure(_learning_curve(history), "learning_curve.png")
     if dm is not None:
-        policy = PerState(lambda c: c.as_policy(), controller)
+        policy = PerState.controllers(controller)
         in_env = evaluate(env, policy, x0, horizon=episode)
         in_model = evaluate(env, policy, x0, horizon=episode, step=model_step(dm))
         ctx.save_figure(

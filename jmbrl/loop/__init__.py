@@ -32,7 +32,7 @@ Example (a learned model's controllers judged in the true env)::
     env = jmbrl.envs.make("Pendulum-v0")
     data, _ = collect(env, dithered(uniform(env), env, std=1.0, correlation=0.9), key, 50)
     ...  # fit a model on data.states, data.actions, data.next_states
-    result = evaluate(env, PerState(lambda c: c.as_policy(), controllers), x0)
+    result = evaluate(env, PerState.controllers(controllers), x0)
     print(result.returns.mean(), result.success.sum())
 """
 

@@ -16,10 +16,16 @@ Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 class PerState(NamedTuple):
     """One policy per initial state: ``make(row)`` is the policy of ``row``, a slice of
     ``rows`` (a pytree with a leading axis, one entry per initial state; e.g. the I2C
-    controllers, ``PerState(lambda c: c.as_policy(), result.controller)``)."""
+    controllers, ``PerState.controllers(result.controller)``)."""
 
     make: Callable[[Any], Policy]
     rows: Any
+
+    @classmethod
+    def controllers(cls, ctrl) -> PerState:
+        """Each controller of a stacked :class:`~jmbrl.control.TVLGC` (``k [N, T, m]``) as
+        the deterministic policy of its own initial state."""
+        return cls(lambda c: c.as_policy(), ctrl)
 
     @property
     def size(self) -> int:

@@ -439,7 +439,7 @@ def test_per_state_tvlgc_equals_evaluating_each_controller_alone():
     )
     x0 = initial_states(env, jax.random.key(4), num) + 0.1 * jnp.asarray(rng.normal(size=(num, n)))
     key = jax.random.key(9)
-    result = evaluate(env, PerState(lambda c: c.as_policy(), ctrls), x0, key, horizon)
+    result = evaluate(env, PerState.controllers(ctrls), x0, key, horizon)
     for e in range(num):
         one = jax.tree.map(lambda a, e=e: a[e], ctrls)
         # deterministic controllers in the true dynamics: the keys do not matter
