@@ -40,7 +40,7 @@ from jmbrl.utils.io import atomic_write_json
 ORIGINAL_PER_ITER_S = {10: (0.33, 0.60), 1000: (2.0, 2.0)}
 TARGET_PER_ITER_S = {10: 0.010, 1000: 0.150}
 TARGET_TOTAL_10_S = 3.0
-THESIS_ITERATIONS = 16  # the original's run at N = 10 (original-implementation.md §6)
+THESIS_ITERATIONS = 16  # the original's run at N = 10 (docs/original-implementation.md §6)
 
 
 def _problem():

@@ -14,7 +14,7 @@ from jmbrl.control import TVLGC
 @pytest.mark.compiled
 def test_i2c_pendulum_writes_plots_controllers_and_metrics(tmp_path):
     """Reference: the saved controllers rolled out here in NumPy on the thesis pendulum
-    equations (environments.md §2, written out below) give the reported env_cost; the files
+    equations (docs/environments.md §2, written out below) give the reported env_cost; the files
     and metric shapes are as documented."""
     out = tmp_path / "run"
     args = ["i2c-pendulum", "--initial_states", "3", "--max_iterations", "4", "--threshold", "0"]

@@ -141,7 +141,7 @@ def test_envs_demo_writes_config_metrics_plots_and_is_repeatable(tmp_path):
     np.testing.assert_allclose(costs / 6, 4.0, atol=0.2)
     zero = metrics["qube"]["zero"]
     # near hanging at rest: 0.002 * exp(-(pi - eps)^2) per step with |eps| ~ 0.01-0.03 rad
-    # (environments.md 1.8), so within exp(2 pi 0.03) - 1 ~ 20 %
+    # (docs/environments.md 1.8), so within exp(2 pi 0.03) - 1 ~ 20 %
     np.testing.assert_allclose(
         np.asarray(zero["returns"]) / 12, 0.002 * math.exp(-(math.pi**2)), rtol=0.2
     )

@@ -1,7 +1,7 @@
 """The SAC expert: a thin wrapper around brax's SAC trainer for the jmbrl environments.
 
 ``brax.training.agents.sac.train.train`` does the work (jax 0.9.2, see
-``../shared/reference/dependencies.md`` §8); this module adds what the project needs around
+``docs/dependencies.md`` §8); this module adds what the project needs around
 it::
 
     env = jmbrl.envs.make("Pendulum-v0")

@@ -1,7 +1,7 @@
 """Input inference for control (I2C): trajectory optimisation as Gaussian filtering + smoothing.
 
 Thesis §2.4 and §5.1.3; the original implementation, and what it got wrong:
-``../shared/reference/original-implementation.md`` §3 and §7. One I2C *iteration*, for each
+``docs/original-implementation.md`` §3 and §7. One I2C *iteration*, for each
 initial state ``s_0 ~ N(m_0, S_0)`` and the current controller ``u_t ~ N(K_t s + k_t, U_t)``:
 
 1. **Forward filter** (``lax.scan`` over ``t = 0 .. T-1``):

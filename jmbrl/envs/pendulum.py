@@ -8,7 +8,7 @@ angles are never wrapped. Action ``u = (torque,)``. One step (semi-implicit Eule
     theta_dot' = clip(theta_dot + dt * theta_ddot, -max_speed, max_speed)
     theta'     = theta + dt * theta_dot'          # uses the *new* velocity
 
-Two parameter sets (``../shared/reference/environments.md`` §2 and §3):
+Two parameter sets (``docs/environments.md`` §2 and §3):
 
 * :func:`thesis_params` — uniform rod, g = 9.80665, damping 0.01, no speed clip, cost
   ``(cos theta - 1)^2 + 1e-2 theta_dot^2 + 1e-2 u^2`` on the *unclipped* u, initial state

@@ -1,7 +1,7 @@
 """The Quanser Qube-Servo 2 (rotary / Furuta pendulum) as pure functions and a brax ``Env``.
 
 A port of ``quanser_robots`` ``Qube-{100,250,500}-v0`` (the version the thesis used); every
-equation, number and convention is in ``../shared/reference/environments.md`` §1.
+equation, number and convention is in ``docs/environments.md`` §1.
 
 State ``x = (theta, alpha, theta_dot, alpha_dot)``: theta is the arm angle, alpha the
 pendulum angle with **alpha = 0 hanging down and alpha = +-pi upright**; angles are not

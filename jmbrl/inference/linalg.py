@@ -20,7 +20,7 @@ What happens when the ladder fails depends on whether the values are known:
   helpers of :mod:`jmbrl.inference.gaussian`) turn a failed factorisation into NaN; functions
   that return containers (:func:`jmbrl.inference.propagate`, the nudges) carry the ``ok``
   flag. Never a silent switch to a diagonal covariance (the original implementation's fault,
-  ``../shared/reference/original-implementation.md`` §3 and §7.9).
+  ``docs/original-implementation.md`` §3 and §7.9).
 
 The factor is differentiable: its JVP is the standard Cholesky rule
 ``dL = L Phi(L^-1 dSigma L^-T)`` (``Phi`` = lower triangle with half the diagonal), with the

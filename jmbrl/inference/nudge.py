@@ -12,7 +12,7 @@ nodes ``z_i`` (prior weights ``w_i``) of a rule, in log space::
     m'  = sum_i pi_i z_i,            S' = sum_i pi_i (z_i - m')(z_i - m')^T
     ESS = 1 / sum_i pi_i^2
 
-(the thesis's method, ``../shared/reference/original-implementation.md`` §3, step 2). The ESS
+(the thesis's method, ``docs/original-implementation.md`` §3, step 2). The ESS
 shows a collapsed update: it is the number of nodes for equal weights and ``alpha = 0``
 (``1 / sum_i w_i^2`` for unequal prior weights such as Gauss-Hermite's) and falls to 1 when one
 node takes all the weight; ``S'`` then loses rank.

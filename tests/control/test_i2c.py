@@ -8,7 +8,7 @@ Independent references:
   simulation of the controller's cost;
 * the thesis pendulum simulated in NumPy-free JAX roll-outs of the *true* dynamics, against
   the original implementation's mean closed-loop cost 138.52
-  (``../shared/reference/original-implementation.md`` §6);
+  (``docs/original-implementation.md`` §6);
 * N single runs (batching) and jit-disabled vs jit runs.
 """
 

@@ -4,7 +4,7 @@ Independent references used here:
 
 * gymnasium's own API checker ``gymnasium.utils.env_checker.check_env``;
 * gymnasium's own numpy ``Pendulum-v1`` (spaces, reward semantics, steps);
-* the registrations and horizons of ``../shared/reference/environments.md`` §1.1 (Qube
+* the registrations and horizons of ``docs/environments.md`` §1.1 (Qube
   600 / 1500 / 3000 steps), §2 and §3 (pendulums, 200 steps);
 * the canonical reward values of §1.8 / §1.9 (hanging down at rest) for the Qube ``reward``
   kwarg;

@@ -1,4 +1,4 @@
-"""JAX hygiene of the environments (``../shared/reference/environments.md`` §5 test 11).
+"""JAX hygiene of the environments (``docs/environments.md`` §5 test 11).
 
 Both pendulum parameter sets and the Qube (one and two substeps per control step, both
 rewards). Independent references used here:

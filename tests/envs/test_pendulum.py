@@ -1,6 +1,6 @@
 """Tests of the pendulums (:mod:`jmbrl.envs.pendulum`): the thesis set and gymnasium's set.
 
-Independent references used here (see ``../shared/reference/environments.md``):
+Independent references used here (see ``docs/environments.md``):
 
 * the check values of §2 (three steps, discrete Jacobians and eigenvalues, ``B_d``,
   zero-action returns 800.0 / 798.197467, the raw-u cost);

@@ -1,6 +1,6 @@
 """Tests of the Quanser Qube-Servo 2 environment (:mod:`jmbrl.envs.qube`).
 
-Independent references used here (see ``../shared/reference/environments.md``):
+Independent references used here (see ``docs/environments.md``):
 
 * the check values of §1.8–1.10 (rewards, linearisations, eigenvalues, single steps,
   controller numbers, end-to-end swing-up return);
