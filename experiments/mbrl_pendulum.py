@@ -306,7 +306,7 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
         t0 = time.perf_counter()
         # the episodes cycle through the N initial states over the iterations
         rows = (np.arange(config.episodes) + (k - 1) * config.episodes) % config.initial_states
-        acting = PerState.controllers(jax.tree.map(lambda a, r=rows: a[r], controller))
+        acting = PerState.controllers(controller).take(rows)
         new, _ = collect(
             env, acting, k_act, config.episodes, episode, x0=x0[rows], dither_std=config.dither_std
         )

@@ -272,7 +272,7 @@ def _collect(config, env, env_id: str, key, num: int, horizon: int):
     if fixed_x0 is not None:  # controllers, each from its own initial state: cycle them
         rows = np.arange(num) % fixed_x0.shape[0]
         x0 = fixed_x0[rows]
-        policy = PerState(policy.make, jax.tree.map(lambda a: a[rows], policy.rows))
+        policy = policy.take(rows)
     elif config.starts == "spread":
         x0 = _spread_states(k_x0, num)
     if isinstance(policy, PerState) and x0 is None:

@@ -128,7 +128,7 @@ def collect(
             raise ValueError(
                 f"x0 must have shape ({episodes}, {env.state_size}), got {tuple(x0.shape)}"
             )
-    if rows is not None and (jax.tree.leaves(rows)[0].shape[0] != episodes):
+    if rows is not None and policy.size != episodes:
         raise ValueError(f"the PerState policy has {policy.size} rows for {episodes} episodes")
     _check_noise(dither_std, dither_correlation)
 

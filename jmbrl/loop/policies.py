@@ -27,6 +27,11 @@ class PerState(NamedTuple):
         the deterministic policy of its own initial state."""
         return cls(lambda c: c.as_policy(), ctrl)
 
+    def take(self, rows) -> PerState:
+        """The policies of ``rows`` (integer indices, repeats allowed), e.g. to cycle ``N``
+        controllers over more episodes."""
+        return PerState(self.make, jax.tree.map(lambda a: a[rows], self.rows))
+
     @property
     def size(self) -> int:
         return int(jax.tree.leaves(self.rows)[0].shape[0])
