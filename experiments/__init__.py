@@ -9,6 +9,7 @@ from experiments import (  # noqa: F401  (importing registers them)
     evaluation,
     i2c_pendulum,
     mbrl_pendulum,
+    mbrl_qube,
     mm_pendulum,
     qube_chapter4,
     sac_experiments,

@@ -185,9 +185,12 @@ def _plot_rollouts(states: np.ndarray, actions: np.ndarray, dt: float, bound: fl
     return fig
 
 
-def save_controllers(path, result, x0, env_cost) -> None:
+def save_controllers(
+    path, result, x0, env_cost, env_id: str = "Pendulum-v0", reward: str | None = None
+) -> None:
     """Write the closed-loop TVLGCs of an I2C ``result``, their ``x0``, the smoothed state
-    marginals (for the mixture) and ``env_cost`` atomically as ``evaluate`` reads them."""
+    marginals (for the mixture), ``env_cost`` and the env (id and reward kind) atomically as
+    ``evaluate`` reads them."""
     import jax
 
     from jmbrl.utils.io import atomic_write_bytes
@@ -206,24 +209,29 @@ def save_controllers(path, result, x0, env_cost) -> None:
         state_mean=np.asarray(result.posterior.mean[..., :n]),
         state_cov=np.asarray(result.posterior.cov[..., :n, :n]),
         env_cost=np.asarray(env_cost),
-        env_id=np.asarray("Pendulum-v0"),
+        env_id=np.asarray(env_id),
+        **({} if reward is None else {"reward": np.asarray(reward)}),
     )
     atomic_write_bytes(path, buf.getvalue())
 
 
-def plot_model_vs_env(model_traj, env_traj, dt: float):
-    """Each controller's roll-out in the model (left) and in the true env (right): the angle
-    from upright and the action (thesis Figs. 5.9-5.12)."""
+def plot_model_vs_env(model_traj, env_traj, env):
+    """Each controller's roll-out in the model (left) and in the true ``env`` (right): the
+    pendulum's angle from upright and the action (thesis Figs. 5.9-5.12)."""
     import matplotlib.pyplot as plt
+
+    dt = float(env.dt)
 
     fig, axes = plt.subplots(2, 2, figsize=(12, 6), sharex=True, sharey="row")
     for col, (traj, label) in enumerate(((model_traj, "model"), (env_traj, "true environment"))):
         t = np.arange(traj.states.shape[1]) * dt
-        theta = np.angle(np.exp(1j * traj.states[..., 0]))
+        theta = np.asarray(
+            env.angle_from_upright(env.params, np.moveaxis(np.asarray(traj.states), -1, 0))
+        )
         for i in range(theta.shape[0]):
             axes[0, col].plot(t, theta[i], lw=1)
             axes[1, col].plot(t[:-1], traj.actions[i, :, 0], lw=1)
-        axes[0, col].set_title(f"theta (0 = upright), {label}")
+        axes[0, col].set_title(f"angle from upright, {label}")
         axes[1, col].set_title(f"u, {label}")
         axes[1, col].set_xlabel("t (s)")
         for ax in axes[:, col]:
@@ -395,7 +403,7 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         metrics["mean_model_cost"] = float(in_model.costs.mean())
         ctx.log(f"  the same controllers in the model: mean cost {in_model.costs.mean():.2f}")
         ctx.save_figure(
-            plot_model_vs_env(in_model.trajectory, ev.trajectory, float(p.dt)),
+            plot_model_vs_env(in_model.trajectory, ev.trajectory, env),
             "model_vs_env.png",
         )
         if config.compare:

@@ -283,14 +283,6 @@ def _collect(config, env, env_id: str, key, num: int, horizon: int):
     return jax.tree.map(np.asarray, traj), label
 
 
-def _state_error(pred: np.ndarray, true: np.ndarray, angle_dims) -> np.ndarray:
-    """``pred - true`` with angle differences wrapped to ``[-pi, pi)`` (a full turn is no error)."""
-    err = pred - true
-    for d in angle_dims:
-        err[..., d] = np.mod(err[..., d] + np.pi, 2 * np.pi) - np.pi
-    return err
-
-
 def _model_rollout(dm, x0, actions):
     """Open-loop mean roll-out of the model from ``x0 [n]`` with ``actions [T, m]``."""
     import jax
@@ -316,6 +308,7 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     import matplotlib.pyplot as plt
 
     from jmbrl.envs import make
+    from jmbrl.loop.mbrl import state_error
     from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
 
     config = config.resolved()
@@ -361,14 +354,14 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     mean1, cov1 = one_step(ex, eu)
     mean1, std1 = np.asarray(mean1), np.sqrt(np.asarray(jnp.diagonal(cov1, axis1=-2, axis2=-1)))
     check_finite("one-step predictions", mean1)
-    err1 = _state_error(mean1, evals.states[:, 1:], spec.angle_dims)
+    err1 = state_error(mean1, evals.states[:, 1:], spec.angle_dims)
     eval_rmse = np.sqrt(np.mean(err1**2, axis=(0, 1)))
     coverage = float(np.mean(np.abs(err1) <= 2 * std1))
     # open-loop model roll-outs from the same initial states and actions
     roll = jax.jit(jax.vmap(lambda x0, us: _model_rollout(dm, x0, us)))
     means_ol, stds_ol = roll(jnp.asarray(evals.states[:, 0]), eu)
     means_ol, stds_ol = np.asarray(means_ol), np.asarray(stds_ol)
-    err_ol = _state_error(means_ol, evals.states[:, 1:], spec.angle_dims)
+    err_ol = state_error(means_ol, evals.states[:, 1:], spec.angle_dims)
     rollout_rmse = np.sqrt(np.mean(err_ol**2, axis=(0, 1)))
     names = (
         ["theta", "theta_dot"]

@@ -23,6 +23,11 @@ scheme (``key_model, key_policy = split(key)``; step ``t`` gives the policy
 the environment or in a model, :func:`evaluate` measures returns and success from fixed
 initial states, and a :class:`TransitionBuffer` holds data with a fixed capacity (FIFO).
 
+**The closed loop.** :func:`iterate` (:mod:`jmbrl.loop.mbrl`) is one iteration of thesis
+Fig. 5.1 on any model given as a pure ``fit``/``dynamics`` pair (:class:`LoopSpec`): fit on
+all data, plan with I2C on the model, act in the true system (counted, added to the data),
+evaluate.
+
 **Facts on the env.** ``env.action_bound``, ``env.angle_dims``, ``env.state_size``,
 ``env.dynamics(params, x, u)`` and ``env.success(states, dones)`` (the env's one definition of
 "swung up and held") live on :class:`jmbrl.envs.base.FunctionalEnv`.
@@ -39,11 +44,14 @@ Example (a learned model's controllers judged in the true env)::
 from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect, noise_sequence
 from jmbrl.loop.evaluate import Evaluation, evaluate, evaluation_keys, initial_states
+from jmbrl.loop.mbrl import Iteration, LoopSpec, iterate, real_transitions, state_error
 from jmbrl.loop.policies import PerState, dithered, from_observation, uniform
 from jmbrl.loop.steps import check_model_fits_env, env_step, mean_dynamics, model_step
 
 __all__ = [
     "Evaluation",
+    "Iteration",
+    "LoopSpec",
     "PerState",
     "TransitionBuffer",
     "Transitions",
@@ -55,8 +63,11 @@ __all__ = [
     "evaluation_keys",
     "from_observation",
     "initial_states",
+    "iterate",
     "mean_dynamics",
     "model_step",
     "noise_sequence",
+    "real_transitions",
+    "state_error",
     "uniform",
 ]

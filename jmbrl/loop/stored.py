@@ -116,7 +116,8 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
         def policy(key, x, t, c):
             return c.as_policy()(key, x, t)
 
-        return StoredPolicy(policy, env_id, None, x0, "I2C TVLGC", per_row=ctrl)
+        reward = str(data["reward"]) if "reward" in data else None
+        return StoredPolicy(policy, env_id, reward, x0, "I2C TVLGC", per_row=ctrl)
     from jmbrl.agents.dagger import Mixture, mixture_policy
 
     for name in ("state_mean", "state_cov"):

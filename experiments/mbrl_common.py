@@ -1,0 +1,415 @@
+"""The driver both closed-loop experiments share (``mbrl-pendulum``, ``mbrl-qube``).
+
+The loop itself is :mod:`jmbrl.loop.mbrl` (fit, plan, act, evaluate: one pure iteration at a
+time); this module adds what a run needs around it: iteration 0's exploration, the SNGP model
+as the loop's ``fit``/``dynamics`` pair, the step budget and the stopping rule, per-iteration
+logs, ``state.npz`` after every finished iteration (``--resume``), the acting policy of every
+iteration, the learning curve and the last iteration's roll-outs in the env and the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from experiments.core import ConfigError, RunContext, option
+
+__all__ = ["MBRLConfig", "Task", "run_loop", "sngp_model"]
+
+
+@dataclasses.dataclass(frozen=True)
+class MBRLConfig:
+    """Settings both closed loops share (each experiment sets its own defaults)."""
+
+    seed: int = option(0, "PRNG seed of the whole loop")
+    explore_episodes: int = option(5, "iteration 0: exploration episodes")
+    explore_horizon: int = option(100, "iteration 0: steps per exploration episode")
+    explore_starts: Literal["spread", "env"] = option(
+        "env", "iteration 0: the env's reset (hanging), or starts spread over the state space"
+    )
+    noise_std: float = option(2.0, "iteration 0: std of the smooth random actions (clipped)")
+    noise_correlation: float = option(0.9, "iteration 0: AR(1) correlation of the actions")
+    episodes: int = option(1, "real episodes of the acting policy per iteration")
+    dither_std: float = option(0.0, "white dither on the acting policy's actions")
+    iterations: int = option(20, "iteration limit")
+    budget: int = option(4_000, "real env steps, exploration included")
+    initial_states: int = option(10, "evaluation initial states N (the thesis's 10)")
+    layers: int = option(2, "SNGP hidden layers")
+    hidden: int = option(64, "SNGP width")
+    num_features: int = option(128, "random Fourier features")
+    epochs: int = option(100, "training epochs per iteration")
+    batch_size: int = option(256, "minibatch size")
+    learning_rate: float = option(1e-3, "Adam step size")
+    alpha: float = option(5.0, "I2C's constant temperature")
+    max_iterations: int = option(100, "I2C iteration limit per plan")
+    warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
+    plan_margin: int = option(40, "steps I2C plans past the episode")
+    resume: str = option("", "continue the killed run in this directory")
+
+    #: options a resumed run may change (the others must match the killed run's)
+    RESUME_FREE = ("resume", "iterations", "budget")
+    POSITIVE_INTS = (
+        "explore_episodes",
+        "explore_horizon",
+        "episodes",
+        "iterations",
+        "budget",
+        "initial_states",
+        "layers",
+        "hidden",
+        "num_features",
+        "epochs",
+        "batch_size",
+        "max_iterations",
+    )
+    POSITIVE_FLOATS = ("noise_std", "learning_rate", "alpha")
+
+    def validate(self) -> None:
+        for key in self.POSITIVE_INTS:
+            if getattr(self, key) < 1:
+                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
+        for key in self.POSITIVE_FLOATS:
+            if not getattr(self, key) > 0:  # also NaN
+                raise ValueError(f"--{key} must be > 0, got {getattr(self, key)}")
+        if not self.dither_std >= 0:
+            raise ValueError(f"--dither_std must be >= 0, got {self.dither_std}")
+        if self.plan_margin < 0:
+            raise ValueError(f"--plan_margin must be >= 0, got {self.plan_margin}")
+        if not 0 <= self.noise_correlation < 1:
+            raise ValueError(f"--noise_correlation must be in [0, 1), got {self.noise_correlation}")
+        if self.explore_episodes * self.explore_horizon > self.budget:
+            raise ValueError(
+                "the exploration alone (--explore_episodes x --explore_horizon = "
+                f"{self.explore_episodes * self.explore_horizon}) exceeds --budget {self.budget}"
+            )
+        if self.resume and not (Path(self.resume) / "state.npz").is_file():
+            raise ValueError(
+                f"--resume {self.resume}: no state.npz there (not an mbrl run, or killed "
+                "before its first iteration finished)"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """What differs between the systems.
+
+    Attributes:
+        name: the experiment's name (recorded in ``state.npz``; a resume must match it).
+        env_id, reward: the env (``reward``: the Qube's reward kind, or ``None``).
+        env: the jmbrl env.
+        problem: the I2C :class:`jmbrl.control.Problem` on the true dynamics (its cost and
+            bounds are what the loop plans with; its dynamics gives the reference only).
+        x0: ``[N, n]`` the planning and evaluation initial states.
+        spread_states: ``spread_states(key, num) -> [num, n]`` exploration starts spread over
+            the state space (``--explore_starts spread``).
+        solved: ``solved(returns [N], success [N]) -> bool``.
+        score: ``(label, fn)``: what the log and the learning curve show, ``fn(returns) ->``
+            a number per episode (the pendulum: its cost; the Qube: its return).
+    """
+
+    name: str
+    env_id: str
+    reward: str | None
+    env: Any
+    problem: Any
+    x0: Any
+    spread_states: Callable | None
+    solved: Callable[[np.ndarray, np.ndarray], bool]
+    score: tuple[str, Callable[[np.ndarray], np.ndarray]]
+
+
+def sngp_model(config: MBRLConfig, env):
+    """The SNGP dynamics as the loop's ``(fit, dynamics)`` pair (fit afresh from the
+    iteration's key on all data; ``params = (variables, input, target whitening)``)."""
+    from jmbrl.models import SNGP
+    from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, fit_dynamics, predict
+    from jmbrl.models.train import TrainConfig
+
+    spec = DynamicsSpec(env.angle_dims, env.action_bound)
+    train = TrainConfig(
+        learning_rate=config.learning_rate,
+        batch_size=config.batch_size,
+        max_epochs=config.epochs,
+        log_every=0,
+    )
+    model = SNGP(
+        out_dim=env.state_size,
+        hidden=(config.hidden,) * config.layers,
+        num_features=config.num_features,
+    )
+
+    def as_model(params) -> DynamicsModel:
+        return DynamicsModel(model, params[0], spec, params[1], params[2])
+
+    def fit(key, states, actions, next_states):
+        dm, result = fit_dynamics(model, spec, states, actions, next_states, train, key, log=None)
+        return (dm.variables, dm.input_whitening, dm.target_whitening), result
+
+    def dynamics(params, x, u):
+        return predict(as_model(params), x, u)[0]
+
+    return fit, dynamics, as_model
+
+
+def _save_state(path: Path, task: str, iteration: int, data, controller, history) -> None:
+    import jax
+
+    from jmbrl.utils.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    ctrl = jax.tree.map(np.asarray, controller)
+    np.savez(
+        buf,
+        task=np.asarray(task),
+        iteration=np.asarray(iteration),
+        states=data[0],
+        actions=data[1],
+        next_states=data[2],
+        K=ctrl.K,
+        k=ctrl.k,
+        cov=ctrl.cov,
+        low=ctrl.low,
+        high=ctrl.high,
+        history=np.asarray(json.dumps(history)),
+    )
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_state(path: Path, task: str):
+    import jax.numpy as jnp
+
+    from jmbrl.control import TVLGC
+
+    try:
+        z = dict(np.load(path, allow_pickle=False))
+        ctrl = TVLGC(*(jnp.asarray(z[k]) for k in ("K", "k", "cov", "low", "high")))
+        data = (z["states"], z["actions"], z["next_states"])
+        saved_task = str(z["task"]) if "task" in z else "mbrl-pendulum"
+        out = int(z["iteration"]), data, ctrl, json.loads(str(z["history"]))
+    except (OSError, KeyError, ValueError) as err:
+        raise ConfigError(f"{path} is not a readable mbrl state: {err}") from None
+    if saved_task != task:
+        raise ConfigError(f"--resume: {path} is the state of an {saved_task} run, not {task}")
+    return out
+
+
+def _check_resume_config(run_dir: Path, config: MBRLConfig, task: str) -> None:
+    """The resumed run must be the same experiment with the same settings (only
+    ``RESUME_FREE`` may change)."""
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"--resume {run_dir}: cannot read its config.json: {err}") from None
+    if saved.get("experiment", task) != task:
+        raise ConfigError(f"--resume {run_dir} is a {saved.get('experiment')} run, not {task}")
+    saved = saved.get("config", {})
+    now = dataclasses.asdict(config)
+    differ = sorted(k for k in now if k not in config.RESUME_FREE and saved.get(k) != now[k])
+    if differ:
+        raise ConfigError(
+            f"--resume {run_dir} ran with other settings: "
+            + ", ".join(f"--{k} {saved.get(k)} (now {now[k]})" for k in differ)
+        )
+
+
+def _learning_curve(history: list, task: Task):
+    import matplotlib.pyplot as plt
+
+    label = task.score[0]
+    steps = [h["env_steps"] for h in history]
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    ax.plot(steps, [h[f"eval_{label}"] for h in history], "o-", label=f"mean evaluation {label}")
+    ax.plot(
+        steps,
+        [h[f"true_dynamics_{label}"] for h in history],
+        "k--",
+        lw=0.8,
+        label="I2C on the true dynamics",
+    )
+    for h in history:
+        ax.annotate(
+            f"{h['n_success']}/{len(h['eval_returns'])}",
+            (h["env_steps"], h[f"eval_{label}"]),
+            textcoords="offset points",
+            xytext=(4, 6),
+            fontsize=8,
+        )
+    ax.set(
+        xlabel="real environment steps",
+        ylabel=f"{label} per episode",
+        yscale="log" if label == "cost" else "linear",
+        title=f"{task.name} on {task.env_id} (labels: episodes swung up and held)",
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def _explore(config: MBRLConfig, task: Task, key):
+    import jax
+
+    from jmbrl.envs import zero_policy
+    from jmbrl.loop import collect
+    from jmbrl.loop.mbrl import real_transitions
+
+    k_x0, k_roll = jax.random.split(key)
+    if config.explore_starts == "spread":
+        if task.spread_states is None:
+            raise ConfigError(f"--explore_starts spread is not defined for {task.env_id}")
+        starts = task.spread_states(k_x0, config.explore_episodes)
+    else:
+        starts = None
+    _, traj = collect(
+        task.env,
+        zero_policy(task.env.action_size),
+        k_roll,
+        config.explore_episodes,
+        config.explore_horizon,
+        x0=starts,
+        dither_std=config.noise_std,
+        dither_correlation=config.noise_correlation,
+    )
+    return real_transitions(traj)
+
+
+def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
+    """Run (or resume) the closed loop of ``task``; returns the metrics."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.i2c_pendulum import plot_model_vs_env, save_controllers
+    from jmbrl.control import I2CConfig, make_i2c, temperature
+    from jmbrl.loop import PerState, TransitionBuffer, evaluate
+    from jmbrl.loop.mbrl import LoopSpec, iterate
+
+    env, x0 = task.env, jnp.asarray(task.x0)
+    label, score = task.score
+    episode = int(env.horizon)
+    i2c = I2CConfig(
+        horizon=episode + config.plan_margin,
+        temperature=temperature.Constant(value=config.alpha),
+        max_iterations=config.max_iterations,
+        threshold=1.0,
+    )
+    fit, dynamics, as_model = sngp_model(config, env)
+    spec = LoopSpec(
+        env,
+        task.problem,
+        i2c,
+        fit,
+        dynamics,
+        episodes=config.episodes,
+        dither_std=config.dither_std,
+        warm_start=config.warm_start,
+    )
+    root = jax.random.key(config.seed)
+    buffer = TransitionBuffer.create(config.budget, env.state_size, env.action_size)
+
+    # the reference: the same I2C on the true dynamics from the same states (not data)
+    reference = jax.jit(make_i2c(task.problem, i2c))(x0)
+    ref_eval = evaluate(env, PerState.controllers(reference.controller), x0, horizon=episode)
+    ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
+    ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
+
+    if config.resume:
+        _check_resume_config(Path(config.resume), config, task.name)
+        start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
+        buffer = buffer.add(jax.tree.map(jnp.asarray, _as_transitions(data)))
+        ctx.log(f"resumed {config.resume} after iteration {start} ({len(data[0])} transitions)")
+    else:
+        t0 = time.perf_counter()
+        buffer = buffer.add(_explore(config, task, jax.random.fold_in(root, 0)))
+        start, controller, history = 0, None, []
+        ctx.log(
+            f"iteration 0: {int(buffer.size)} exploration steps (smooth random actions) in "
+            f"{time.perf_counter() - t0:.1f} s"
+        )
+    solved_at = next((h["env_steps"] for h in history if h["solved"]), None)
+    params, k = None, start
+    while k < config.iterations and solved_at is None:
+        if int(buffer.size) + config.episodes * episode > config.budget:
+            ctx.log(f"stop: another iteration would pass the budget of {config.budget} steps")
+            break
+        k += 1
+        before = int(buffer.size)
+        buffer, it = iterate(spec, jax.random.fold_in(root, k), k, buffer, x0, controller)
+        params, controller = it.params, it.plan.controller
+        ev = it.evaluation
+        scores = score(ev.returns)
+        solved = bool(task.solved(ev.returns, ev.success))
+        row = {
+            "iteration": k,
+            "env_steps": int(buffer.size),
+            "new_steps": int(buffer.size) - before,
+            f"eval_{label}": float(np.mean(scores)),
+            f"eval_{label}s": np.asarray(scores).tolist(),
+            "eval_returns": ev.returns.tolist(),
+            "n_success": int(ev.success.sum()),
+            "solved": solved,
+            "acting_rows": it.rows.tolist(),
+            "model_rmse_new_data": it.model_error.tolist(),
+            "i2c_converged": int(np.asarray(it.plan.converged).sum()),
+            "i2c_iterations": np.asarray(it.plan.iterations).tolist(),
+            "final_train_loss": float(it.info.train_loss[-1]),
+            f"true_dynamics_{label}": ref_score,
+            **it.times,
+        }
+        history.append(row)
+        it_dir = ctx.out_dir / f"iter_{k}"
+        it_dir.mkdir(exist_ok=True)
+        save_controllers(it_dir / "controllers.npz", it.plan, x0, scores, task.env_id, task.reward)
+        _save_state(ctx.out_dir / "state.npz", task.name, k, buffer.ordered(), controller, history)
+        times = it.times
+        ctx.log(
+            f"iteration {k}: {row['env_steps']} real steps, eval {label} "
+            f"{row[f'eval_{label}']:.1f} ({row['n_success']}/{x0.shape[0]} up; per state "
+            f"{np.round(scores, 0).astype(int).tolist()}), model error on the new data "
+            f"{np.round(it.model_error, 4).tolist()}, I2C converged {row['i2c_converged']}/"
+            f"{x0.shape[0]}; fit {times['fit_s']:.1f} s, I2C {times['plan_s']:.1f} s, "
+            f"act {times['act_s']:.1f} s, eval {times['eval_s']:.1f} s"
+        )
+        if solved:
+            solved_at = row["env_steps"]
+    if history:
+        ctx.save_figure(_learning_curve(history, task), "learning_curve.png")
+    if params is not None:
+        from jmbrl.loop import model_step
+
+        policy = PerState.controllers(controller)
+        in_env = evaluate(env, policy, x0, horizon=episode)
+        in_model = evaluate(env, policy, x0, horizon=episode, step=model_step(as_model(params)))
+        ctx.save_figure(
+            plot_model_vs_env(
+                jax.tree.map(np.asarray, in_model.trajectory),
+                jax.tree.map(np.asarray, in_env.trajectory),
+                env,
+            ),
+            "model_vs_env.png",
+        )
+    ctx.log(
+        f"solved: {solved_at is not None}" + (f" at {solved_at} real steps" if solved_at else "")
+    )
+    return {
+        "env_steps": [h["env_steps"] for h in history],
+        f"eval_{label}": [h[f"eval_{label}"] for h in history],
+        "solved": solved_at is not None,
+        "solved_at_env_steps": solved_at,
+        f"true_dynamics_{label}": ref_score,
+        "initial_states": np.asarray(x0),
+        "history": history,
+    }
+
+
+def _as_transitions(data):
+    from jmbrl.loop import Transitions
+
+    return Transitions(*data, None, None)

@@ -1,0 +1,135 @@
+"""``mbrl-qube``: the closed model-based loop on the Quanser Qube (Furuta pendulum).
+
+The same loop as ``mbrl-pendulum`` (:func:`jmbrl.loop.mbrl.iterate`, driven by
+:mod:`experiments.mbrl_common`) on ``Qube-100-v0`` with the thesis's modified reward, or
+``--env Qube-500-v0``. Iteration 0 explores with smooth random voltages from the env's reset
+(hanging); each iteration fits the SNGP dynamics on all data, plans with I2C on its mean from
+the ``N`` evaluation initial states, runs the controllers in the true Qube (the only real
+interaction) and evaluates them from all ``N`` states.
+
+**What I2C plans with.** Not the modified reward (its ``|.|`` terms and clip have kinks, and it
+is flat in the velocities) but the Qube's own smooth quadratic cost (``qube.cost``: the
+pendulum's angle from upright, the arm angle, both velocities and the voltage) plus a barrier
+``barrier * relu(|theta| - 1)^2`` on the arm angle: without it the planned swing-up is the
+fastest one, which swings the arm past the state box ``|theta| <= 2`` and ends the episode
+(I2C on the true dynamics: return 2.5 without, 554 with). The optimum of this cost is the
+modified reward's too (upright, arm centred, at rest).
+
+**Horizon and rate.** I2C plans over the whole episode (600 control steps of 10 ms on
+``Qube-100``) plus ``plan_margin``: the swing-up takes about a quarter of a second and the rest
+is balancing, which time-varying gains handle as well as an LQR would, so there is no need for
+receding horizons. On the true dynamics this swings up 10/10 with a return of about 554 of
+600 (SAC: 520.8 after 150 000 steps).
+
+**Solved**: every evaluation episode swings up and stays up (the env's ``success``) with a
+mean return of at least ``solved_return`` (default 90 % of SAC's 520.8).
+
+Outputs as ``mbrl-pendulum``: ``metrics.json`` (``env_steps``, ``eval_return``, ``solved``,
+``solved_at_env_steps``, ``history``), ``learning_curve.png``, ``model_vs_env.png``,
+``iter_<k>/controllers.npz`` (``evaluate --policy tvlgc`` loads them) and ``state.npz``
+(``--resume``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+
+from experiments.core import RunContext, option, register
+from experiments.mbrl_common import MBRLConfig, Task, run_loop
+
+__all__ = ["MBRLQubeConfig", "SAC_RETURN", "qube_problem", "run"]
+
+#: the SAC expert's return on Qube-100 with the modified reward (150 000 steps, README).
+SAC_RETURN = 520.8
+
+
+@dataclasses.dataclass(frozen=True)
+class MBRLQubeConfig(MBRLConfig):
+    """Settings of ``mbrl-qube`` (the shared ones: :class:`MBRLConfig`)."""
+
+    env: Literal["Qube-100-v0", "Qube-500-v0"] = option("Qube-100-v0", "environment id")
+    explore_episodes: int = option(5, "iteration 0: exploration episodes")
+    explore_horizon: int = option(600, "iteration 0: steps per exploration episode")
+    noise_std: float = option(3.0, "iteration 0: std of the smooth random voltages (clipped)")
+    noise_correlation: float = option(0.95, "iteration 0: AR(1) correlation of the voltages")
+    budget: int = option(30_000, "real env steps, exploration included")
+    hidden: int = option(128, "SNGP width")
+    num_features: int = option(256, "random Fourier features")
+    epochs: int = option(60, "training epochs per iteration")
+    batch_size: int = option(512, "minibatch size")
+    plan_margin: int = option(0, "steps I2C plans past the episode")
+    barrier: float = option(10.0, "weight of the arm-angle barrier relu(|theta| - 1)^2")
+    solved_return: float = option(0.9 * SAC_RETURN, "solved: all N up and mean return >= this")
+
+    POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "solved_return")
+
+    def validate(self) -> None:
+        super().validate()
+        if not self.barrier >= 0:
+            raise ValueError(f"--barrier must be >= 0, got {self.barrier}")
+
+
+def qube_problem(env, barrier: float):
+    """The I2C :class:`jmbrl.control.Problem` of the Qube ``env``: its true dynamics, its
+    quadratic cost plus ``barrier * relu(|theta| - 1)^2``, voltage bounds."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    from jmbrl.control import Problem
+    from jmbrl.envs import qube
+
+    p = env.params
+
+    def cost(x, u):
+        return qube.cost(p, x, u) + barrier * jax.nn.relu(jnp.abs(x[0]) - 1.0) ** 2
+
+    bound = float(env.action_bound)
+    return Problem(functools.partial(qube.dynamics, p), cost, 4, 1, -bound, bound)
+
+
+def _spread_states(key, num: int):
+    """Qube starts spread over the state space: arm U[-1.5, 1.5], pendulum U[-pi, pi), arm
+    and pendulum velocities U[-5, 5] and U[-10, 10]."""
+    import jax
+    import jax.numpy as jnp
+
+    low = jnp.array([-1.5, -jnp.pi, -5.0, -10.0])
+    return jax.random.uniform(key, (num, 4), minval=low, maxval=-low)
+
+
+@register(
+    "mbrl-qube",
+    MBRLQubeConfig,
+    "the closed MBRL loop on the Qube: data -> SNGP -> I2C on the model -> act -> data",
+)
+def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
+    import jax
+
+    from jmbrl.envs import make
+    from jmbrl.loop import initial_states
+
+    env = make(config.env, reward="modified")
+    x0 = initial_states(env, jax.random.key(config.seed), config.initial_states)
+
+    def solved(returns, success):
+        return bool(np.all(success)) and float(np.mean(returns)) >= config.solved_return
+
+    task = Task(
+        name="mbrl-qube",
+        env_id=config.env,
+        reward="modified",
+        env=env,
+        problem=qube_problem(env, config.barrier),
+        x0=x0,
+        spread_states=_spread_states,
+        solved=solved,
+        score=("return", np.asarray),
+    )
+    metrics = run_loop(config, ctx, task)
+    metrics["sac_return"] = SAC_RETURN
+    return metrics

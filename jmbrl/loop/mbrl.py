@@ -1,0 +1,252 @@
+"""The closed model-based loop of thesis Fig. 5.1, one iteration at a time.
+
+One iteration ``k`` (:func:`iterate`), on the data gathered so far:
+
+1. **fit** the model on all transitions (``spec.fit``);
+2. **plan** with I2C on the model's dynamics from the ``N`` initial states ``x0``
+   (warm-started from the previous plan when ``spec.warm_start``);
+3. **act**: the plan's controllers (one per initial state, :class:`PerState`) run
+   ``spec.episodes`` episodes in the true system, cycling through the initial states over the
+   iterations (episode ``e`` of iteration ``k`` starts from ``x0[(k - 1) E + e mod N]``).
+   This is the only real interaction: every step of it is counted and added to the buffer,
+   up to and including an episode's ``done`` (a real episode ends there);
+4. **evaluate** the controllers from all ``N`` initial states (deterministic, counted apart,
+   never added to the data).
+
+Before the new data enter the buffer the model's one-step error on them is measured: the
+honest test of the model, on states it has not been trained on.
+
+The model is a pair of pure functions (so that any model plugs in, and the planner compiles
+once for all iterations: the fitted parameters are an argument, not a closure)::
+
+    fit(key, states [D, n], actions [D, m], next_states [D, n]) -> (params, info)
+    dynamics(params, x [n], u [m]) -> x_next [n]          # the model's mean step
+
+Keys: iteration ``k`` gets ``key = fold_in(root, k)`` from the caller and splits it into
+``(key_fit, key_act)``; nothing else is random, so a loop resumed after iteration ``k`` ends as
+the uninterrupted one.
+
+Example (a linear least-squares model; ``experiments/mbrl_common.py`` runs the SNGP one)::
+
+    spec = LoopSpec(env, problem, I2CConfig(horizon=50), fit=lstsq_fit, dynamics=linear)
+    buffer = buffer.add(exploration)
+    for k in range(1, 6):
+        buffer, it = iterate(spec, jax.random.fold_in(root, k), k, buffer, x0, plan)
+        plan = it.plan.controller
+        print(int(buffer.size), it.evaluation.returns.mean())
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jmbrl.envs.rollout import Trajectory
+from jmbrl.loop.buffer import TransitionBuffer
+from jmbrl.loop.collect import Transitions, collect
+from jmbrl.loop.evaluate import Evaluation, evaluate
+from jmbrl.loop.policies import PerState
+
+__all__ = [
+    "Iteration",
+    "LoopSpec",
+    "acting_rows",
+    "iterate",
+    "real_transitions",
+    "state_error",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """What one model-based loop plans, fits and runs (static).
+
+    Attributes:
+        env: the true system (a jmbrl env: its reward, ``done``, success and bounds).
+        problem: a :class:`jmbrl.control.Problem` whose cost and action bounds I2C plans with;
+            its ``dynamics`` is replaced by the model's each iteration.
+        i2c: the :class:`jmbrl.control.I2CConfig` of the planner.
+        fit: ``fit(key, states, actions, next_states) -> (params, info)``.
+        dynamics: ``dynamics(params, x, u) -> x_next``, the fitted model's mean step.
+        episodes: real episodes per iteration ``E``.
+        horizon: steps per real and evaluation episode (default: the env's).
+        dither_std: white dither on the acting controllers' actions (0: none).
+        warm_start: start each plan from the previous iteration's controllers.
+    """
+
+    env: Any
+    problem: Any
+    i2c: Any
+    fit: Callable[..., tuple[Any, Any]]
+    dynamics: Callable[[Any, jax.Array, jax.Array], jax.Array]
+    episodes: int = 1
+    horizon: int | None = None
+    dither_std: float = 0.0
+    warm_start: bool = False
+
+    def __post_init__(self):
+        if int(self.episodes) < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if not self.dither_std >= 0:
+            raise ValueError(f"dither_std must be >= 0, got {self.dither_std}")
+
+    @property
+    def episode(self) -> int:
+        return int(self.env.horizon if self.horizon is None else self.horizon)
+
+    @functools.cached_property
+    def planner(self):
+        """``plan(params, x0 [N, n], start) -> I2CResult``, compiled once per spec (the model's
+        parameters are an argument, so refitting does not recompile)."""
+        from jmbrl.control import make_i2c
+
+        def plan(params, x0, start):
+            problem = dataclasses.replace(
+                self.problem, dynamics=functools.partial(self.dynamics, params)
+            )
+            return make_i2c(problem, self.i2c)(x0, None, start)
+
+        return jax.jit(plan)
+
+
+class Iteration(NamedTuple):
+    """The record of one :func:`iterate` call.
+
+    Attributes:
+        params, info: what ``spec.fit`` returned (the model of this iteration).
+        plan: the :class:`jmbrl.control.I2CResult` on the model (``[N, ...]``).
+        rows: ``[E]`` the initial states the real episodes started from.
+        new: the real :class:`Transitions` of this iteration (up to each episode's ``done``).
+        trajectory: the real episodes ``[E, ...]`` (whole, also past a ``done``).
+        model_error: ``[n]`` the model's one-step RMSE on ``new``, before training on it
+            (angles wrapped).
+        evaluation: the controllers' :class:`Evaluation` from the ``N`` initial states.
+        times: wall seconds of the stages ``fit_s``, ``plan_s``, ``act_s``, ``eval_s``.
+    """
+
+    params: Any
+    info: Any
+    plan: Any
+    rows: np.ndarray
+    new: Transitions
+    trajectory: Trajectory
+    model_error: np.ndarray
+    evaluation: Evaluation
+    times: dict
+
+
+def acting_rows(k: int, episodes: int, num_states: int) -> np.ndarray:
+    """``[E]`` initial-state rows of iteration ``k >= 1``: the episodes cycle through the
+    ``N`` states over the iterations."""
+    return (np.arange(episodes) + (int(k) - 1) * episodes) % int(num_states)
+
+
+def real_transitions(traj: Trajectory) -> Transitions:
+    """The transitions a real system yields from ``traj [E, T, ...]``: each episode up to and
+    including the step that reports ``done`` (the episode ends there; later steps are not
+    data and are not counted)."""
+    dones = np.asarray(traj.dones)
+    ended = np.cumsum(dones, axis=-1) - dones > 0  # a done strictly before this step
+    keep = ~ended.reshape(-1)
+    flat = Transitions.from_trajectory(jax.tree.map(np.asarray, traj))
+    return Transitions(*(None if a is None else jnp.asarray(a[keep]) for a in flat))
+
+
+def state_error(pred, true, angle_dims) -> np.ndarray:
+    """``pred - true`` (numpy, ``[..., n]``) with the differences of the angle dimensions
+    wrapped to ``[-pi, pi)`` (a full turn is no error)."""
+    err = np.array(pred, dtype=np.float64) - np.asarray(true)
+    for d in angle_dims:
+        err[..., d] = np.mod(err[..., d] + np.pi, 2 * np.pi) - np.pi
+    return err
+
+
+def _check_finite(name: str, value) -> None:
+    if not np.all(np.isfinite(np.asarray(value))):
+        raise FloatingPointError(f"{name} contain NaN or inf")
+
+
+def iterate(
+    spec: LoopSpec,
+    key: jax.Array,
+    k: int,
+    buffer: TransitionBuffer,
+    x0: jax.Array,
+    previous=None,
+) -> tuple[TransitionBuffer, Iteration]:
+    """Run iteration ``k >= 1`` of the loop: fit, plan, act, evaluate (see the module).
+
+    Args:
+        spec: the :class:`LoopSpec`.
+        key: this iteration's key (``fold_in(root, k)`` by convention).
+        k: the iteration number (chooses the acting rows).
+        buffer: all real data so far (at least one transition).
+        x0: ``[N, n]`` the planning and evaluation initial states.
+        previous: the previous iteration's controllers (used when ``spec.warm_start``).
+
+    Returns:
+        ``(buffer with the new transitions, Iteration)``.
+
+    Raises:
+        ValueError: an empty buffer or a wrong ``x0`` shape.
+        FloatingPointError: the fitted model, the plan or the new data are not finite, or the
+            plan lost positive definiteness.
+    """
+    env = spec.env
+    x0 = jnp.asarray(x0)
+    if x0.ndim != 2 or x0.shape[1] != env.state_size:
+        raise ValueError(f"x0 must have shape [N, {env.state_size}], got {tuple(x0.shape)}")
+    if int(buffer.size) < 1:
+        raise ValueError("the buffer is empty: collect some data before the first iteration")
+    key_fit, key_act = jax.random.split(key)
+    times = {}
+
+    t0 = time.perf_counter()
+    params, info = spec.fit(key_fit, *buffer.ordered())
+    jax.block_until_ready(params)
+    times["fit_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    start = previous if spec.warm_start else None
+    plan = spec.planner(params, x0, start)
+    jax.block_until_ready(plan)
+    if not bool(np.all(np.asarray(plan.ok))):
+        raise FloatingPointError(
+            f"I2C on the model failed in iteration {k}: a covariance lost positive "
+            "definiteness or the nudge's weights underflowed"
+        )
+    _check_finite("the plan's controllers", plan.controller.k)
+    times["plan_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    controllers = PerState.controllers(plan.controller)
+    rows = acting_rows(k, spec.episodes, x0.shape[0])
+    _, traj = collect(
+        env,
+        controllers.take(rows),
+        key_act,
+        spec.episodes,
+        spec.episode,
+        x0=x0[rows],
+        dither_std=spec.dither_std,
+    )
+    new = real_transitions(traj)
+    _check_finite("the collected transitions", new.next_states)
+    pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
+    _check_finite("the model's predictions", pred)
+    err = state_error(pred, new.next_states, env.angle_dims)
+    model_error = np.sqrt(np.mean(err**2, axis=0))
+    buffer = buffer.add(new)
+    times["act_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
+    times["eval_s"] = time.perf_counter() - t0
+    return buffer, Iteration(params, info, plan, rows, new, traj, model_error, ev, times)

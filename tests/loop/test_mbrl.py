@@ -1,0 +1,187 @@
+"""The closed loop (:mod:`jmbrl.loop.mbrl`) on a toy problem whose answer is known.
+
+References: the finite-horizon Riccati recursion in NumPy (the LQR gains of the true linear
+system), NumPy re-derivations of the step accounting and of the done truncation, and the
+cycling of the acting initial states written out by hand.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jmbrl.control import I2CConfig, Problem, temperature
+from jmbrl.envs.base import FunctionalEnv
+from jmbrl.envs.rollout import Trajectory
+from jmbrl.loop import TransitionBuffer, collect, iterate, real_transitions, state_error
+from jmbrl.loop.mbrl import LoopSpec, acting_rows
+
+DT, T = 0.1, 30
+A = np.array([[1.0, DT], [0.0, 1.0]])
+B = np.array([[0.0], [DT]])
+Q, R = np.eye(2), np.array([[0.1]])
+W = np.block([[Q, np.zeros((2, 1))], [np.zeros((1, 2)), R]])
+
+
+class LinearEnv(FunctionalEnv):
+    """A double integrator with the quadratic cost as negative reward (no angles)."""
+
+    params = SimpleNamespace(horizon=T)
+
+    def dynamics_and_command(self, params, x, u):
+        return jnp.asarray(A) @ x + jnp.asarray(B) @ u, u
+
+    def reward(self, params, x, u):
+        z = jnp.concatenate([x, u])
+        return -0.5 * z @ jnp.asarray(W) @ z
+
+    def observe(self, params, x):
+        return x
+
+    def sample_initial_state(self, params, key):
+        return jax.random.normal(key, (2,))
+
+    def angle_from_upright(self, params, x):
+        return x[0]
+
+    state_size = 2
+    action_size = 1
+    observation_size = 2
+    action_bound = 100.0
+    angle_dims = ()
+    dt = DT
+
+
+def np_lqr_gains(horizon):
+    """The finite-horizon Riccati gains ``K_t [T, 1, 2]`` of sum_t 1/2 (x'Qx + u'Ru)."""
+    P, gains = np.zeros((2, 2)), []
+    for _ in range(horizon):
+        K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = Q + A.T @ P @ A + A.T @ P @ B @ K
+    return np.array(gains[::-1])
+
+
+def ridge_fit(key, states, actions, next_states, lam=1.0):
+    """``[A B]`` by ridge regression: biased towards 0 by ``lam``, a bias the data wash out."""
+    del key
+    z = jnp.concatenate([states, actions], axis=1)
+    theta = jnp.linalg.solve(z.T @ z + lam * jnp.eye(3), z.T @ next_states).T
+    return theta, {"data": states.shape[0]}
+
+
+def linear_model(theta, x, u):
+    return theta @ jnp.concatenate([x, u])
+
+
+def _spec(episodes=1, warm_start=False, dither_std=1.0):
+    def cost(x, u):
+        z = jnp.concatenate([x, u])
+        return 0.5 * z @ jnp.asarray(W) @ z
+
+    problem = Problem(None, cost, 2, 1, quadratic_cost=(W, np.zeros(3)))
+    i2c = I2CConfig(
+        horizon=T,
+        cost_rule=None,
+        temperature=temperature.Constant(value=10.0),
+        closed_loop=True,
+        init_state_cov=1e-2,
+        threshold=0.0,
+        max_iterations=150,
+    )
+    # closed-loop data u = K x alone do not identify [A B]: the dither excites them
+    return LoopSpec(
+        LinearEnv(),
+        problem,
+        i2c,
+        ridge_fit,
+        linear_model,
+        episodes,
+        dither_std=dither_std,
+        warm_start=warm_start,
+    )
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_loop_on_a_linear_system_approaches_the_lqr_gains_and_counts_its_steps():
+    """Reference: the NumPy Riccati gains of the true system. As the real data grow, the
+    ridge model's bias shrinks and the loop's controller gains approach the LQR gains; the
+    buffer grows by exactly the acting episodes' steps (evaluation excluded)."""
+    spec = _spec(episodes=2)
+    env = spec.env
+    lqr = np_lqr_gains(T)
+    x0 = jnp.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8]])
+    buffer = TransitionBuffer.create(1000, 2, 1, dtype=jnp.float64)
+    explore, _ = collect(env, lambda k, x, t: jnp.zeros(1), jax.random.key(1), 1, 5)
+    buffer = buffer.add(explore._replace(actions=explore.actions + 1.0))  # some excitation
+    sizes, errors, plan = [int(buffer.size)], [], None
+    root = jax.random.key(0)
+    for k in range(1, 6):
+        buffer, it = iterate(spec, jax.random.fold_in(root, k), k, buffer, x0, plan)
+        plan = it.plan.controller
+        gains = np.asarray(plan.K)  # [N, T, 1, 2]
+        errors.append(np.max(np.abs(gains - lqr[None])))
+        sizes.append(int(buffer.size))
+        # accounting: the new transitions are the episodes' steps and all of them entered
+        assert it.new.states.shape[0] == spec.episodes * T
+        assert sizes[-1] - sizes[-2] == it.new.states.shape[0]
+        np.testing.assert_array_equal(it.rows, acting_rows(k, 2, 3))
+        assert set(it.times) == {"fit_s", "plan_s", "act_s", "eval_s"}
+        # the evaluation is of all N states and did not enter the data
+        assert it.evaluation.returns.shape == (3,)
+    assert sizes == [5 + 2 * T * k for k in range(6)]
+    assert all(a > b for a, b in zip(errors, errors[1:], strict=False)), errors
+    assert errors[-1] < 0.1 * errors[0], errors
+    assert errors[-1] < 0.1 * np.max(np.abs(lqr)), (errors, np.max(np.abs(lqr)))
+
+
+def test_acting_rows_cycle_through_the_initial_states():
+    """Reference: the rows written out by hand for E = 3, N = 4."""
+    got = [acting_rows(k, 3, 4).tolist() for k in (1, 2, 3)]
+    assert got == [[0, 1, 2], [3, 0, 1], [2, 3, 0]]
+
+
+def test_real_transitions_stop_at_the_first_done():
+    """Reference: a NumPy loop that keeps an episode's steps up to and including its first
+    ``done``."""
+    rng = np.random.default_rng(0)
+    E, steps = 3, 6
+    states = rng.normal(size=(E, steps + 1, 2))
+    dones = np.zeros((E, steps))
+    dones[0, 2] = 1  # ends at step 2 (kept), 3.. dropped
+    dones[1, [4, 5]] = 1
+    actions = rng.normal(size=(E, steps, 1))
+    traj = Trajectory(states, states, actions, np.zeros((E, steps)), dones)
+    got = real_transitions(traj)
+    want = []
+    for e in range(E):
+        for t in range(steps):
+            want.append(np.concatenate([states[e, t], states[e, t + 1]]))
+            if dones[e, t]:
+                break
+    want = np.array(want)
+    assert got.states.shape[0] == len(want) == 3 + 5 + 6
+    np.testing.assert_allclose(np.concatenate([got.states, got.next_states], 1), want)
+
+
+def test_state_error_wraps_angles_only():
+    """Reference: a full turn is no error in an angle dimension, and is in the others."""
+    err = state_error(np.array([[2 * np.pi + 0.1, 2 * np.pi]]), np.zeros((1, 2)), (0,))
+    np.testing.assert_allclose(err, [[0.1, 2 * np.pi]], atol=1e-12)
+
+
+def test_iterate_rejects_an_empty_buffer_and_wrong_initial_states():
+    """Reference: the contract (clear errors before any work)."""
+    spec = _spec()
+    empty = TransitionBuffer.create(10, 2, 1)
+    with pytest.raises(ValueError, match="buffer is empty"):
+        iterate(spec, jax.random.key(0), 1, empty, jnp.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"x0 must have shape \[N, 2\]"):
+        iterate(spec, jax.random.key(0), 1, empty, jnp.zeros((2, 3)))
+    with pytest.raises(ValueError, match="episodes"):
+        _spec(episodes=0)
