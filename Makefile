@@ -37,6 +37,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.bench_i2c_model --out runs/bench/i2c_model.json
 	$(PY) -m benchmarks.bench_sac --quick --out runs/bench/sac.json
 	$(PY) -m benchmarks.bench_policies --out runs/bench/policies.json
+	$(PY) -m benchmarks.bench_mbrl --qube --out runs/bench/mbrl.json
 
 lint: $(STAMP)
 	$(PY) -m ruff check jmbrl experiments tests benchmarks

@@ -217,6 +217,7 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
         "dynamics": config.dynamics,
         "dynamics_path": config.dynamics_path,
         "env_id": env_id,
+        "reward": getattr(env.params, "reward_kind", None),
         "horizon": horizon,
         **summary(returns, ups),
         "initial_states": x0,

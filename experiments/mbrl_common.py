@@ -48,6 +48,7 @@ class MBRLConfig:
     learning_rate: float = option(1e-3, "Adam step size")
     alpha: float = option(5.0, "I2C's constant temperature")
     max_iterations: int = option(100, "I2C iteration limit per plan")
+    dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
     warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
     plan_margin: int = option(40, "steps I2C plans past the episode")
     resume: str = option("", "continue the killed run in this directory")
@@ -68,7 +69,7 @@ class MBRLConfig:
         "batch_size",
         "max_iterations",
     )
-    POSITIVE_FLOATS = ("noise_std", "learning_rate", "alpha")
+    POSITIVE_FLOATS = ("noise_std", "learning_rate", "alpha", "dynamics_jitter")
 
     def validate(self) -> None:
         for key in self.POSITIVE_INTS:
@@ -111,6 +112,10 @@ class Task:
         solved: ``solved(returns [N], success [N]) -> bool``.
         score: ``(label, fn)``: what the log and the learning curve show, ``fn(returns) ->``
             a number per episode (the pendulum: its cost; the Qube: its return).
+        command: optional ``command(x [n], u [m]) -> u_applied [m]``, a *known* map from the
+            action to what reaches the system (the Qube's safety limiter, our own software):
+            the model learns ``(x, command(x, u)) -> x'`` instead of the discontinuous
+            ``(x, u) -> x'``.
     """
 
     name: str
@@ -122,11 +127,16 @@ class Task:
     spread_states: Callable | None
     solved: Callable[[np.ndarray, np.ndarray], bool]
     score: tuple[str, Callable[[np.ndarray], np.ndarray]]
+    command: Callable | None = None
 
 
-def sngp_model(config: MBRLConfig, env):
+def sngp_model(config: MBRLConfig, env, command=None):
     """The SNGP dynamics as the loop's ``(fit, dynamics)`` pair (fit afresh from the
-    iteration's key on all data; ``params = (variables, input, target whitening)``)."""
+    iteration's key on all data; ``params = (variables, input, target whitening)``), the
+    actions mapped through the known ``command(x, u)`` first when one is given."""
+    import jax
+    import jax.numpy as jnp
+
     from jmbrl.models import SNGP
     from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, fit_dynamics, predict
     from jmbrl.models.train import TrainConfig
@@ -147,14 +157,18 @@ def sngp_model(config: MBRLConfig, env):
     def as_model(params) -> DynamicsModel:
         return DynamicsModel(model, params[0], spec, params[1], params[2])
 
+    def applied(x, u):
+        return u if command is None else command(x, u)
+
     def fit(key, states, actions, next_states):
+        actions = jax.vmap(applied)(jnp.asarray(states), jnp.asarray(actions))
         dm, result = fit_dynamics(model, spec, states, actions, next_states, train, key, log=None)
         return (dm.variables, dm.input_whitening, dm.target_whitening), result
 
     def dynamics(params, x, u):
-        return predict(as_model(params), x, u)[0]
+        return predict(as_model(params), x, applied(x, u))[0]
 
-    return fit, dynamics, as_model
+    return fit, dynamics
 
 
 def _save_state(path: Path, task: str, iteration: int, data, controller, history) -> None:
@@ -299,8 +313,9 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
         temperature=temperature.Constant(value=config.alpha),
         max_iterations=config.max_iterations,
         threshold=1.0,
+        dynamics_jitter=config.dynamics_jitter,
     )
-    fit, dynamics, as_model = sngp_model(config, env)
+    fit, dynamics = sngp_model(config, env, task.command)
     spec = LoopSpec(
         env,
         task.problem,
@@ -342,7 +357,7 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
         k += 1
         before = int(buffer.size)
         buffer, it = iterate(spec, jax.random.fold_in(root, k), k, buffer, x0, controller)
-        params, controller = it.params, it.plan.controller
+        params, controller = it.params, it.controller
         ev = it.evaluation
         scores = score(ev.returns)
         solved = bool(task.solved(ev.returns, ev.success))
@@ -358,6 +373,7 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
             "acting_rows": it.rows.tolist(),
             "model_rmse_new_data": it.model_error.tolist(),
             "i2c_converged": int(np.asarray(it.plan.converged).sum()),
+            "i2c_failed": int((~np.asarray(it.plan.ok)).sum()),
             "i2c_iterations": np.asarray(it.plan.iterations).tolist(),
             "final_train_loss": float(it.info.train_loss[-1]),
             f"true_dynamics_{label}": ref_score,
@@ -366,7 +382,14 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
         history.append(row)
         it_dir = ctx.out_dir / f"iter_{k}"
         it_dir.mkdir(exist_ok=True)
-        save_controllers(it_dir / "controllers.npz", it.plan, x0, scores, task.env_id, task.reward)
+        save_controllers(
+            it_dir / "controllers.npz",
+            it.plan._replace(controller=it.controller),
+            x0,
+            scores,
+            task.env_id,
+            task.reward,
+        )
         _save_state(ctx.out_dir / "state.npz", task.name, k, buffer.ordered(), controller, history)
         times = it.times
         ctx.log(
@@ -374,19 +397,21 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
             f"{row[f'eval_{label}']:.1f} ({row['n_success']}/{x0.shape[0]} up; per state "
             f"{np.round(scores, 0).astype(int).tolist()}), model error on the new data "
             f"{np.round(it.model_error, 4).tolist()}, I2C converged {row['i2c_converged']}/"
-            f"{x0.shape[0]}; fit {times['fit_s']:.1f} s, I2C {times['plan_s']:.1f} s, "
-            f"act {times['act_s']:.1f} s, eval {times['eval_s']:.1f} s"
+            f"{x0.shape[0]} (failed {row['i2c_failed']}); fit {times['fit_s']:.1f} s, "
+            f"I2C {times['plan_s']:.1f} s, act {times['act_s']:.1f} s, eval {times['eval_s']:.1f} s"
         )
         if solved:
             solved_at = row["env_steps"]
     if history:
         ctx.save_figure(_learning_curve(history, task), "learning_curve.png")
     if params is not None:
-        from jmbrl.loop import model_step
-
         policy = PerState.controllers(controller)
         in_env = evaluate(env, policy, x0, horizon=episode)
-        in_model = evaluate(env, policy, x0, horizon=episode, step=model_step(as_model(params)))
+
+        def model_step(key, x, u, params=params):
+            return dynamics(params, x, u)
+
+        in_model = evaluate(env, policy, x0, horizon=episode, step=model_step)
         ctx.save_figure(
             plot_model_vs_env(
                 jax.tree.map(np.asarray, in_model.trajectory),

@@ -51,17 +51,26 @@ class MBRLQubeConfig(MBRLConfig):
     """Settings of ``mbrl-qube`` (the shared ones: :class:`MBRLConfig`)."""
 
     env: Literal["Qube-100-v0", "Qube-500-v0"] = option("Qube-100-v0", "environment id")
-    explore_episodes: int = option(5, "iteration 0: exploration episodes")
+    explore_episodes: int = option(10, "iteration 0: exploration episodes")
     explore_horizon: int = option(600, "iteration 0: steps per exploration episode")
-    noise_std: float = option(3.0, "iteration 0: std of the smooth random voltages (clipped)")
-    noise_correlation: float = option(0.95, "iteration 0: AR(1) correlation of the voltages")
+    noise_std: float = option(1.5, "iteration 0: std of the smooth random voltages (clipped)")
+    noise_correlation: float = option(0.5, "iteration 0: AR(1) correlation of the voltages")
+    episodes: int = option(2, "real episodes of the acting policy per iteration")
     budget: int = option(30_000, "real env steps, exploration included")
     hidden: int = option(128, "SNGP width")
     num_features: int = option(256, "random Fourier features")
-    epochs: int = option(60, "training epochs per iteration")
-    batch_size: int = option(512, "minibatch size")
+    epochs: int = option(100, "training epochs per iteration")
+    batch_size: int = option(128, "minibatch size")
+    max_iterations: int = option(50, "I2C iteration limit per plan")
+    dynamics_jitter: float = option(
+        1e-6, "I2C: variance added to each predicted state covariance (1e-7 loses PD here)"
+    )
+    known_limiter: bool = option(
+        True, "the model sees the safety limiter's command (known software), not the raw action"
+    )
     plan_margin: int = option(0, "steps I2C plans past the episode")
-    barrier: float = option(10.0, "weight of the arm-angle barrier relu(|theta| - 1)^2")
+    barrier: float = option(100.0, "weight of the arm-angle barrier relu(|theta| - from)^2")
+    barrier_from: float = option(0.5, "arm angle (rad) where the barrier starts")
     solved_return: float = option(0.9 * SAC_RETURN, "solved: all N up and mean return >= this")
 
     POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "solved_return")
@@ -70,11 +79,13 @@ class MBRLQubeConfig(MBRLConfig):
         super().validate()
         if not self.barrier >= 0:
             raise ValueError(f"--barrier must be >= 0, got {self.barrier}")
+        if not 0 <= self.barrier_from < 2:
+            raise ValueError(f"--barrier_from must be in [0, 2) rad, got {self.barrier_from}")
 
 
-def qube_problem(env, barrier: float):
+def qube_problem(env, barrier: float, barrier_from: float):
     """The I2C :class:`jmbrl.control.Problem` of the Qube ``env``: its true dynamics, its
-    quadratic cost plus ``barrier * relu(|theta| - 1)^2``, voltage bounds."""
+    quadratic cost plus ``barrier * relu(|theta| - barrier_from)^2``, voltage bounds."""
     import functools
 
     import jax
@@ -86,7 +97,7 @@ def qube_problem(env, barrier: float):
     p = env.params
 
     def cost(x, u):
-        return qube.cost(p, x, u) + barrier * jax.nn.relu(jnp.abs(x[0]) - 1.0) ** 2
+        return qube.cost(p, x, u) + barrier * jax.nn.relu(jnp.abs(x[0]) - barrier_from) ** 2
 
     bound = float(env.action_bound)
     return Problem(functools.partial(qube.dynamics, p), cost, 4, 1, -bound, bound)
@@ -108,9 +119,11 @@ def _spread_states(key, num: int):
     "the closed MBRL loop on the Qube: data -> SNGP -> I2C on the model -> act -> data",
 )
 def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
+    import functools
+
     import jax
 
-    from jmbrl.envs import make
+    from jmbrl.envs import make, qube
     from jmbrl.loop import initial_states
 
     env = make(config.env, reward="modified")
@@ -124,11 +137,12 @@ def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
         env_id=config.env,
         reward="modified",
         env=env,
-        problem=qube_problem(env, config.barrier),
+        problem=qube_problem(env, config.barrier, config.barrier_from),
         x0=x0,
         spread_states=_spread_states,
         solved=solved,
         score=("return", np.asarray),
+        command=functools.partial(qube.limiter, env.params) if config.known_limiter else None,
     )
     metrics = run_loop(config, ctx, task)
     metrics["sac_return"] = SAC_RETURN

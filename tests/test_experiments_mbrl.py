@@ -78,10 +78,36 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
     assert main([*args, "--quiet", "--out", str(tmp_path / "bad")]) == 2
 
 
-def test_mbrl_pendulum_rejects_bad_options(tmp_path, capsys):
-    """Reference: the CLI contract (exit code 2, the key named)."""
+@pytest.mark.compiled
+def test_mbrl_pendulum_resumed_at_an_iteration_boundary_ends_as_the_uninterrupted_run(tmp_path):
+    """Reference: the uninterrupted two-iteration run; a run stopped after iteration 1 (its
+    iteration limit) and resumed with a limit of 2 ends with the same result."""
+    args = ["mbrl-pendulum", *TINY, "--quiet"]
+    assert main([*args, "--iterations", "2", "--out", str(tmp_path / "full")]) == 0
+    assert main([*args, "--iterations", "1", "--out", str(tmp_path / "one")]) == 0
+    resumed = ["--iterations", "2", "--resume", str(tmp_path / "one")]
+    assert main([*args, *resumed, "--out", str(tmp_path / "two")]) == 0
+    full, two = _metrics(tmp_path / "full"), _metrics(tmp_path / "two")
+    assert two["env_steps"] == full["env_steps"]
+    np.testing.assert_allclose(two["eval_cost"], full["eval_cost"], rtol=1e-6)
+
+
+def _digest(run_dir):
+    import hashlib
+
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(run_dir.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_mbrl_rejects_bad_options_and_foreign_resume_dirs(tmp_path, capsys):
+    """Reference: the CLI contract (exit code 2, the key named, before any work) and the
+    files of the directory given to ``--resume`` unchanged byte for byte."""
     cases = [
         (["--budget", "100"], "exceeds --budget"),
+        (["--episodes", "0"], "--episodes"),
         (["--dither_std", "-1"], "--dither_std"),
         (["--resume", str(tmp_path)], "no state.npz"),
         (["--noise_correlation", "1"], "--noise_correlation"),
@@ -89,6 +115,50 @@ def test_mbrl_pendulum_rejects_bad_options(tmp_path, capsys):
     for case, message in cases:
         assert main(["mbrl-pendulum", *case, "--quiet", "--out", str(tmp_path / "o")]) == 2
         assert message in capsys.readouterr().err, case
+    # a directory of another experiment (its config.json says so) with a state.npz
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"experiment": "mbrl-qube", "config": {}}))
+    np.savez(other / "state.npz", task=np.asarray("mbrl-qube"))
+    before = _digest(other)
+    args = ["mbrl-pendulum", "--resume", str(other), "--quiet", "--out", str(tmp_path / "o2")]
+    assert main(args) == 2
+    assert "is a mbrl-qube run, not mbrl-pendulum" in capsys.readouterr().err
+    assert _digest(other) == before
+    # the same experiment with other settings
+    (other / "config.json").write_text(
+        json.dumps({"experiment": "mbrl-pendulum", "config": {"seed": 3}})
+    )
+    before = _digest(other)
+    assert main(args) == 2
+    assert "--seed 3 (now 0)" in capsys.readouterr().err
+    assert _digest(other) == before
+    assert main(["mbrl-qube", "--barrier_from", "2", "--quiet", "--out", str(tmp_path / "o3")]) == 2
+    assert "--barrier_from" in capsys.readouterr().err
+
+
+@pytest.mark.compiled
+def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(tmp_path):
+    """References: the loop's own accounting (each iteration's new steps are the buffer's
+    growth, at most episodes x 600, fewer when an episode ends at ``done``); ``evaluate`` on
+    the stored controllers (which record Qube-100 and the modified reward) reproduces the
+    iteration's evaluation returns."""
+    out = tmp_path / "qube"
+    tiny = ["--explore_episodes", "2", "--explore_horizon", "50", "--episodes", "1"]
+    tiny += ["--initial_states", "2", "--epochs", "2", "--layers", "1", "--hidden", "16"]
+    tiny += ["--num_features", "16", "--max_iterations", "2", "--budget", "1400"]
+    assert main(["mbrl-qube", *tiny, "--iterations", "2", "--quiet", "--out", str(out)]) == 0
+    got = _metrics(out)
+    hist = got["history"]
+    steps = [100] + got["env_steps"]  # exploration: 2 x 50 (none ends in 50 small steps)
+    for h, before, after in zip(hist, steps, steps[1:], strict=True):
+        assert 1 <= h["new_steps"] == after - before <= 600
+    ev = tmp_path / "ev"
+    args = ["evaluate", "--policy", "tvlgc", str(out / "iter_2" / "controllers.npz")]
+    assert main([*args, "--quiet", "--out", str(ev)]) == 0
+    again = _metrics(ev)
+    assert again["env_id"] == "Qube-100-v0" and again.get("reward") == "modified"
+    np.testing.assert_allclose(again["returns"], hist[1]["eval_returns"], rtol=1e-5)
 
 
 def test_shift_controller_against_numpy_indexing():

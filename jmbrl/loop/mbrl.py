@@ -122,6 +122,10 @@ class Iteration(NamedTuple):
     Attributes:
         params, info: what ``spec.fit`` returned (the model of this iteration).
         plan: the :class:`jmbrl.control.I2CResult` on the model (``[N, ...]``).
+        controller: the controllers that acted and were evaluated: the plan's, except that a
+            state whose plan failed (``plan.ok`` false: a covariance lost positive
+            definiteness) keeps its previous controller, or, in the first iteration, takes
+            the first successful state's.
         rows: ``[E]`` the initial states the real episodes started from.
         new: the real :class:`Transitions` of this iteration (up to each episode's ``done``).
         trajectory: the real episodes ``[E, ...]`` (whole, also past a ``done``).
@@ -134,6 +138,7 @@ class Iteration(NamedTuple):
     params: Any
     info: Any
     plan: Any
+    controller: Any
     rows: np.ndarray
     new: Transitions
     trajectory: Trajectory
@@ -217,16 +222,12 @@ def iterate(
     start = previous if spec.warm_start else None
     plan = spec.planner(params, x0, start)
     jax.block_until_ready(plan)
-    if not bool(np.all(np.asarray(plan.ok))):
-        raise FloatingPointError(
-            f"I2C on the model failed in iteration {k}: a covariance lost positive "
-            "definiteness or the nudge's weights underflowed"
-        )
-    _check_finite("the plan's controllers", plan.controller.k)
+    controller = _keep_failed(plan, previous, k)
+    _check_finite("the plan's controllers", controller.k)
     times["plan_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    controllers = PerState.controllers(plan.controller)
+    controllers = PerState.controllers(controller)
     rows = acting_rows(k, spec.episodes, x0.shape[0])
     _, traj = collect(
         env,
@@ -249,4 +250,33 @@ def iterate(
     t0 = time.perf_counter()
     ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
     times["eval_s"] = time.perf_counter() - t0
-    return buffer, Iteration(params, info, plan, rows, new, traj, model_error, ev, times)
+    record = Iteration(params, info, plan, controller, rows, new, traj, model_error, ev, times)
+    return buffer, record
+
+
+def _keep_failed(plan, previous, k: int):
+    """The plan's controllers, with the failed states' replaced (see :class:`Iteration`)."""
+    ok = np.asarray(plan.ok)
+    if ok.all():
+        return plan.controller
+    if not ok.any():
+        raise FloatingPointError(
+            f"I2C on the model failed for every initial state in iteration {k}: a covariance "
+            "lost positive definiteness (raise I2CConfig.dynamics_jitter, lower the temperature)"
+        )
+    ctrl = plan.controller
+    if previous is None or previous.K.shape != ctrl.K.shape:
+        first = int(np.argmax(ok))
+        previous = ctrl._replace(
+            K=jnp.broadcast_to(ctrl.K[first], ctrl.K.shape),
+            k=jnp.broadcast_to(ctrl.k[first], ctrl.k.shape),
+            cov=jnp.broadcast_to(ctrl.cov[first], ctrl.cov.shape),
+        )
+
+    def pick(new, old):
+        mask = jnp.asarray(ok).reshape((-1,) + (1,) * (new.ndim - 1))
+        return jnp.where(mask, new, old)
+
+    return ctrl._replace(
+        K=pick(ctrl.K, previous.K), k=pick(ctrl.k, previous.k), cov=pick(ctrl.cov, previous.cov)
+    )

@@ -185,3 +185,29 @@ def test_iterate_rejects_an_empty_buffer_and_wrong_initial_states():
         iterate(spec, jax.random.key(0), 1, empty, jnp.zeros((2, 3)))
     with pytest.raises(ValueError, match="episodes"):
         _spec(episodes=0)
+
+
+def test_a_failed_state_keeps_its_previous_controller_or_borrows_a_successful_one():
+    """Reference: NumPy row selection (failed rows from ``previous``, else from the first
+    successful row); no successful row is an error."""
+    from jmbrl.control import TVLGC
+    from jmbrl.loop.mbrl import _keep_failed
+
+    rng = np.random.default_rng(0)
+
+    def ctrl():
+        shapes = ((3, 4, 1, 2), (3, 4, 1), (3, 4, 1, 1))
+        return TVLGC(*(jnp.asarray(rng.normal(size=s)) for s in shapes))
+
+    new, old = ctrl(), ctrl()
+    ok = np.array([False, True, False])
+    plan = SimpleNamespace(controller=new, ok=jnp.asarray(ok))
+    got = _keep_failed(plan, old, 1)
+    for g, a, b in zip(got[:3], new[:3], old[:3], strict=True):
+        np.testing.assert_array_equal(g, np.where(ok.reshape(-1, *[1] * (a.ndim - 1)), a, b))
+    got = _keep_failed(plan, None, 1)
+    for g, a in zip(got[:3], new[:3], strict=True):
+        np.testing.assert_array_equal(g, np.broadcast_to(np.asarray(a)[1], a.shape))
+    plan = SimpleNamespace(controller=new, ok=jnp.zeros(3, bool))
+    with pytest.raises(FloatingPointError, match="every initial state"):
+        _keep_failed(plan, old, 2)

@@ -1,0 +1,169 @@
+"""Real env steps to solve, and wall time per iteration by stage, of the closed MBRL loop,
+beside SAC's env steps to the same bar measured in the same run.
+
+Run from the repository root::
+
+    .venv/bin/python -m benchmarks.bench_mbrl [--seeds 0,1,2,3,4] [--qube] [--no-sac] \\
+        [--out FILE.json]
+
+* **mbrl-pendulum** with its defaults for each seed: ``solved_at_env_steps`` (the real steps,
+  exploration included, when all 10 evaluation episodes swing up and hold with a mean cost of
+  at most 150) and the mean wall seconds per iteration of each stage (fit, I2C, act = real
+  roll-outs, eval), from the run's ``metrics.json``.
+* **mbrl-qube** (``--qube``) likewise on Qube-100 (solved: 10/10 up and a mean return of at
+  least 90 % of SAC's 520.8).
+* **SAC** (unless ``--no-sac``): ``pendulum-sac``'s and ``qube-sac``'s settings (Qube-100:
+  brax's entropy settings), evaluated every ``--sac_eval_every`` env steps on 10 episodes of
+  the deterministic policy; the env steps of the first evaluation whose mean meets the same
+  cost or return bar. This bar omits the "all 10 up" half of the loop's criterion (brax's
+  evaluation reports only the mean), so it is, if anything, lenient to SAC.
+
+There is no distillation stage: the loop acts with the I2C controllers (see
+``experiments/mbrl_pendulum.py``), so its stages are fit, I2C, act and eval.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+STAGES = ("fit_s", "plan_s", "act_s", "eval_s")
+
+
+class _SolvedError(Exception):
+    pass
+
+
+def mbrl(name: str, seed: int, args: list[str]) -> dict:
+    """One run of experiment ``name``: steps to solve and the per-stage mean seconds."""
+    from experiments.run import main
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        t0 = time.perf_counter()
+        rc = main([name, "--seed", str(seed), *args, "--quiet", "--out", str(out)])
+        wall = time.perf_counter() - t0
+        if rc != 0:
+            return {"seed": seed, "failed": rc}
+        metrics = json.loads((out / "metrics.json").read_text())
+    history = metrics["history"]
+    stages = {s: sum(h[s] for h in history) / len(history) for s in STAGES}
+    last = history[-1]
+    return {
+        "seed": seed,
+        "solved": metrics["solved"],
+        "solved_at_env_steps": metrics["solved_at_env_steps"],
+        "iterations": len(history),
+        "final_n_success": last["n_success"],
+        "final_eval_returns_mean": sum(last["eval_returns"]) / len(last["eval_returns"]),
+        "wall_s": wall,
+        "per_iteration_s": stages,
+    }
+
+
+def sac(kind: str, seed: int, eval_every: int) -> dict:
+    """SAC's env steps to the bar (``kind``: ``pendulum`` or ``qube``)."""
+    from experiments.mbrl_qube import SAC_RETURN
+    from experiments.sac_experiments import PendulumSACConfig, QubeSACConfig
+    from jmbrl.agents.sac import train_sac
+    from jmbrl.envs import make
+
+    if kind == "pendulum":
+        settings = PendulumSACConfig(seed=seed, steps=40_000)
+        env, bar = make("Pendulum-v0"), -150.0
+    else:
+        settings = QubeSACConfig(
+            env="Qube-100-v0",
+            reward="modified",
+            steps=300_000,
+            alpha_learning_rate=3e-4,
+            target_entropy=math.nan,
+            seed=seed,
+        )
+        env, bar = make("Qube-100-v0", reward="modified"), 0.9 * SAC_RETURN
+    import dataclasses
+
+    config = dataclasses.replace(settings.sac_config(), num_evals=settings.steps // eval_every + 1)
+    curve = []
+    t0 = time.perf_counter()
+
+    def progress(step, m):
+        curve.append((int(step), float(m["eval/episode_reward"])))
+        if curve[-1][1] >= bar:
+            raise _SolvedError
+
+    try:
+        train_sac(env, config, progress=progress)
+        solved = False
+    except _SolvedError:
+        solved = True
+    return {
+        "seed": seed,
+        "bar": bar,
+        "solved": solved,
+        "solved_at_env_steps": curve[-1][0] if solved else None,
+        "wall_s": time.perf_counter() - t0,
+        "curve": curve,
+    }
+
+
+def _table(name: str, rows: list[dict]) -> None:
+    print(f"\n{name}")
+    for r in rows:
+        if "failed" in r:
+            print(f"  seed {r['seed']}: FAILED (exit code {r['failed']})")
+            continue
+        stages = r.get("per_iteration_s")
+        times = (
+            "  per iteration: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in stages.items())
+            if stages
+            else ""
+        )
+        print(
+            f"  seed {r['seed']}: solved {r['solved']} at {r['solved_at_env_steps']} real steps"
+            f", {r['wall_s']:.0f} s{times}",
+            flush=True,
+        )
+
+
+def main(argv=None) -> int:
+    from benchmarks.bench_models import machine_info
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0,1,2,3,4", help="pendulum seeds")
+    parser.add_argument("--qube", action="store_true", help="also mbrl-qube (seed 0)")
+    parser.add_argument("--qube_args", default="", help="extra mbrl-qube options")
+    parser.add_argument("--no-sac", dest="sac", action="store_false", help="skip SAC")
+    parser.add_argument("--sac_eval_every", type=int, default=1000)
+    parser.add_argument("--out", help="write the results as JSON here")
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    print(f"bench_mbrl: {os.cpu_count()} cores, seeds {seeds}", flush=True)
+    results = {"machine": machine_info(), "pendulum": [], "qube": [], "sac": []}
+    for seed in seeds:
+        results["pendulum"].append(mbrl("mbrl-pendulum", seed, []))
+        _table("mbrl-pendulum", results["pendulum"][-1:])
+    if args.qube:
+        results["qube"].append(mbrl("mbrl-qube", 0, args.qube_args.split()))
+        _table("mbrl-qube", results["qube"])
+    if args.sac:
+        results["sac"].append({"env": "Pendulum-v0", **sac("pendulum", 0, args.sac_eval_every)})
+        if args.qube:
+            every = 10 * args.sac_eval_every
+            results["sac"].append({"env": "Qube-100-v0", **sac("qube", 0, every)})
+        _table("SAC (first evaluation meeting the bar)", results["sac"])
+    if args.out:
+        from jmbrl.utils.io import atomic_write_text
+
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.out, json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
