@@ -329,16 +329,17 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     root = jax.random.key(config.seed)
     buffer = TransitionBuffer.create(config.budget, env.state_size, env.action_size)
 
+    if config.resume:  # checked before any work
+        _check_resume_config(Path(config.resume), config, task.name)
+        start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
+        buffer = buffer.add(jax.tree.map(jnp.asarray, _as_transitions(data)))
+
     # the reference: the same I2C on the true dynamics from the same states (not data)
     reference = jax.jit(make_i2c(task.problem, i2c))(x0)
     ref_eval = evaluate(env, PerState.controllers(reference.controller), x0, horizon=episode)
     ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
     ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
-
     if config.resume:
-        _check_resume_config(Path(config.resume), config, task.name)
-        start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
-        buffer = buffer.add(jax.tree.map(jnp.asarray, _as_transitions(data)))
         ctx.log(f"resumed {config.resume} after iteration {start} ({len(data[0])} transitions)")
     else:
         t0 = time.perf_counter()

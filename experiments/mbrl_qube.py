@@ -21,6 +21,13 @@ is balancing, which time-varying gains handle as well as an LQR would, so there 
 receding horizons. On the true dynamics this swings up 10/10 with a return of about 554 of
 600 (SAC: 520.8 after 150 000 steps).
 
+**Data.** Exploration is 10 episodes of smooth random voltages (std 1.5 V, AR(1) 0.5): more
+noise ends most episodes at the state box (a real episode ends at its ``done``, and only the
+steps up to it count and enter the data). The model sees the safety limiter's command (our
+own, known software) rather than the raw voltage it replaces discontinuously near the box
+(``--known_limiter``). I2C adds a variance of 1e-6 per predicted step: 1e-7 loses positive
+definiteness on the first models, 1e-5 already ruins the plan on the true dynamics.
+
 **Solved**: every evaluation episode swings up and stays up (the env's ``success``) with a
 mean return of at least ``solved_return`` (default 90 % of SAC's 520.8).
 

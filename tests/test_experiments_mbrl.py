@@ -151,7 +151,7 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     got = _metrics(out)
     hist = got["history"]
     steps = [100] + got["env_steps"]  # exploration: 2 x 50 (none ends in 50 small steps)
-    for h, before, after in zip(hist, steps, steps[1:], strict=True):
+    for h, before, after in zip(hist, steps[:-1], steps[1:], strict=True):
         assert 1 <= h["new_steps"] == after - before <= 600
     ev = tmp_path / "ev"
     args = ["evaluate", "--policy", "tvlgc", str(out / "iter_2" / "controllers.npz")]
