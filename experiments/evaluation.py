@@ -34,7 +34,6 @@ __all__ = [
     "EvaluateConfig",
     "load_policy_spec",
     "load_step",
-    "plot_rollouts",
     "rollouts",
     "run",
 ]
@@ -106,9 +105,9 @@ def load_step(kind: str, path: str, env, model_rollout: str = "mean"):
 
 
 def rollouts(env, spec, step, x0: np.ndarray, key, horizon: int):
-    """:func:`jmbrl.loop.evaluate` of a state policy (or a
-    :class:`~jmbrl.loop.stored.StoredPolicy`, whose per-row policies act each from its own
-    ``x0`` row) from ``x0 [E, n]``; numpy ``(Trajectory, returns [E], success [E])``."""
+    """:func:`jmbrl.loop.evaluate` of a state policy or a
+    :class:`~jmbrl.loop.stored.StoredPolicy` (whose per-row policies act each from its own
+    ``x0`` row) from ``x0 [E, n]``, as numpy, its states checked finite."""
     import jax
 
     from jmbrl.loop import evaluate
@@ -117,59 +116,7 @@ def rollouts(env, spec, step, x0: np.ndarray, key, horizon: int):
     policy = spec.as_loop_policy() if isinstance(spec, StoredPolicy) else spec
     ev = jax.tree.map(np.asarray, evaluate(env, policy, x0, key, horizon, step=step))
     check_finite("roll-out states", ev.trajectory.states)
-    return ev.trajectory, ev.returns, ev.success
-
-
-def _pendulum_like(states: np.ndarray) -> bool:
-    return states.shape[-1] == 2
-
-
-def _angle_from_upright(states: np.ndarray) -> np.ndarray:
-    """Pendulum: ``theta`` wrapped (0 upright); Qube: the pendulum angle from upright."""
-    if _pendulum_like(states):
-        return np.angle(np.exp(1j * states[..., 0]))
-    return np.mod(states[..., 1], 2 * np.pi) - np.pi
-
-
-def plot_rollouts(traj, dt: float, title: str, bound: float | None = None):
-    """States (angle from upright, the arm for the Qube, velocities), action and cumulative
-    reward of ``E`` roll-outs (thesis Figs. 4.6-4.9)."""
-    import matplotlib.pyplot as plt
-
-    states = traj.states
-    t = np.arange(states.shape[1]) * dt
-    panels = [("angle from upright (rad)", np.abs(_angle_from_upright(states)))]
-    if _pendulum_like(states):
-        panels.append(("angular velocity (rad/s)", states[..., 1]))
-    else:
-        panels.append(("arm angle theta (rad)", states[..., 0]))
-        panels.append(("pendulum velocity (rad/s)", states[..., 3]))
-    panels.append(("action", traj.actions[..., 0]))
-    panels.append(("cumulative reward", np.cumsum(traj.rewards, axis=1)))
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.2))
-    for ax, (label, values) in zip(axes, panels, strict=True):
-        tt = t if values.shape[1] == t.size else t[1:]
-        for e in range(values.shape[0]):
-            ax.plot(tt, values[e], lw=0.9)
-        ax.set_title(label, fontsize=9)
-        ax.set_xlabel("t (s)")
-        ax.grid(alpha=0.3)
-    if bound is not None:
-        for b in (-bound, bound):
-            axes[-2].axhline(b, color="k", ls="--", lw=0.7)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def summary(returns: np.ndarray, ups: np.ndarray) -> dict:
-    return {
-        "returns": returns,
-        "mean_return": float(returns.mean()),
-        "std_return": float(returns.std()),
-        "upright": ups,
-        "n_upright": int(ups.sum()),
-    }
+    return ev
 
 
 # ----------------------------------------------------------------------------- the run
@@ -180,6 +127,7 @@ def summary(returns: np.ndarray, ups: np.ndarray) -> dict:
 )
 def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     from jmbrl.loop import evaluation_keys, initial_states
+    from jmbrl.loop.plots import plot_rollouts
 
     spec = load_policy_spec(config.policy, config.policy_path, config.env)
     env_id = config.env or spec.env_id
@@ -210,7 +158,8 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
     ctx.log(
         f"{spec.label} policy on {env_id}, {dyn_label}: {x0.shape[0]} roll-outs x {horizon} steps"
     )
-    traj, returns, ups = rollouts(env, spec, step, x0, key_roll, horizon)
+    ev = rollouts(env, spec, step, x0, key_roll, horizon)
+    returns, ups = ev.returns, ev.success
     metrics = {
         "policy": config.policy,
         "policy_path": config.policy_path,
@@ -219,18 +168,16 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
         "env_id": env_id,
         "reward": getattr(env.params, "reward_kind", None),
         "horizon": horizon,
-        **summary(returns, ups),
+        **ev.summary(),
         "initial_states": x0,
     }
     if dyn_info:
         metrics["dynamics_info"] = json.loads(json.dumps(dyn_info, default=str))
-    bound = env.action_bound
     fig = plot_rollouts(
-        traj,
-        float(env.dt),
+        env,
+        ev.trajectory,
         f"{x0.shape[0]} roll-outs: {spec.label} policy, {dyn_label}, {env_id}; mean return "
         f"{returns.mean():.1f}",
-        bound,
     )
     ctx.save_figure(fig, "rollouts.png")
     ctx.log(

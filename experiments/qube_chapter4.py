@@ -200,12 +200,12 @@ def _summary_markdown(table: dict, quality: float, env_id: str, episodes: int) -
 def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     import jax
 
-    from experiments.evaluation import plot_rollouts, rollouts, summary
     from jmbrl.agents.dagger import DAggerConfig, dagger
     from jmbrl.agents.sac import load_policy
     from jmbrl.agents.sngp_policy import as_policy, policy_model, save_sngp_policy, sngp_learner
     from jmbrl.envs import make
-    from jmbrl.loop import evaluation_keys, from_observation, initial_states, model_step
+    from jmbrl.loop import evaluate, evaluation_keys, from_observation, initial_states, model_step
+    from jmbrl.loop.plots import plot_rollouts
     from jmbrl.models import SNGP
     from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
     from jmbrl.models.train import TrainConfig
@@ -317,14 +317,15 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     table, figures = {}, {}
     for pol_name, (policy, pol_label) in policies.items():
         for dyn_name, step in steps.items():
-            traj, returns, ups = rollouts(env, policy, step, x0, key_roll, horizon)
-            table[f"{pol_name}/{dyn_name}"] = summary(returns, ups)
+            ev = jax.tree.map(np.asarray, evaluate(env, policy, x0, key_roll, horizon, step))
+            check_finite(f"{pol_name} roll-out states in {dyn_name}", ev.trajectory.states)
+            table[f"{pol_name}/{dyn_name}"] = ev.summary()
             dyn_label = "environment" if dyn_name == "env" else "SNGP dynamics"
             figures[f"rollouts_{pol_name}_{dyn_name}.png"] = plot_rollouts(
-                traj,
-                float(env.dt),
-                f"{pol_label} policy, {dyn_label}, {config.env}: mean return {returns.mean():.1f}",
-                bound,
+                env,
+                ev.trajectory,
+                f"{pol_label} policy, {dyn_label}, {config.env}: mean return "
+                f"{ev.returns.mean():.1f}",
             )
     for name, fig in figures.items():
         ctx.save_figure(fig, name)

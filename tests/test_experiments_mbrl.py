@@ -1,4 +1,4 @@
-"""``mbrl-pendulum`` and receding-horizon I2C on tiny settings.
+"""``mbrl-pendulum``, ``mbrl-qube`` and receding-horizon I2C on tiny settings.
 
 References: the loop's own accounting re-derived (exploration plus episodes x 200 real steps
 per iteration); ``evaluate`` on the stored controllers of an iteration (the env's own
@@ -38,6 +38,8 @@ def _metrics(path):
 
 @pytest.mark.compiled
 def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp_path):
+    """A kill mid-iteration (just after iteration 1's state is saved, in iteration 2) and a
+    stop at an iteration boundary both resume to the uninterrupted run's result."""
     full = tmp_path / "full"
     assert main(["mbrl-pendulum", *TINY, "--iterations", "2", "--quiet", "--out", str(full)]) == 0
     got = _metrics(full)
@@ -73,23 +75,17 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
     again = _metrics(resumed)
     assert again["env_steps"] == got["env_steps"]
     np.testing.assert_allclose(again["eval_cost"], got["eval_cost"], rtol=1e-6)
-    # a resume with other settings is refused before any work
-    args = ["mbrl-pendulum", *TINY, "--iterations", "2", "--epochs", "4", "--resume", str(full)]
-    assert main([*args, "--quiet", "--out", str(tmp_path / "bad")]) == 2
-
-
-@pytest.mark.compiled
-def test_mbrl_pendulum_resumed_at_an_iteration_boundary_ends_as_the_uninterrupted_run(tmp_path):
-    """Reference: the uninterrupted two-iteration run; a run stopped after iteration 1 (its
-    iteration limit) and resumed with a limit of 2 ends with the same result."""
+    # a run stopped at an iteration boundary (its limit of 1) and resumed with a limit of 2
     args = ["mbrl-pendulum", *TINY, "--quiet"]
-    assert main([*args, "--iterations", "2", "--out", str(tmp_path / "full")]) == 0
     assert main([*args, "--iterations", "1", "--out", str(tmp_path / "one")]) == 0
     resumed = ["--iterations", "2", "--resume", str(tmp_path / "one")]
     assert main([*args, *resumed, "--out", str(tmp_path / "two")]) == 0
-    full, two = _metrics(tmp_path / "full"), _metrics(tmp_path / "two")
-    assert two["env_steps"] == full["env_steps"]
-    np.testing.assert_allclose(two["eval_cost"], full["eval_cost"], rtol=1e-6)
+    two = _metrics(tmp_path / "two")
+    assert two["env_steps"] == got["env_steps"]
+    np.testing.assert_allclose(two["eval_cost"], got["eval_cost"], rtol=1e-6)
+    # a resume with other settings is refused before any work
+    args = ["mbrl-pendulum", *TINY, "--iterations", "2", "--epochs", "4", "--resume", str(full)]
+    assert main([*args, "--quiet", "--out", str(tmp_path / "bad")]) == 2
 
 
 def _digest(run_dir):

@@ -28,6 +28,20 @@ class Evaluation(NamedTuple):
         """``-returns`` (the pendulum's cumulative cost)."""
         return -self.returns
 
+    def summary(self) -> dict:
+        """``returns`` and ``upright`` (= success) per episode, ``mean_return``,
+        ``std_return`` and ``n_upright`` (numpy / Python numbers, for a metrics file)."""
+        import numpy as np
+
+        returns, ups = np.asarray(self.returns), np.asarray(self.success)
+        return {
+            "returns": returns,
+            "mean_return": float(returns.mean()),
+            "std_return": float(returns.std()),
+            "upright": ups,
+            "n_upright": int(ups.sum()),
+        }
+
 
 def evaluation_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     """``(key_x0, key_rollouts)`` of an evaluation with ``seed``: every comparison made with

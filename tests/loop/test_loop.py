@@ -633,3 +633,26 @@ def test_initial_states_are_the_env_resets():
     reset = _compiled(env.reset)
     want = np.stack([reset(k).pipeline_state for k in jax.random.split(key, 4)])
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+
+
+def test_evaluation_summary_and_rollout_plots():
+    """Reference: NumPy mean/std/sum of the same arrays; the plot's panels follow the env
+    (pendulum: angle, velocity, action, reward; Qube: angle, arm, pendulum velocity, action,
+    reward)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from jmbrl.loop import Evaluation, evaluate
+    from jmbrl.loop.plots import plot_rollouts
+
+    returns, ups = np.array([-1.0, -3.0, -2.0]), np.array([True, False, True])
+    got = Evaluation(returns, ups, None).summary()
+    assert got["mean_return"] == pytest.approx(returns.mean())
+    assert got["std_return"] == pytest.approx(returns.std())
+    assert got["n_upright"] == 2 and got["upright"].tolist() == ups.tolist()
+    for env_id, panels in (("Pendulum-v0", 4), ("Qube-100-v0", 5)):
+        env = make(env_id)
+        x0 = jnp.stack([env.sample_initial_state(env.params, jax.random.key(0))] * 2)
+        ev = evaluate(env, lambda k, x, t: jnp.zeros(1), x0, horizon=5)
+        fig = plot_rollouts(env, jax.tree.map(np.asarray, ev.trajectory), "t")
+        assert len(fig.axes) == panels
