@@ -1,8 +1,9 @@
 """The closed loop (:mod:`jmbrl.loop.mbrl`) on a toy problem whose answer is known.
 
-References: the finite-horizon Riccati recursion in NumPy (the LQR gains of the true linear
-system), NumPy re-derivations of the step accounting and of the done truncation, and the
-cycling of the acting initial states written out by hand.
+References: the finite-horizon Riccati recursion in NumPy (``tests/control/test_i2c.py``'s
+``np_lqr``: the LQR gains of the true linear system), NumPy re-derivations of the step
+accounting and of the done truncation, and the cycling of the acting initial states
+written out by hand.
 """
 
 from __future__ import annotations
@@ -14,17 +15,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmbrl.control import I2CConfig, Problem, temperature
+from jmbrl.control import I2CConfig, temperature
 from jmbrl.envs.base import FunctionalEnv
 from jmbrl.envs.rollout import Trajectory
 from jmbrl.loop import TransitionBuffer, collect, iterate, real_transitions, state_error
 from jmbrl.loop.mbrl import LoopSpec, acting_rows
+from tests.control.test_i2c import DT, A, B, W, linear_problem, np_lqr
 
-DT, T = 0.1, 30
-A = np.array([[1.0, DT], [0.0, 1.0]])
-B = np.array([[0.0], [DT]])
-Q, R = np.eye(2), np.array([[0.1]])
-W = np.block([[Q, np.zeros((2, 1))], [np.zeros((1, 2)), R]])
+T = 30
 
 
 class LinearEnv(FunctionalEnv):
@@ -56,16 +54,6 @@ class LinearEnv(FunctionalEnv):
     dt = DT
 
 
-def np_lqr_gains(horizon):
-    """The finite-horizon Riccati gains ``K_t [T, 1, 2]`` of sum_t 1/2 (x'Qx + u'Ru)."""
-    P, gains = np.zeros((2, 2)), []
-    for _ in range(horizon):
-        K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-        gains.append(K)
-        P = Q + A.T @ P @ A + A.T @ P @ B @ K
-    return np.array(gains[::-1])
-
-
 def ridge_fit(key, states, actions, next_states, lam=1.0):
     """``[A B]`` by ridge regression: biased towards 0 by ``lam``, a bias the data wash out."""
     del key
@@ -79,11 +67,7 @@ def linear_model(theta, x, u):
 
 
 def _spec(episodes=1, warm_start=False, dither_std=1.0):
-    def cost(x, u):
-        z = jnp.concatenate([x, u])
-        return 0.5 * z @ jnp.asarray(W) @ z
-
-    problem = Problem(None, cost, 2, 1, quadratic_cost=(W, np.zeros(3)))
+    problem = linear_problem()  # its dynamics are replaced by the model's
     i2c = I2CConfig(
         horizon=T,
         cost_rule=None,
@@ -114,7 +98,7 @@ def test_loop_on_a_linear_system_approaches_the_lqr_gains_and_counts_its_steps()
     buffer grows by exactly the acting episodes' steps (evaluation excluded)."""
     spec = _spec(episodes=2)
     env = spec.env
-    lqr = np_lqr_gains(T)
+    lqr, _ = np_lqr(T)
     x0 = jnp.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8]])
     buffer = TransitionBuffer.create(1000, 2, 1, dtype=jnp.float64)
     explore, _ = collect(env, lambda k, x, t: jnp.zeros(1), jax.random.key(1), 1, 5)
