@@ -201,7 +201,8 @@ def _load_state(path: Path, task: str):
     from jmbrl.control import TVLGC
 
     try:
-        z = dict(np.load(path, allow_pickle=False))
+        with np.load(path, allow_pickle=False) as npz:
+            z = dict(npz)
         ctrl = TVLGC(*(jnp.asarray(z[k]) for k in ("K", "k", "cov", "low", "high")))
         data = (z["states"], z["actions"], z["next_states"])
         saved_task = str(z["task"]) if "task" in z else "mbrl-pendulum"

@@ -27,7 +27,8 @@ def test_i2c_pendulum_writes_plots_controllers_and_metrics(tmp_path):
     assert metrics["iterations"] == [4, 4, 4]
     assert metrics["compile_s"] > 0 and metrics["run_s"] > 0 and metrics["per_iteration_s"] > 0
     assert len(metrics["history"]["alpha"]) == 4
-    saved = np.load(out / "controllers.npz")
+    with np.load(out / "controllers.npz") as npz:
+        saved = dict(npz)
     for i in range(3):
         ctrl = TVLGC(*(saved[k][i] for k in ("K", "k", "cov", "low", "high")))
         x, cost = saved["x0"][i].astype(float), 0.0

@@ -77,7 +77,8 @@ def test_i2c_pendulum_on_an_sngp_model_converges_and_reports_both_costs(tmp_path
     assert all(got["converged"]), got["iterations"]
     assert (out / "model_vs_env.png").read_bytes()[:4] == b"\x89PNG"
     env = make("Pendulum-v0")
-    saved = np.load(out / "controllers.npz")
+    with np.load(out / "controllers.npz") as npz:
+        saved = dict(npz)
     assert saved["K"].shape[1] == 240  # planned 40 steps past the 200-step episode
     for i in range(3):
         ctrl = TVLGC(*(jnp.asarray(saved[k][i]) for k in ("K", "k", "cov", "low", "high")))

@@ -61,7 +61,8 @@ def load_controllers(path: Path):
             f"no I2C controllers at {path} (expected controllers.npz written by i2c-pendulum)"
         )
     try:
-        data = dict(np.load(path, allow_pickle=False))
+        with np.load(path, allow_pickle=False) as npz:  # closed at once (no ResourceWarning)
+            data = dict(npz)
     except Exception as err:  # a truncated or foreign file: many numpy error types
         raise ValueError(f"{path} is not a readable .npz file: {err}") from None
     missing = [k for k in ("K", "k", "cov", "x0") if k not in data]
