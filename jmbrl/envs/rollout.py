@@ -29,6 +29,7 @@ from jmbrl.envs.base import Env, State
 
 __all__ = [
     "Trajectory",
+    "after_done",
     "constant_policy",
     "episode_returns",
     "rollout",
@@ -225,8 +226,14 @@ def rollout_model(
     return Trajectory(states, obs, us, rs, ds)
 
 
+def after_done(dones) -> jax.Array:
+    """``[..., T]`` bool: a ``done`` came strictly before this step (gym semantics: the step
+    that reports ``done`` still counts, later ones do not). Works on numpy and jax arrays."""
+    dones = jnp.asarray(dones)
+    return jnp.cumsum(dones, axis=-1) - dones > 0
+
+
 def episode_returns(rewards: jax.Array, dones: jax.Array) -> jax.Array:
     """gym-style returns of ``rewards [..., T]``: the step that reports ``done`` counts,
     later ones do not (``dones [..., T]``, 0/1)."""
-    ended = jnp.cumsum(dones, axis=-1) - dones > 0  # a done strictly before this step
-    return jnp.sum(jnp.where(ended, 0.0, rewards), axis=-1)
+    return jnp.sum(jnp.where(after_done(dones), 0.0, rewards), axis=-1)

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jmbrl.envs.rollout import Trajectory
+from jmbrl.envs.rollout import Trajectory, after_done
 from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import Evaluation, evaluate
@@ -157,9 +157,7 @@ def real_transitions(traj: Trajectory) -> Transitions:
     """The transitions a real system yields from ``traj [E, T, ...]``: each episode up to and
     including the step that reports ``done`` (the episode ends there; later steps are not
     data and are not counted)."""
-    dones = np.asarray(traj.dones)
-    ended = np.cumsum(dones, axis=-1) - dones > 0  # a done strictly before this step
-    keep = ~ended.reshape(-1)
+    keep = ~np.asarray(after_done(traj.dones)).reshape(-1)
     flat = Transitions.from_trajectory(jax.tree.map(np.asarray, traj))
     return Transitions(*(None if a is None else jnp.asarray(a[keep]) for a in flat))
 
