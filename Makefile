@@ -28,11 +28,12 @@ test: $(STAMP)
 test-jit: $(STAMP)
 	JMBRL_JIT=1 $(PY) -m pytest -n $(WORKERS) --durations=15 $(ARGS)
 
-## make bench: benchmarks (results go in BENCHMARKS.md)
+## make bench: benchmarks (results go in BENCHMARKS.md); TORCH_PYTHON=path/to/python (one with
+## PyTorch) adds the A/B against the thesis's PyTorch SNGP
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_envs --out runs/bench/envs.json $(ARGS)
 	$(PY) -m benchmarks.bench_envs --cores 1 --no-variants --out runs/bench/envs-1core.json $(ARGS)
-	$(PY) -m benchmarks.bench_models --out runs/bench/models.json
+	$(PY) -m benchmarks.bench_models --out runs/bench/models.json $(if $(TORCH_PYTHON),--torch-python $(TORCH_PYTHON),)
 	$(PY) -m benchmarks.bench_i2c --out runs/bench/i2c.json
 	$(PY) -m benchmarks.bench_i2c_model --out runs/bench/i2c_model.json
 	$(PY) -m benchmarks.bench_sac --quick --out runs/bench/sac.json

@@ -17,18 +17,32 @@ Measured, float32, on this machine:
 * **One pass's predictions in one call**: the same 14 000 points (10 x 7 x 200) predicted by
   one call, mean and covariance, with the pendulum model (thesis size).
 
-Targets: faster than the thesis's PyTorch model, float32 with 2 threads on this kind of
-machine (measured for the model-based issue: 108-157 ms an epoch, 37-45 ms for the 14 000
-predictions), i.e. an epoch <= 108 ms and the 14 000 predictions <= 37 ms.
+Target: faster than the thesis's PyTorch model on the same machine, float32 with 2 threads.
+PyTorch is not a jmbrl dependency, so the comparison runs when ``--torch-python`` names a
+Python that has it (``benchmarks/torch_reference.py`` rebuilds the original's forward pass
+and ELBO epoch; its docstring says how)::
+
+    python3 -m venv /tmp/torch-venv && /tmp/torch-venv/bin/pip install torch numpy
+    .venv/bin/python -m benchmarks.bench_models --torch-python /tmp/torch-venv/bin/python
+
+(a CPU build is enough: ``pip install torch --index-url https://download.pytorch.org/whl/cpu``
+where no local wheel is at hand). The two run in alternating rounds in one process tree, so a
+shared machine's load falls on both alike; the ratio of the medians over all rounds is the
+result. Without PyTorch the absolute figures are printed against the PyTorch figures of an
+earlier machine (37-45 ms for the 14 000 predictions, 108-157 ms an epoch), which only
+compare on that machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
+import subprocess
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -38,8 +52,10 @@ from jmbrl.models import SNGP
 from jmbrl.models.train import _split_variables, make_epoch_fn
 from jmbrl.utils.io import atomic_write_json
 
-TARGET_EPOCH_S = 0.108
-TARGET_PREDICT_S = 0.037
+# PyTorch's figures on an earlier machine of this kind (a 2-core Xeon), shown beside the
+# absolute figures only for orientation; the target is judged by the A/B (--torch-python)
+EARLIER_TORCH_EPOCH_S = (0.108, 0.157)
+EARLIER_TORCH_PREDICT_S = (0.037, 0.045)
 PREDICT_POINTS = 14_000  # 10 initial states x 7 cubature points x 200 steps
 
 
@@ -130,10 +146,86 @@ def bench_prediction(reps: int, points: int = PREDICT_POINTS) -> dict:
     }
 
 
+def _timed_reps(compiled, args: tuple, reps: int) -> list[float]:
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def ab_against_torch(torch_python: str, rounds: int, reps: int) -> dict:
+    """Alternating rounds of jmbrl and the PyTorch reference (``torch_reference.py``) on the
+    same work: the 14 000 predictions and one epoch at the thesis size. jmbrl runs both its
+    ``hidden=(128,) * 5`` (an input projection plus five residual layers: six matrices) and
+    ``hidden=(128,) * 4`` (five matrices, as many as the original's five layers)."""
+    script = Path(__file__).with_name("torch_reference.py")
+    z = jax.random.normal(jax.random.key(1), (PREDICT_POINTS, 4))
+    jm: dict[str, dict] = {}
+    for layers in (5, 4):
+        model = SNGP(out_dim=2, hidden=(128,) * layers, num_features=256)
+        variables = model.init(jax.random.key(0), z[:1])
+        predict = jax.jit(model.apply).lower(variables, z).compile()
+        jax.block_until_ready(predict(variables, z))
+        n, batch = 10_000, 2000
+        x = jax.random.normal(jax.random.key(2), (n, 4))
+        y = jnp.sin(x[:, :2]) + 0.01 * jax.random.normal(jax.random.key(3), (n, 2))
+        params, stats, consts = _split_variables(variables)
+        opt = optax.adam(5e-4)
+        epoch_args = (params, stats, opt.init(params), consts, x, y, jax.random.key(4))
+        epoch = jax.jit(make_epoch_fn(model, opt, n, batch, n // batch))
+        epoch = epoch.lower(*epoch_args).compile()
+        jax.block_until_ready(epoch(*epoch_args))
+        jm[f"jmbrl {layers} residual layers"] = {
+            "predict": (predict, (variables, z)),
+            "epoch": (epoch, epoch_args),
+            "predict_times": [],
+            "epoch_times": [],
+        }
+    torch_times: dict[str, list[float]] = {"predict_times": [], "epoch_times": []}
+    torch_info = {}
+    for r in range(rounds):
+        for row in jm.values():
+            row["predict_times"] += _timed_reps(*row["predict"], reps)
+            row["epoch_times"] += _timed_reps(*row["epoch"], max(3, reps // 3))
+        cmd = [torch_python, str(script), "--reps", str(reps), "--layers", "5", "--threads", "2"]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        torch_info = json.loads(out.strip().splitlines()[-1])
+        for k in torch_times:
+            torch_times[k] += torch_info[k]
+        print(f"  round {r + 1}/{rounds} done", flush=True)
+    result = {"rounds": rounds, "reps": reps, "torch": torch_info["torch"], "rows": []}
+    torch_med = {k: statistics.median(v) for k, v in torch_times.items()}
+    rows = [("PyTorch original, 5 layers", torch_times)] + [
+        (name, {k: row[k] for k in ("predict_times", "epoch_times")}) for name, row in jm.items()
+    ]
+    for name, times in rows:
+        med = {k: statistics.median(v) for k, v in times.items()}
+        result["rows"].append(
+            {
+                "case": name,
+                "predict_s": med["predict_times"],
+                "best_predict_s": min(times["predict_times"]),
+                "epoch_s": med["epoch_times"],
+                "best_epoch_s": min(times["epoch_times"]),
+                "predict_speedup": torch_med["predict_times"] / med["predict_times"],
+                "epoch_speedup": torch_med["epoch_times"] / med["epoch_times"],
+            }
+        )
+    return result
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     parser.add_argument("--out", help="write the results as JSON here")
+    parser.add_argument(
+        "--torch-python",
+        default=os.environ.get("JMBRL_TORCH_PYTHON"),
+        help="a Python with PyTorch: time the original model beside jmbrl's (module docstring)",
+    )
+    parser.add_argument("--rounds", type=int, default=6, help="A/B rounds with --torch-python")
     args = parser.parse_args(argv)
     reps = 3 if args.quick else 10
     info = machine_info()
@@ -142,12 +234,12 @@ def main(argv=None) -> int:
         bench_training("pendulum dynamics 5x128", 4, 2, 5, reps),
         bench_training("qube dynamics 2x128", 7, 4, 2, reps),
     ]
+    lo, hi = EARLIER_TORCH_EPOCH_S
     for r in rows:
-        ok = "PASS" if r["epoch_s"] <= TARGET_EPOCH_S else "FAIL"
         print(
             f"  {r['case']:<26} compile {r['compile_s']:5.2f} s  epoch {r['epoch_s'] * 1e3:7.1f} ms"
             f" (best {r['best_epoch_s'] * 1e3:6.1f})  {r['samples_per_s'] / 1e3:7.1f}k samples/s"
-            f"  target <= {TARGET_EPOCH_S * 1e3:.0f} ms: {ok}"
+            f"  (PyTorch on an earlier machine: {lo * 1e3:.0f}-{hi * 1e3:.0f} ms)"
         )
     p = bench_i2c_pass(reps * 3)
     print(
@@ -155,16 +247,33 @@ def main(argv=None) -> int:
         f" (best {p['best_pass_s'] * 1e3:.2f})"
     )
     q = bench_prediction(reps * 3)
-    ok = "PASS" if q["predict_s"] <= TARGET_PREDICT_S else "FAIL"
+    lo, hi = EARLIER_TORCH_PREDICT_S
     print(
         f"  one call ({q['case']}): compile {q['compile_s']:.2f} s, {q['predict_s'] * 1e3:.2f} ms"
-        f" (best {q['best_predict_s'] * 1e3:.2f})  target <= {TARGET_PREDICT_S * 1e3:.0f} ms: {ok}"
+        f" (best {q['best_predict_s'] * 1e3:.2f})  (PyTorch on an earlier machine:"
+        f" {lo * 1e3:.0f}-{hi * 1e3:.0f} ms)"
     )
+    if not args.torch_python:
+        print("  target (faster than PyTorch here): not judged; pass --torch-python to measure")
+    results = {"machine": info, "training": rows, "i2c_pass": p, "prediction": q}
+    if args.torch_python:
+        print(f"A/B against the PyTorch original ({args.rounds} alternating rounds):")
+        ab = ab_against_torch(args.torch_python, args.rounds, reps)
+        for r in ab["rows"]:
+            print(
+                f"  {r['case']:<28} predict {r['predict_s'] * 1e3:6.1f} ms"
+                f" (best {r['best_predict_s'] * 1e3:5.1f}, {r['predict_speedup']:.2f}x)"
+                f"  epoch {r['epoch_s'] * 1e3:6.1f} ms (best {r['best_epoch_s'] * 1e3:5.1f},"
+                f" {r['epoch_speedup']:.2f}x)"
+            )
+        thesis = ab["rows"][1]  # jmbrl at the thesis size, hidden=(128,) * 5
+        for what in ("predict", "epoch"):
+            ok = "PASS" if thesis[f"{what}_speedup"] > 1.0 else "FAIL"
+            print(f"  target: jmbrl's thesis-size {what} faster than PyTorch's: {ok}")
+        results["against_torch"] = ab
     info["load_average_end"] = os.getloadavg()
     if args.out:
-        atomic_write_json(
-            args.out, {"machine": info, "training": rows, "i2c_pass": p, "prediction": q}
-        )
+        atomic_write_json(args.out, results)
         print(f"wrote {args.out}")
     return 0
 

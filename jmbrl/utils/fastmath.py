@@ -11,6 +11,11 @@ tested against float64 numpy, jitted and eager). Beyond that the products ``q * 
 at ``|x| = 1e5`` and 1e-2 at ``1e6`` when XLA does not fuse them into multiply-adds), far
 outside any angle a pendulum episode reaches. Other dtypes (float64
 under x64) use ``jnp.sin``/``jnp.cos``, so float64 references stay exact.
+
+Derivatives come from a ``custom_jvp`` rule, ``d sin = cos dx`` and ``d cos = -sin dx``, with
+the values the forward pass already computed, instead of autodiff through the reduction and
+the polynomials: exact to the same 1.1e-7, and it took an SNGP training epoch at the thesis
+sizes (whose random Fourier features are cosines) from about 180 to 150 ms (BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -34,6 +39,11 @@ def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     x = jnp.asarray(x)
     if x.dtype != jnp.float32:
         return jnp.sin(x), jnp.cos(x)
+    return _sincos_f32(x)
+
+
+@jax.custom_jvp
+def _sincos_f32(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     j = jnp.round(x * _TWO_OVER_PI)
     r = ((x - j * _C1) - j * _C2) - j * _C3
     z = r * r
@@ -46,3 +56,10 @@ def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     sin_x = jnp.where((q & 2) == 2, -sin_x, sin_x)
     cos_x = jnp.where(((q + 1) & 2) == 2, -cos_x, cos_x)
     return sin_x, cos_x
+
+
+@_sincos_f32.defjvp
+def _sincos_f32_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    sin_x, cos_x = _sincos_f32(x)
+    return (sin_x, cos_x), (cos_x * dx, -sin_x * dx)
