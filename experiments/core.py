@@ -33,6 +33,7 @@ __all__ = [
     "Experiment",
     "RunContext",
     "check_finite",
+    "check_values",
     "config_from_args",
     "register",
 ]
@@ -136,6 +137,77 @@ def describe_config(config_cls: type) -> str:
     return "\n".join(lines)
 
 
+# Value rules by key, shared by every experiment so that one name means one range (checked
+# in config_from_args before any work; a config's own ``validate`` adds what is particular).
+# (test, what the value must be)
+_POSITIVE = (lambda v: v > 0, "> 0")
+_AT_LEAST_ONE = (lambda v: v >= 1, ">= 1")
+_NON_NEGATIVE = (lambda v: v >= 0, ">= 0")
+_UNIT_OPEN = (lambda v: 0 <= v < 1, "in [0, 1)")
+_UNIT_CLOSED = (lambda v: 0 <= v <= 1, "in [0, 1]")
+_DISCOUNT = (lambda v: 0 < v <= 1, "in (0, 1]")
+SEED_RANGE = (0, 2**32 - 1)
+VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "seed": (lambda v: SEED_RANGE[0] <= v <= SEED_RANGE[1], f"in [0, {SEED_RANGE[1]}]"),
+    **dict.fromkeys(
+        (
+            "learning_rate alpha_learning_rate dyn_lr pol_lr sac_alpha_lr alpha reward_scaling"
+            " kl_epsilon"
+        ).split(),
+        _POSITIVE,
+    ),
+    **dict.fromkeys(
+        (
+            "batch_size budget buffer_size data_rollouts dyn_batch dyn_epochs dyn_features"
+            " dyn_hidden dyn_layers episodes episodes_per_round epochs epochs_per_round"
+            " eval_episodes eval_rollouts explore_episodes explore_horizon"
+            " grad_updates_per_step hidden hidden_layer_sizes horizon initial_states iterations"
+            " layers max_iterations max_replay_size num_envs num_evals num_features num_points"
+            " num_rollouts pendulum_steps pol_batch pol_features pol_hidden pol_layers qube_steps"
+            " rounds sac_steps steps replan_every cost_order episode"
+        ).split(),
+        _AT_LEAST_ONE,
+    ),
+    **dict.fromkeys(
+        (
+            "action_penalty barrier barrier_from bandwidth dither_std dynamics_jitter noise_std"
+            " min_replay_size plan_margin threshold beta0"
+        ).split(),
+        _NON_NEGATIVE,
+    ),
+    "eval_fraction": _UNIT_OPEN,
+    "noise_correlation": _UNIT_OPEN,
+    "p_sac": _UNIT_CLOSED,
+    "beta_decay": _UNIT_CLOSED,
+    "tau": _DISCOUNT,
+    "gamma": _DISCOUNT,
+}
+
+
+def check_values(config) -> None:
+    """``ConfigError`` naming every ``--key`` whose value breaks :data:`VALUE_RULES`
+    (a list key: each entry). A key whose default is 0 keeps 0 as a legal value: there it
+    means "choose for me" (its help says what)."""
+    problems = []
+    for f in dataclasses.fields(config):
+        rule = VALUE_RULES.get(f.name)
+        if rule is None:
+            continue
+        test, what = rule
+        value = getattr(config, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        auto = f.default == 0 and not isinstance(f.default, bool)
+        if not all(test(v) or (auto and v == 0) for v in items):
+            what = f"{what} (or 0, the default)" if auto else what
+            problems.append(f"--{f.name} {_show(value)} must be {what}")
+    if problems:
+        raise ConfigError("; ".join(problems))
+
+
+def _show(value) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
 def config_from_args(config_cls: type, args: list[str]):
     """Build ``config_cls`` from ``["--key", "value", "--other=value", ...]``."""
     hints = typing.get_type_hints(config_cls)
@@ -167,6 +239,7 @@ def config_from_args(config_cls: type, args: list[str]):
             overrides[companion] = _parse_value(companion, args[i], hints[companion])
             i += 1
     config = config_cls(**overrides)
+    check_values(config)
     validate = getattr(config, "validate", None)
     if validate is not None:
         try:
@@ -181,6 +254,8 @@ def new_run_dir(name: str, out: str | None, root: str | Path = "runs") -> Path:
     """``runs/<name>/<timestamp>/`` (unique), or ``out``, which must not hold results yet."""
     if out is not None:
         path = Path(out)
+        if path.exists() and not path.is_dir():
+            raise ConfigError(f"--out {path} is an existing file, not a directory")
         if path.exists() and any(path.iterdir()):
             raise ConfigError(
                 f"--out {path} already exists and is not empty; choose a new directory "

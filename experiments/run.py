@@ -9,7 +9,12 @@ Usage::
 
 Each run writes ``runs/<name>/<timestamp>/`` (or ``--out DIR``, which must be new or empty)
 with ``config.json`` (written first), ``metrics.json`` (written last) and its PNG plots.
-Bad names, keys or values exit with code 2 and say what is valid.
+Bad names, keys or values exit with code 2 and say what is valid, before any work.
+
+A run that fails midway writes ``failed.json`` (the error, its type, the time) instead of
+``metrics.json`` and exits with code 1; Ctrl-C (SIGINT) and SIGTERM stop it with one line,
+``failed.json`` saying it was interrupted, and exit codes 130 and 143. A directory holds
+results exactly when it has ``metrics.json``.
 """
 
 from __future__ import annotations
@@ -17,8 +22,11 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import platform
+import signal
 import sys
+import threading
 import time
+import traceback
 
 from experiments import REGISTRY  # noqa: F401  (imports register every experiment)
 from experiments.core import (
@@ -32,7 +40,37 @@ from experiments.core import (
 
 DEFAULT_EXPERIMENT = "i2c-pendulum"
 
-__all__ = ["DEFAULT_EXPERIMENT", "main"]
+__all__ = ["DEFAULT_EXPERIMENT", "Interrupted", "main"]
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM during a run (a BaseException, like KeyboardInterrupt, so that no
+    ``except Exception`` inside an experiment swallows it)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum, frame):
+    raise Interrupted(signum)
+
+
+def _mark_failed(ctx: RunContext, err: BaseException, started: float) -> None:
+    """Write ``failed.json``: a directory without ``metrics.json`` is not a result."""
+    ctx.write_json(
+        "failed.json",
+        {
+            "error": str(err),
+            "type": type(err).__name__,
+            "interrupted": isinstance(err, Interrupted),
+            "wall_s": time.perf_counter() - started,
+            "failed_at": _dt.datetime.now().isoformat(timespec="seconds"),
+            "where": traceback.format_exception(err)[-2].strip()[:400]
+            if err.__traceback__ is not None
+            else "",
+        },
+    )
 
 
 def _split_global(argv: list[str]) -> tuple[dict, list[str]]:
@@ -110,7 +148,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     ctx.log(f"writing to {out_dir}")
     t0 = time.perf_counter()
+    # handlers can only be set from the main thread (a notebook's run() from another
+    # thread keeps Python's default behaviour)
+    main_thread = threading.current_thread() is threading.main_thread()
+    signals = (signal.SIGINT, signal.SIGTERM) if main_thread else ()
+    previous = {sig: signal.getsignal(sig) for sig in signals}
     try:
+        for sig in previous:
+            signal.signal(sig, _raise_interrupted)
         metrics = experiment.run(config, ctx)
     except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
         print(f"error: {err}", file=sys.stderr)
@@ -118,7 +163,25 @@ def main(argv: list[str] | None = None) -> int:
         if sorted(p.name for p in out_dir.iterdir()) == ["config.json"]:
             (out_dir / "config.json").unlink()
             out_dir.rmdir()
+        else:
+            _mark_failed(ctx, err, t0)
         return 2
+    except Interrupted as err:
+        _mark_failed(ctx, err, t0)
+        print(f"interrupted ({err}); the run directory {out_dir} is marked failed", file=sys.stderr)
+        return 128 + err.signum
+    except Exception as err:
+        _mark_failed(ctx, err, t0)
+        traceback.print_exc()
+        print(
+            f"error: {name} failed: {type(err).__name__}: {err}\n"
+            f"(the run directory {out_dir} is marked failed: failed.json)",
+            file=sys.stderr,
+        )
+        return 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     metrics = dict(metrics)
     metrics.setdefault("wall_s", time.perf_counter() - t0)
     ctx.write_json("metrics.json", metrics)

@@ -47,7 +47,13 @@ import optax
 from jmbrl.inference.gaussian import Gaussian
 from jmbrl.inference.propagate import sigma_points as place_sigma_points
 from jmbrl.inference.rules import cubature
-from jmbrl.models.train import _split_variables, make_optimizer, run_epochs
+from jmbrl.models.train import (
+    _split_variables,
+    check_target_width,
+    check_training_settings,
+    make_optimizer,
+    run_epochs,
+)
 
 __all__ = [
     "DistillConfig",
@@ -373,11 +379,9 @@ def fit_moment_matching(
         FloatingPointError: a non-finite loss (divergence).
     """
     config = DistillConfig() if config is None else config
+    check_training_settings(config, {"split_by": ("controller", "random")})
     data = validate_distillation_data(*data)
-    m = data.target_mean.shape[1]
-    out_dim = getattr(model, "out_dim", m)
-    if out_dim != m:
-        raise ValueError(f"model.out_dim = {out_dim} but the targets have m = {m} actions")
+    check_target_width(model, data.target_mean.shape[1], "the target actions")
     key = jax.random.key(0) if key is None else key
     key_init, key_split, key_epochs = jax.random.split(key, 3)
     train_idx, eval_idx = split_rows(data.groups, config.eval_fraction, config.split_by, key_split)

@@ -119,6 +119,34 @@ class Problem:
     action_high: Any = None
     quadratic_cost: Any = None
 
+    def __post_init__(self):
+        for name in ("state_dim", "action_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"Problem.{name} must be an integer >= 1, got {value!r}")
+        bounds = {}
+        for name in ("action_low", "action_high"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            try:
+                arr = np.asarray(value, dtype=np.float64)
+            except jax.errors.TracerArrayConversionError:  # built under jit: unchecked
+                continue
+            if arr.ndim > 1 or (arr.ndim == 1 and arr.shape[0] != self.action_dim):
+                raise ValueError(
+                    f"Problem.{name} must be a scalar or have action_dim={self.action_dim} "
+                    f"entries, got shape {arr.shape}"
+                )
+            if np.any(np.isnan(arr)):
+                raise ValueError(f"Problem.{name} contains NaN: {arr.tolist()}")
+            bounds[name] = arr
+        if len(bounds) == 2 and np.any(bounds["action_low"] >= bounds["action_high"]):
+            raise ValueError(
+                f"Problem.action_low {bounds['action_low'].tolist()} must be below "
+                f"action_high {bounds['action_high'].tolist()} in every entry"
+            )
+
 
 @dataclasses.dataclass(frozen=True)
 class I2CConfig:

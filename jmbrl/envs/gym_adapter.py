@@ -15,6 +15,7 @@ This is the Python API boundary: a wrong action shape or a non-finite action rai
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium
@@ -84,7 +85,7 @@ class JmbrlGymEnv(gymnasium.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        action = np.asarray(action, dtype=np.float32)
+        action = np.asarray(action, dtype=np.float64)
         if action.shape == () and self.action_space.shape == (1,):
             action = action[None]
         if action.shape != self.action_space.shape:
@@ -93,13 +94,26 @@ class JmbrlGymEnv(gymnasium.Env):
             )
         if not np.all(np.isfinite(action)):
             raise ValueError(f"action must be finite, got {action.tolist()}")
-        self._state = self._step(self._state, jnp.asarray(action))
-        obs = self._obs()
+        if np.any(np.abs(action) > np.finfo(np.float32).max):
+            raise ValueError(f"action {action.tolist()} does not fit in float32")
+        # The new state is kept only once it is known to be finite: a failed step leaves the
+        # environment where it was.
+        state = self._step(self._state, jnp.asarray(action, jnp.float32))
+        obs = np.asarray(state.obs, dtype=np.float32)
         if not np.all(np.isfinite(obs)):
-            state = np.asarray(self._state.pipeline_state)
-            raise FloatingPointError(f"the simulation produced a non-finite state {state}")
-        reward = float(self._state.reward)
-        terminated = bool(self._state.done)
+            raise FloatingPointError(
+                f"the simulation produced a non-finite state {np.asarray(state.pipeline_state)}"
+            )
+        reward = float(state.reward)
+        if not math.isfinite(reward):
+            raise FloatingPointError(
+                f"action {action.tolist()} gives a non-finite reward ({reward}): the reward "
+                "penalises the action itself, which overflows float32 this far outside the "
+                f"action space [{self.action_space.low.tolist()}, "
+                f"{self.action_space.high.tolist()}]"
+            )
+        self._state = state
+        terminated = bool(state.done)
         return obs, reward, terminated, False, self._info()
 
     def render(self):

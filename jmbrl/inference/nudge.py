@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jmbrl.inference.gaussian import Gaussian, check_gaussian
-from jmbrl.inference.linalg import DEFAULT_JITTER, symmetrize
+from jmbrl.inference.linalg import DEFAULT_JITTER, is_concrete, symmetrize
 from jmbrl.inference.propagate import (
     Expectation,
     expectation,
@@ -70,6 +70,16 @@ class NudgeResult(NamedTuple):
     ess: jax.Array
     log_normalizer: jax.Array
     ok: jax.Array
+
+
+def _check_alpha(alpha, who: str) -> None:
+    """Eagerly (a concrete ``alpha``), ``ValueError`` unless every entry is finite and
+    ``>= 0``: a negative inverse temperature rewards cost and NaN poisons every moment.
+    Traced values cannot be checked here; I2C's temperature strategies keep them in range."""
+    if is_concrete(alpha):
+        a = np.asarray(alpha, dtype=np.float64)
+        if not np.all(np.isfinite(a) & (a >= 0)):
+            raise ValueError(f"{who}: alpha must be finite and >= 0, got {a.tolist()}")
 
 
 def _check_rule(rule: Rule, n: int) -> None:
@@ -109,10 +119,12 @@ def nudge(
 
     Raises:
         ValueError: for Linearization, a rule with a negative weight, a cost that is not
-            scalar, or (eagerly) a prior covariance that is not positive definite.
+            scalar, or (eagerly) a prior covariance that is not positive definite or an
+            ``alpha`` that is negative or not finite.
     """
     n = check_gaussian(prior, "nudge")
     _check_rule(rule, n)
+    _check_alpha(alpha, "nudge")
     sp = sigma_points(prior, rule, key=key, jitter=jitter)
     costs = jax.vmap(cost)(sp.points)
     if costs.shape != sp.mean_weights.shape:
@@ -147,6 +159,7 @@ def nudge_quadratic(
         ``log_normalizer``; ``ok`` is False if the result is not finite.
     """
     n = check_gaussian(prior, "nudge_quadratic")
+    _check_alpha(alpha, "nudge_quadratic")
     m, S = prior
     Q = symmetrize(jnp.asarray(Q, m.dtype))
     target = jnp.asarray(target, m.dtype)

@@ -73,7 +73,8 @@ class Propagated(NamedTuple):
         output: ``Gaussian(mean [m], cov [m, m])`` moment-matched to ``f(x)``.
         cross_cov: ``[n, m]`` ``Cov[x, f(x)]``.
         ok: ``[]`` bool, False when the input covariance was not positive definite (only
-            possible under tracing; eagerly a ``ValueError`` is raised).
+            possible under tracing; eagerly a ``ValueError`` is raised), or when the output
+            moments are not finite (``f`` returned NaN or inf at some node).
     """
 
     output: Gaussian
@@ -126,7 +127,11 @@ def _split_output(y, who: str) -> tuple[jax.Array, jax.Array | None]:
     return y, None
 
 
-def _linearize(f: Function, gaussian: Gaussian) -> Propagated:
+def _linearize(f: Function, gaussian: Gaussian, jitter: tuple[float, ...]) -> Propagated:
+    # The input covariance is checked as the node rules check it (they factorise it to place
+    # their nodes): eagerly a ValueError, under tracing ok = False.
+    input_ok = cholesky(jnp.asarray(gaussian.cov), jitter).ok
+
     def with_aux(x):
         out = f(x)
         return (out.mean if isinstance(out, Gaussian) else out), out
@@ -137,7 +142,7 @@ def _linearize(f: Function, gaussian: Gaussian) -> Propagated:
     cov = jac @ cross
     if y_cov is not None:
         cov = cov + y_cov[0]
-    return Propagated(Gaussian(y_mean[0], symmetrize(cov)), cross, jnp.ones((), bool))
+    return _checked(Gaussian(y_mean[0], symmetrize(cov)), cross, input_ok)
 
 
 def propagate(
@@ -171,7 +176,7 @@ def propagate(
     """
     check_gaussian(gaussian, "propagate")
     if isinstance(rule, Linearization):
-        return _linearize(f, gaussian)
+        return _linearize(f, gaussian, jitter)
     sp = sigma_points(gaussian, rule, key=key, jitter=jitter)
     y, y_covs = _split_output(jax.vmap(f)(sp.points), "propagate")
     y_mean = sp.mean_weights @ y
@@ -181,7 +186,13 @@ def propagate(
         cov = cov + jnp.einsum("p,pij->ij", sp.mean_weights, y_covs)
     dx = sp.points - gaussian.mean
     cross = (sp.cov_weights[:, None] * dx).T @ dy
-    return Propagated(Gaussian(y_mean, symmetrize(cov)), cross, sp.ok)
+    return _checked(Gaussian(y_mean, symmetrize(cov)), cross, sp.ok)
+
+
+def _checked(output: Gaussian, cross: jax.Array, ok: jax.Array) -> Propagated:
+    """The result, with ``ok`` also False when a moment is not finite (no silent NaN)."""
+    finite = jnp.all(jnp.isfinite(output.mean)) & jnp.all(jnp.isfinite(output.cov))
+    return Propagated(output, cross, ok & finite & jnp.all(jnp.isfinite(cross)))
 
 
 class Expectation(NamedTuple):
@@ -189,7 +200,7 @@ class Expectation(NamedTuple):
 
     Attributes:
         value: ``E[g(x)]``, shaped like one output of ``g``.
-        ok: ``[]`` bool, as in :class:`Propagated`.
+        ok: ``[]`` bool, as in :class:`Propagated` (False also for a non-finite value).
     """
 
     value: jax.Array
@@ -218,11 +229,13 @@ def expectation(
     """
     check_gaussian(gaussian, "expectation")
     if isinstance(rule, Linearization):
-        return Expectation(jnp.asarray(g(gaussian.mean)), jnp.ones((), bool))
-    sp = sigma_points(gaussian, rule, key=key, jitter=jitter)
-    vals = jnp.asarray(jax.vmap(g)(sp.points))
-    value = jnp.tensordot(sp.mean_weights, vals, axes=1)
-    return Expectation(value, sp.ok)
+        value = jnp.asarray(g(gaussian.mean))
+        ok = cholesky(jnp.asarray(gaussian.cov), jitter).ok
+    else:
+        sp = sigma_points(gaussian, rule, key=key, jitter=jitter)
+        vals = jnp.asarray(jax.vmap(g)(sp.points))
+        value, ok = jnp.tensordot(sp.mean_weights, vals, axes=1), sp.ok
+    return Expectation(value, ok & jnp.all(jnp.isfinite(value)))
 
 
 # ---------------------------------------------------------------------------------------------

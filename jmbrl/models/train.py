@@ -27,7 +27,51 @@ import optax
 
 from jmbrl.models.transforms import validate_regression_data
 
-__all__ = ["FitResult", "TrainConfig", "fit", "make_epoch_fn"]
+__all__ = ["FitResult", "TrainConfig", "check_training_settings", "fit", "make_epoch_fn"]
+
+
+def check_training_settings(config: NamedTuple, choices: dict[str, tuple] | None = None) -> None:
+    """Check the settings every training config shares, before any work.
+
+    ``config`` is a NamedTuple with any of ``learning_rate``, ``batch_size``, ``max_epochs``,
+    ``eval_fraction``, ``stop_loss``, ``log_every``, ``grad_clip``; ``choices`` maps further
+    fields to their allowed values. Without the check, ``eval_fraction < 0`` inverted the
+    split through negative slicing, ``max_epochs <= 0`` returned untrained variables and
+    ``batch_size = 0`` became 1.
+
+    Raises:
+        ValueError: naming every bad field, its value and what it must be.
+    """
+    rules = {
+        "learning_rate": (lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+        "batch_size": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+        "max_epochs": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+        "eval_fraction": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+        "stop_loss": (lambda v: not math.isnan(v), "a number or -inf (not NaN)"),
+        "log_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0 (0: silent)"),
+        "grad_clip": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (0: off)"),
+    }
+    problems = []
+    for name, (ok, what) in rules.items():
+        if name not in config._fields:
+            continue
+        value = getattr(config, name)
+        try:
+            good = not isinstance(value, bool) and bool(ok(value))
+        except TypeError:
+            good = False
+        if not good:
+            problems.append(f"{name}={value!r} must be {what}")
+    for name, allowed in (choices or {}).items():
+        value = getattr(config, name)
+        if value not in allowed:
+            problems.append(f"{name}={value!r} must be one of {', '.join(map(repr, allowed))}")
+    if problems:
+        raise ValueError(f"{type(config).__name__}: " + "; ".join(problems))
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 class TrainConfig(NamedTuple):
@@ -55,6 +99,12 @@ class TrainConfig(NamedTuple):
     grad_clip: float = 10.0
     lr_schedule: str = "constant"
 
+    def validate(self) -> TrainConfig:
+        """Raise ``ValueError`` naming every bad setting (:func:`check_training_settings`);
+        returns ``self``. :func:`fit` calls it first."""
+        check_training_settings(self, {"lr_schedule": ("constant", "cosine")})
+        return self
+
 
 class FitResult(NamedTuple):
     """``variables`` (params and collections), per-epoch ``train_loss`` / ``eval_loss``
@@ -72,6 +122,18 @@ def _split_variables(variables):
     params = variables.pop("params")
     stats = {k: variables.pop(k) for k in list(variables) if k == "spectral_stats"}
     return params, stats, variables  # variables now holds constants (e.g. "rff")
+
+
+def check_target_width(model: nn.Module, width: int, what: str = "the targets y") -> None:
+    """``ValueError`` unless ``width`` equals the model's ``out_dim`` (models without one
+    pass): a model of ``out_dim=1`` trained on two target columns would learn their mean
+    through broadcasting, and one of ``out_dim=2`` on one column two equal outputs."""
+    out_dim = getattr(model, "out_dim", None)
+    if out_dim is not None and int(out_dim) != int(width):
+        raise ValueError(
+            f"{what} have {width} column(s) but the {type(model).__name__} predicts "
+            f"out_dim={out_dim}; build the model with out_dim={width}"
+        )
 
 
 def make_epoch_fn(
@@ -198,13 +260,16 @@ def fit(
 
     Args:
         model: an :class:`~jmbrl.models.SNGP` (or ablation) module.
-        x, y: the data (validated: shapes, emptiness, NaN/inf).
+        x, y: the data (validated: shapes, emptiness, NaN/inf, and ``y``'s width against
+            the model's ``out_dim``).
         config: :class:`TrainConfig`.
         key: PRNG key for init, the split and the shuffles (default ``key(0)``).
         variables: start from these instead of ``model.init``.
         log: called with a progress line every ``config.log_every`` epochs (None: silent).
     """
+    config.validate()
     x, y = validate_regression_data(x, y)
+    check_target_width(model, y.shape[1])
     key = jax.random.key(0) if key is None else key
     key_init, key_split, key_epochs = jax.random.split(key, 3)
     dtype = jnp.result_type(float)
