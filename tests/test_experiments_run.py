@@ -75,7 +75,7 @@ def test_list_and_help(capsys):
             "valid experiments: dagger-pendulum, envs-demo, evaluate, i2c-pendulum",
         ),
         (["envs-demo", "--bogus", "1"], "valid keys: --seed"),
-        (["envs-demo", "--num_rollouts", "0"], "--num_rollouts must be >= 1"),
+        (["envs-demo", "--num_rollouts", "0"], "--num_rollouts 0 must be >= 1"),
         (["envs-demo", "--qube_env", "Qube-1-v0"], "Qube-100-v0, Qube-250-v0, Qube-500-v0"),
     ],
 )

@@ -22,6 +22,8 @@ it::
 * :func:`save_policy` / :func:`load_policy` — flax msgpack of the policy params (and the
   observation normaliser) plus ``policy.json`` with the config, written atomically; a missing
   or mismatched checkpoint raises ``FileNotFoundError`` / ``ValueError`` saying what is wrong.
+  ``policy.json`` also records the SHA-256 of ``params.msgpack`` (``params_sha256``), checked
+  on load; a spec without it (older checkpoints) loads unverified.
 
 What brax's trainer cannot do that the thesis (mushroom-rl) did, and whether it matters:
 
@@ -445,6 +447,19 @@ def _brax_train_call(env: Env, config: SACConfig, episode_length: int, progress_
 
 
 # --------------------------------------------------------------------------- checkpoints
+# Integrity: policy.json records the SHA-256 of params.msgpack ("params_sha256") and is
+# written after it, so a complete spec vouches for complete, unmodified params; load_policy
+# raises ValueError ("corrupt or was modified (checksum mismatch)") when the bytes differ. A
+# spec without the field (written before checksums) is read as unverified, older format.
+PARAMS_SHA256_KEY = "params_sha256"
+
+
+def _sha256(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data).hexdigest()
+
+
 def save_policy(
     path: str | os.PathLike,
     params: Params,
@@ -454,12 +469,17 @@ def save_policy(
     scale: float | None = None,
     extra: dict | None = None,
 ) -> Path:
-    """Write ``path/params.msgpack`` and ``path/policy.json`` (atomically); returns ``path``."""
+    """Write ``path/params.msgpack`` and ``path/policy.json`` (atomically); returns ``path``.
+
+    ``policy.json`` records the SHA-256 of the params file (``params_sha256``), which
+    :func:`load_policy` checks.
+    """
     from flax import serialization
 
     path = Path(path)
     scale = action_scale(env) if scale is None else float(scale)
     params = jax.tree.map(np.asarray, params)
+    payload = serialization.to_bytes(params)
     spec = {
         "format": _FORMAT,
         "version": _VERSION,
@@ -470,10 +490,26 @@ def save_policy(
         "config": dataclasses.asdict(config),
         "param_shapes": {k: list(v.shape) for k, v in _flat_shapes(params[1]).items()},
         "extra": extra or {},
+        PARAMS_SHA256_KEY: _sha256(payload),
     }
-    atomic_write_bytes(path / PARAMS_FILE, serialization.to_bytes(params))
+    atomic_write_bytes(path / PARAMS_FILE, payload)
     atomic_write_json(path / SPEC_FILE, spec)  # last: a complete spec means complete params
     return path
+
+
+def _checksum_problem(data: bytes, spec: dict) -> str:
+    """Why ``data`` (the params file's bytes) fails the spec's checksum; ``""`` if it does not
+    (or the spec, of an older checkpoint, records none)."""
+    recorded = spec.get(PARAMS_SHA256_KEY)
+    if recorded is None:
+        return ""
+    actual = _sha256(data)
+    if actual == recorded:
+        return ""
+    return (
+        f"is corrupt or was modified after it was written (SHA-256 checksum mismatch: "
+        f"{SPEC_FILE} records {recorded}, the file hashes to {actual})"
+    )
 
 
 def _flat_shapes(tree) -> dict[str, np.ndarray]:
@@ -509,8 +545,10 @@ def load_policy(
 
     Raises:
         FileNotFoundError: the directory or one of its two files is missing.
-        ValueError: not a jmbrl SAC checkpoint, or params that do not match the recorded
-            config (layer sizes), or an ``env`` of other sizes or bound.
+        ValueError: not a jmbrl SAC checkpoint, params that do not match the recorded
+            config (layer sizes), params whose SHA-256 differs from the one ``policy.json``
+            records (corrupt or modified; a spec without one, of older checkpoints, is not
+            checked), or an ``env`` of other sizes or bound; each names the file.
     """
     from flax import serialization
 
@@ -532,9 +570,15 @@ def load_policy(
             f"{path / SPEC_FILE}: checkpoint version {spec.get('version')}, this code reads "
             f"version {_VERSION}"
         )
-    config = _config_from_dict(spec["config"])
-    obs_size, act_size = int(spec["observation_size"]), int(spec["action_size"])
-    scale = float(spec["action_scale"])
+    try:
+        config = _config_from_dict(spec["config"])
+        obs_size, act_size = int(spec["observation_size"]), int(spec["action_size"])
+        scale = float(spec["action_scale"])
+    except (KeyError, TypeError, ValueError) as err:  # a hand-edited or damaged spec
+        raise ValueError(
+            f"{path / SPEC_FILE} is malformed ({type(err).__name__}: {err}); expected the "
+            "config, observation_size, action_size and action_scale save_policy writes"
+        ) from None
     if env is not None:
         got = (int(env.observation_size), int(env.action_size), action_scale(env))
         if got != (obs_size, act_size, scale):
@@ -543,14 +587,19 @@ def load_policy(
                 f"action bound {(obs_size, act_size, scale)}, the environment {got}"
             )
     template = init_params(config, obs_size, act_size)
+    file = path / PARAMS_FILE
+    data = file.read_bytes()
+    corrupt = _checksum_problem(data, spec)
     try:
-        params = serialization.from_bytes(template, (path / PARAMS_FILE).read_bytes())
+        params = serialization.from_bytes(template, data)
     except Exception as err:  # msgpack / structure errors of many types
         raise ValueError(
-            f"{path / PARAMS_FILE} does not match its config (hidden layers "
-            f"{config.hidden_layer_sizes}, observation size {obs_size}, action size "
-            f"{act_size}): {err}"
+            f"{file} {corrupt + '; it ' if corrupt else ''}does not match its config (hidden "
+            f"layers {config.hidden_layer_sizes}, observation size {obs_size}, action size "
+            f"{act_size}; {len(data)} bytes): {type(err).__name__}: {err}"
         ) from None
+    if corrupt:
+        raise ValueError(f"{file} {corrupt}")
     want, got = _flat_shapes(template), _flat_shapes(params)
     for (name, w), g in zip(want.items(), got.values(), strict=True):
         if w.shape != g.shape:

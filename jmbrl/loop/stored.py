@@ -5,7 +5,9 @@ follows the loop's contract ``policy(key, x, t) -> u`` (or, for controllers that
 from their own initial state, ``policy(key, x, t, row)`` with ``per_row`` the stacked
 controllers; :meth:`StoredPolicy.as_loop_policy` wraps that in a
 :class:`~jmbrl.loop.PerState`). A missing file raises ``FileNotFoundError``, a file of the
-wrong kind or shape ``ValueError``, each naming the file.
+wrong kind or shape ``ValueError``, each naming the file. An ``env_id`` other than the one the
+checkpoint records, or (SAC) an environment whose observation/action sizes differ from the
+checkpoint's, raises ``ValueError`` naming both.
 """
 
 from __future__ import annotations
@@ -51,20 +53,53 @@ def env_for(env_id: str, reward: str | None):
     return make(env_id)
 
 
+def _not_controllers(path: Path, reason: str) -> ValueError:
+    return ValueError(
+        f"{path} is not a controllers .npz written by i2c-pendulum ({reason}; expected a NumPy "
+        ".npz archive of the arrays K, k, cov and x0)"
+    )
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of the .npz at ``path``; a ValueError naming it if it is not one.
+
+    numpy's own message for a foreign file (a pickle, a text file) suggests ``allow_pickle``,
+    which would be unsafe advice for a file of unknown origin; it is replaced here.
+    """
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except Exception as err:  # a truncated or foreign file: many numpy error types
+        if "pickle" in str(err):  # numpy: neither .npz nor .npy, so it would try unpickling
+            raise _not_controllers(path, "it is neither a .npz nor a .npy file") from None
+        raise _not_controllers(path, f"unreadable: {type(err).__name__}: {err}") from None
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise _not_controllers(path, f"it is a single .npy array of shape {np.shape(npz)}")
+    try:
+        with npz:  # closed at once (no ResourceWarning)
+            return dict(npz)
+    except Exception as err:  # a damaged member, or object arrays (pickled)
+        if "pickle" in str(err):
+            raise _not_controllers(path, "it holds object (pickled) arrays") from None
+        raise _not_controllers(path, f"damaged: {type(err).__name__}: {err}") from None
+
+
 def load_controllers(path: Path):
+    """``(TVLGC, arrays, env_id)`` of the ``controllers.npz`` written by ``i2c-pendulum``.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: a file that is not such an archive, or lacks or mis-shapes its arrays.
+    """
     import jax.numpy as jnp
 
     from jmbrl.control import TVLGC
 
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
             f"no I2C controllers at {path} (expected controllers.npz written by i2c-pendulum)"
         )
-    try:
-        with np.load(path, allow_pickle=False) as npz:  # closed at once (no ResourceWarning)
-            data = dict(npz)
-    except Exception as err:  # a truncated or foreign file: many numpy error types
-        raise ValueError(f"{path} is not a readable .npz file: {err}") from None
+    data = _read_npz(path)
     missing = [k for k in ("K", "k", "cov", "x0") if k not in data]
     if missing:
         raise ValueError(f"{path} lacks the arrays {missing} of I2C controllers")
@@ -85,10 +120,39 @@ def load_controllers(path: Path):
     return ctrl, data, env_id
 
 
+def _check_env_id(path: Path, recorded: str | None, env_id: str) -> None:
+    """A ValueError when the caller's ``env_id`` is not the one the checkpoint records."""
+    if env_id and recorded and env_id != recorded:
+        raise ValueError(
+            f"the policy at {path} was trained on {recorded}, not {env_id} (drop --env, or "
+            f"pass --env {recorded})"
+        )
+
+
+def _check_sac_fits_env(path: Path, spec: dict, env, env_id: str) -> None:
+    """A ValueError naming both when ``env``'s observation/action sizes are not the SAC
+    checkpoint's. (The action bound is not compared: ``save_policy`` may record a deliberate
+    ``scale``, and the policy emits actions within it either way.)"""
+    want = (int(spec["observation_size"]), int(spec["action_size"]))
+    got = (int(env.observation_size), int(env.action_size))
+    if got != want:
+        raise ValueError(
+            f"the SAC policy at {path} (env {spec.get('env_id') or 'not recorded'}) has "
+            f"observation and action sizes {want}; {env_id} has {got}"
+        )
+
+
 def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
-    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy
-    (``env_id``: the environment whose observation a SAC policy sees, if its checkpoint
-    records none)."""
+    """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy.
+
+    ``env_id``: the environment the caller will run it in ("" for the one the checkpoint
+    records). It must be the recorded one when the checkpoint records one; a SAC checkpoint
+    that records none needs it, and the environment's sizes must be the checkpoint's.
+
+    Raises:
+        FileNotFoundError: a missing file.
+        ValueError: a file of the wrong kind, shape or environment, naming the file.
+    """
     import jax.numpy as jnp
 
     path = Path(path)
@@ -96,21 +160,27 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
         from jmbrl.agents.sac import load_policy
 
         make_policy, params, spec = load_policy(path)
-        env_id = spec.get("env_id") or env_id
+        recorded = spec.get("env_id")
+        _check_env_id(path, recorded, env_id)
+        env_id = recorded or env_id
         reward = spec.get("extra", {}).get("reward")
         if not env_id:
             raise ValueError(f"SAC checkpoint {path} records no env_id; pass --env")
         from jmbrl.loop import from_observation
 
         env = env_for(env_id, reward)
+        _check_sac_fits_env(path, spec, env, env_id)
         policy = from_observation(env, make_policy(params, deterministic=True))
         return StoredPolicy(policy, env_id, reward, None, "SAC")
     if kind == "sngp":
         from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
 
         pm, info = load_sngp_policy(path)
+        _check_env_id(path, info.get("env_id"), env_id)
         return StoredPolicy(as_policy(pm), info.get("env_id"), info.get("reward"), None, "SNGP")
-    ctrl, data, env_id = load_controllers(path)
+    ctrl, data, recorded = load_controllers(path)
+    _check_env_id(path, recorded, env_id)
+    env_id = recorded
     x0 = np.asarray(data["x0"])
     if kind == "tvlgc":
         # controller i acts from its own initial state: the batch axis is the controller's

@@ -4,16 +4,26 @@
 Layout of ``path`` (a directory)::
 
     model.json      {"class": "SNGP", "config": {...}, "input_dim": ..., "extra_types": {...}}
-    state.msgpack   {"variables": ..., "extra": {...}, "meta": <model.json as text>}
+    state.msgpack   {"format": "jmbrl-model-checkpoint", "sha256": <hex>, "payload": <bytes>}
+                    payload: msgpack of {"variables": ..., "extra": {...}, "meta": <model.json>}
 
-``load`` rebuilds the module from ``model.json``, initialises a template of the right
+``load`` rebuilds the module from the metadata, initialises a template of the right
 structure and checks every array's shape against it, so a checkpoint of another shape (or a
 missing file) fails with a message naming what is wrong.
+
+Integrity: ``state.msgpack`` is an envelope holding the SHA-256 of its payload, checked before
+the payload is decoded, so a flipped or rescaled byte of an array (or of the embedded
+metadata) raises ``ValueError`` ("corrupt or was modified (checksum mismatch)") instead of
+loading silently. A truncated or foreign file raises ``ValueError`` naming the file too.
+``model.json`` is the human-readable copy and is not checked (the embedded metadata is the
+one used). Older checkpoints, whose ``state.msgpack`` is the bare payload with no checksum,
+still load, unverified: there is nothing to check them against.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -32,6 +42,9 @@ __all__ = ["load", "load_kind", "read_info", "save"]
 
 MODEL_CLASSES = {cls.__name__: cls for cls in (SNGP, NeuralLinear, MLPRegressor)}
 _CONFIG_FIELDS = {"parent", "name"}
+STATE_FILE = "state.msgpack"
+META_FILE = "model.json"
+_ENVELOPE_FORMAT = "jmbrl-model-checkpoint"
 
 
 def _module_config(model: nn.Module) -> dict:
@@ -85,9 +98,68 @@ def save(
     # ``load`` trusts: a single atomic file holds arrays and config together, so a crash
     # between the two writes can never pair new arrays with an old config.
     state["meta"] = json.dumps(meta)
-    atomic_write_bytes(path / "state.msgpack", flax.serialization.msgpack_serialize(state))
-    atomic_write_json(path / "model.json", meta)
+    atomic_write_bytes(path / STATE_FILE, _envelope(flax.serialization.msgpack_serialize(state)))
+    atomic_write_json(path / META_FILE, meta)
     return path
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _envelope(payload: bytes) -> bytes:
+    """``payload`` wrapped with its SHA-256.
+
+    The checksum lives inside state.msgpack, next to the bytes it covers, rather than in
+    model.json or a third file: the one atomic replace of state.msgpack then writes arrays,
+    metadata and checksum together, so no crash can pair a checksum with other bytes (which
+    would make a sound checkpoint look corrupt, or hide a corrupt one). Hashing the
+    serialised payload bytes, not re-serialised arrays, needs no canonical encoding.
+    """
+    return flax.serialization.msgpack_serialize(
+        {"format": _ENVELOPE_FORMAT, "sha256": _sha256(payload), "payload": payload}
+    )
+
+
+def _unpack(file: Path, data: bytes, what: str) -> Any:
+    """msgpack-decode ``data`` read from ``file``; a ValueError naming the file if it is not."""
+    try:
+        return flax.serialization.msgpack_restore(data)
+    except Exception as err:  # msgpack raises ValueError, ExtraData, TypeError, ...
+        raise ValueError(
+            f"{file} is corrupt: its {what} is not valid msgpack ({len(data)} bytes; "
+            f"truncated or overwritten?): {type(err).__name__}: {err}"
+        ) from None
+
+
+def _payload(file: Path, data: bytes) -> Any:
+    """The state in the bytes of a state.msgpack: the envelope's payload, checked against its
+    SHA-256, or (older format, unverified) the bare state."""
+    outer = _unpack(file, data, "content")
+    if not isinstance(outer, dict):
+        raise ValueError(
+            f"{file} is not a jmbrl model checkpoint (it holds a {type(outer).__name__}, "
+            "not a msgpack map)"
+        )
+    if "payload" not in outer and "variables" in outer:
+        return outer  # written before checksums: accepted unverified (see module doc)
+    payload, recorded = outer.get("payload"), outer.get("sha256")
+    if (
+        outer.get("format") != _ENVELOPE_FORMAT
+        or not isinstance(payload, bytes)
+        or not isinstance(recorded, str)
+    ):
+        raise ValueError(
+            f"{file} is not a jmbrl model checkpoint or is corrupt (keys {sorted(outer)}; "
+            f"expected format {_ENVELOPE_FORMAT!r} with sha256 and payload)"
+        )
+    actual = _sha256(payload)
+    if actual != recorded:
+        raise ValueError(
+            f"{file} is corrupt or was modified after it was written (SHA-256 checksum "
+            f"mismatch: recorded {recorded}, the payload hashes to {actual})"
+        )
+    return _unpack(file, payload, "payload")
 
 
 def _check_shapes(template, loaded, where: str = "") -> None:
@@ -110,15 +182,44 @@ def _check_shapes(template, loaded, where: str = "") -> None:
 
 
 def _read_state(path: Path) -> tuple[dict, dict]:
-    """``(state, meta)`` of a checkpoint, reading ``state.msgpack`` once."""
-    for name in ("model.json", "state.msgpack"):
+    """``(state, meta)`` of a checkpoint, reading ``state.msgpack`` once.
+
+    Raises:
+        FileNotFoundError: a missing file.
+        ValueError: a file that is corrupt (checksum mismatch, not msgpack, not JSON) or holds
+            no model checkpoint, naming the file.
+    """
+    for name in (META_FILE, STATE_FILE):
         if not (path / name).is_file():
             raise FileNotFoundError(f"no checkpoint at {path}: {name} is missing")
-    state = flax.serialization.msgpack_restore((path / "state.msgpack").read_bytes())
+    file = path / STATE_FILE
+    state = _payload(file, file.read_bytes())
+    if not isinstance(state, dict) or not isinstance(state.get("variables"), dict):
+        got = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"{file} holds no model variables (got {got}); not a model checkpoint")
     # ``model.json`` is the human-readable copy; the embedded one is authoritative (see save).
     if "meta" in state:
-        return state, json.loads(state["meta"])
-    return state, json.loads((path / "model.json").read_text())
+        meta = _parse_meta(file, state["meta"], "its embedded metadata")
+    else:
+        meta = _parse_meta(path / META_FILE, (path / META_FILE).read_bytes(), "it")
+    return state, meta
+
+
+def _parse_meta(file: Path, text: Any, what: str) -> dict:
+    """The metadata dict decoded from ``text``; a ValueError naming ``file`` if malformed."""
+    try:
+        meta = json.loads(text)
+    except (TypeError, ValueError) as err:  # JSONDecodeError and UnicodeDecodeError
+        raise ValueError(f"{file} is corrupt: {what} is not valid JSON: {err}") from None
+    if (
+        not isinstance(meta, dict)
+        or not isinstance(meta.get("config"), dict)
+        or not isinstance(meta.get("input_dim"), int)
+    ):
+        raise ValueError(
+            f"{file} is corrupt: {what} lacks the model's config or input_dim (got {text[:200]!r})"
+        )
+    return meta
 
 
 def read_info(path) -> dict[str, Any]:
@@ -126,6 +227,7 @@ def read_info(path) -> dict[str, Any]:
 
     Raises:
         FileNotFoundError: the directory or one of its files is missing.
+        ValueError: a corrupt checkpoint (see :func:`load`).
     """
     return dict(_read_state(Path(path))[1].get("info", {}))
 
@@ -144,7 +246,8 @@ def load(path, expect_class: str | None = None, model: nn.Module | None = None):
 
     Raises:
         FileNotFoundError: the directory or one of its files is missing.
-        ValueError: wrong model class, or arrays whose shapes differ from the model's.
+        ValueError: wrong model class, arrays whose shapes differ from the model's, or a
+            corrupt file (checksum mismatch, truncated, not msgpack), naming the file.
     """
     path = Path(path)
     state, meta = _read_state(path)
@@ -160,18 +263,27 @@ def _from_state(path: Path, state: dict, meta: dict, expect_class=None, model=No
         raise ValueError(f"checkpoint {path} holds a {cls_name}, expected a {expect_class}")
     if model is None:
         config = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["config"].items()}
-        model = MODEL_CLASSES[cls_name](**config)
+        try:
+            model = MODEL_CLASSES[cls_name](**config)
+        except TypeError as err:  # unknown or missing constructor arguments
+            raise ValueError(f"checkpoint {path}: cannot rebuild its {cls_name}: {err}") from None
     elif type(model).__name__ != cls_name:
         raise ValueError(
             f"checkpoint {path} holds a {cls_name}, cannot load it into a {type(model).__name__}"
         )
     template = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, meta["input_dim"])))
     template = flax.serialization.to_state_dict(template)
-    _check_shapes(template, state["variables"], "variables")
+    try:
+        _check_shapes(template, state["variables"], "variables")
+    except ValueError as err:
+        raise ValueError(f"{path / STATE_FILE}: {err}") from None
     variables = jax.tree.map(jnp.asarray, state["variables"])
     extra = {}
     for k, v in state.get("extra", {}).items():
         if meta.get("extra_types", {}).get(k) == "Whitening":
+            missing = [f for f in Whitening._fields if not isinstance(v, dict) or f not in v]
+            if missing:
+                raise ValueError(f"{path / STATE_FILE}: whitening {k!r} lacks {missing}")
             v = Whitening(**{f: jnp.asarray(v[f]) for f in Whitening._fields})
         extra[k] = v
     return model, variables, extra
@@ -185,7 +297,8 @@ def load_kind(path, kind: str, what: str):
     Raises:
         FileNotFoundError: no checkpoint at ``path``.
         ValueError: another kind of checkpoint (``what`` describes the expected one, e.g.
-            "the model/ directory written by sngp-dynamics"), or mismatched arrays.
+            "the model/ directory written by sngp-dynamics"), mismatched arrays or a corrupt
+            file.
     """
     path = Path(path)
     state, meta = _read_state(path)

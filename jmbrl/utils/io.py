@@ -2,6 +2,15 @@
 
 Every writer goes to a temporary file in the target directory and ``os.replace``-s it into
 place, which is atomic on POSIX file systems.
+
+Permissions: the file gets ``0o666 & ~umask``, what ``open(path, "w")`` gives a new file (not
+``tempfile.mkstemp``'s 0600). A rewritten file gets the same, not its previous bits: the
+replace makes a new file, and keeping the old bits would keep the 0600 of every artefact
+written before this rule forever.
+
+Temporary files are named ``.{name}.<random>.tmp``. One left behind by a killed write is
+removed by the next write of the same ``name`` once it is older than
+:data:`STALE_TMP_SECONDS` (see :func:`remove_stale_temporaries` for why not at once).
 """
 
 from __future__ import annotations
@@ -9,28 +18,101 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 __all__ = [
+    "STALE_TMP_SECONDS",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "current_umask",
+    "remove_stale_temporaries",
     "save_figure",
     "to_jsonable",
 ]
 
 
+# A temporary file of a write still in progress is younger than this: its data is written
+# (which updates the mtime) and fsync-ed right before ``os.replace``. A minute is far longer
+# than any fsync, and a stale file waiting one minute more for its removal costs nothing.
+STALE_TMP_SECONDS = 60.0
+
+# mkstemp's random part: lowercase letters, digits and "_" (no dot, so ``.a.`` does not match
+# the temporaries of a target named ``a.b``, whose names are ``.a.b.<random>.tmp``).
+_TMP_RANDOM = "[a-z0-9_]+"
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where ``/proc`` tells it (Linux)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    # Elsewhere the only way to read it is to set it and set it back, which is not thread-safe:
+    # a file another thread creates in between gets the temporary mask. 0o077 (not 0) makes
+    # that file private rather than world-writable; a rare, harmless race.
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
+
+
+def _tmp_pattern(name: str) -> re.Pattern:
+    return re.compile(re.escape(f".{name}.") + _TMP_RANDOM + re.escape(".tmp"))
+
+
+def remove_stale_temporaries(
+    path: str | os.PathLike, older_than: float = STALE_TMP_SECONDS
+) -> list[Path]:
+    """Remove the temporary files that :func:`atomic_write_bytes` left for ``path`` (a write
+    killed between creating and replacing them) whose mtime is over ``older_than`` seconds old;
+    returns the removed paths.
+
+    Only the temporaries of this target name are touched, and only old ones: a concurrent
+    writer of the same file owns a young temporary, and removing it would make that writer's
+    ``os.replace`` fail. A writer stalled for longer than ``older_than`` loses its write with
+    a ``FileNotFoundError`` but never corrupts the target. Errors (a file that vanished, no
+    permission) are ignored: cleaning up must never fail the write itself.
+    """
+    path = Path(path)
+    pattern, now, removed = _tmp_pattern(path.name), time.time(), []
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not pattern.fullmatch(entry.name):
+            continue
+        try:
+            if entry.is_file(follow_symlinks=False) and now - entry.stat().st_mtime > older_than:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically; returns the path."""
+    """Write ``data`` to ``path`` atomically; returns the path.
+
+    The file gets mode ``0o666 & ~umask``; stale temporaries of earlier killed writes of
+    ``path`` are removed (see :func:`remove_stale_temporaries`).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())  # mkstemp creates it 0600
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
