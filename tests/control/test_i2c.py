@@ -289,3 +289,32 @@ def test_bad_inputs():
         I2CConfig(action_cov="full")
     with pytest.raises(ValueError, match="quadratic_cost"):
         make_i2c(problem, I2CConfig(cost_rule=None))
+
+
+@pytest.mark.parametrize("bad", ["nan-mean", "non-pd-cov"])
+def test_a_bad_initial_state_is_flagged_alone(bad):
+    """Reference: the same solve with a good state in the bad one's place. Only the bad
+    state gets ``ok = False``; every other state's controller and cost history are
+    bit-identical to the reference's (the states share one program, not their numbers)."""
+    p, problem = _pendulum_problem()
+    solve = make_i2c(problem, I2CConfig(horizon=4, max_iterations=2, threshold=0.0))
+    x0 = jnp.array([[3.0, 0.1], [3.3, -0.2], [2.9, 0.0], [3.1, 0.05]])
+    cov = jnp.broadcast_to(1e-6 * jnp.eye(2), (4, 2, 2))
+    ref = solve(x0, cov)
+    if bad == "nan-mean":
+        x0 = x0.at[2].set(jnp.nan)
+    else:
+        cov = cov.at[2].set(-jnp.eye(2))
+    result = solve(x0, cov)
+    np.testing.assert_array_equal(ref.ok, [True] * 4)
+    np.testing.assert_array_equal(result.ok, [True, True, False, True])
+    others = np.array([0, 1, 3])
+    # controllers are [N, ...], metrics [iterations, N]
+    for axis, got_tree, want_tree in (
+        (0, result.controller, ref.controller),
+        (1, result.metrics, ref.metrics),
+    ):
+        for got, want in zip(jax.tree.leaves(got_tree), jax.tree.leaves(want_tree), strict=True):
+            np.testing.assert_array_equal(
+                np.take(np.asarray(got), others, axis), np.take(np.asarray(want), others, axis)
+            )
