@@ -39,9 +39,12 @@ __all__ = [
 ]
 
 
-def option(default, help_text: str):
-    """A config dataclass field with its ``--help`` text: ``seed: int = option(0, "PRNG seed")``."""
-    return dataclasses.field(default=default, metadata={"help": help_text})
+def option(default, help_text: str, allow_nan: bool = False):
+    """A config dataclass field with its ``--help`` text: ``seed: int = option(0, "PRNG seed")``.
+
+    ``allow_nan``: a float key that takes ``nan`` on the command line (where nan means
+    "the library's default", as for SAC's target entropy); other floats must be finite."""
+    return dataclasses.field(default=default, metadata={"help": help_text, "allow_nan": allow_nan})
 
 
 class ConfigError(ValueError):
@@ -76,7 +79,7 @@ def register(name: str, config_cls: type, summary: str):
 
 
 # ----------------------------------------------------------------------------------- parsing
-def _parse_value(key: str, text: str, tp: Any) -> Any:
+def _parse_value(key: str, text: str, tp: Any, allow_nan: bool = False) -> Any:
     origin = typing.get_origin(tp)
     if origin is Literal:
         choices = typing.get_args(tp)
@@ -108,6 +111,8 @@ def _parse_value(key: str, text: str, tp: Any) -> Any:
             value = float(text)
         except ValueError:
             raise ConfigError(f"--{key}: expected a number, got {text!r}") from None
+        if math.isnan(value) and allow_nan:  # option(..., allow_nan=True)
+            return value
         if not math.isfinite(value):
             raise ConfigError(f"--{key}: must be finite, got {text!r}")
         return value
@@ -162,7 +167,7 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
             " dyn_hidden dyn_layers episodes episodes_per_round epochs epochs_per_round"
             " eval_episodes eval_rollouts explore_episodes explore_horizon"
             " grad_updates_per_step hidden hidden_layer_sizes horizon initial_states iterations"
-            " layers max_iterations max_replay_size num_envs num_evals num_features num_points"
+            " layers max_iterations max_replay_size num_envs num_features num_points"
             " num_rollouts pendulum_steps pol_batch pol_features pol_hidden pol_layers qube_steps"
             " rounds sac_steps steps replan_every cost_order episode"
         ).split(),
@@ -175,6 +180,7 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
         ).split(),
         _NON_NEGATIVE,
     ),
+    "num_evals": (lambda v: v >= 2, ">= 2 (the first and the last evaluation)"),
     "eval_fraction": _UNIT_OPEN,
     "noise_correlation": _UNIT_OPEN,
     "p_sac": _UNIT_CLOSED,
@@ -212,6 +218,7 @@ def config_from_args(config_cls: type, args: list[str]):
     """Build ``config_cls`` from ``["--key", "value", "--other=value", ...]``."""
     hints = typing.get_type_hints(config_cls)
     valid = [f.name for f in dataclasses.fields(config_cls)]
+    nan_ok = {f.name for f in dataclasses.fields(config_cls) if f.metadata.get("allow_nan")}
     overrides: dict[str, Any] = {}
     i = 0
     while i < len(args):
@@ -230,7 +237,7 @@ def config_from_args(config_cls: type, args: list[str]):
                 raise ConfigError(f"--{key} needs a value")
             i += 1
             value = args[i]
-        overrides[key] = _parse_value(key, value, hints[key])
+        overrides[key] = _parse_value(key, value, hints[key], key in nan_ok)
         i += 1
         # ``--policy sac PATH``: a config may name a companion key that takes the bare
         # token after the value (``companions = {"policy": "policy_path"}``).

@@ -50,7 +50,9 @@ class QubeChapter4Config:
     sac: str = option("", "a stored SAC policy directory (empty: train one)")
     sac_steps: int = option(150_000, "SAC environment steps when training")
     sac_alpha_lr: float = option(3e-4, "SAC entropy-temperature step size (Qube-100: brax's)")
-    sac_target_entropy: float = option(float("nan"), "SAC entropy target (nan: brax's -0.5)")
+    sac_target_entropy: float = option(
+        float("nan"), "SAC entropy target (nan: brax's -0.5)", allow_nan=True
+    )
     data_rollouts: int = option(100, "dynamics training roll-outs (thesis: 100)")
     p_sac: float = option(0.5, "per-step probability of the stochastic SAC action")
     noise_std: float = option(1.5, "std of the white-noise action (V), clipped to the bound")

@@ -54,7 +54,9 @@ class _SACSettings:
         3e-4, "Adam step size of log(alpha) (brax: 3e-4; thesis Qube-500: 5e-5)"
     )
     target_entropy: float = option(
-        float("nan"), "entropy target (nan: brax's -0.5 * action size; thesis/SB3: -1)"
+        float("nan"),
+        "entropy target (nan: brax's -0.5 * action size; thesis/SB3: -1)",
+        allow_nan=True,
     )
 
     def sac_config(self):
@@ -118,7 +120,9 @@ class QubeSACConfig(_SACSettings):
         5e-5, "Adam step size of log(alpha) (thesis Qube-500: 5e-5; brax: 3e-4)"
     )
     target_entropy: float = option(
-        -1.0, "entropy target (thesis/mushroom-rl: -action size = -1; nan: brax's -0.5)"
+        -1.0,
+        "entropy target (thesis/mushroom-rl: -action size = -1; nan: brax's -0.5)",
+        allow_nan=True,
     )
     reward: Literal["modified", "original"] = option(
         "modified", "reward: the thesis's modified one (Appendix C.1) or quanser's"

@@ -261,3 +261,14 @@ def test_problem_bounds_under_jit_are_not_checked_but_accepted():
         return high
 
     assert float(build(jnp.float32(2.0))) == 2.0
+
+
+def test_nan_is_taken_only_where_a_key_allows_it():
+    """``--target_entropy nan`` (brax's default, as the qube-sac docs say) parses to NaN; a
+    NaN rate is refused with the key named."""
+    from experiments.core import ConfigError, config_from_args
+    from experiments.sac_experiments import QubeSACConfig
+
+    assert np.isnan(config_from_args(QubeSACConfig, ["--target_entropy", "nan"]).target_entropy)
+    with pytest.raises(ConfigError, match="--learning_rate: must be finite"):
+        config_from_args(QubeSACConfig, ["--learning_rate", "nan"])

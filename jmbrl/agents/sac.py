@@ -145,33 +145,39 @@ class SACConfig:
             "num_eval_envs",
         ):
             if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
+                raise ValueError(f"SACConfig.{key} must be >= 1, got {getattr(self, key)}")
         if self.episode_length < 0:
-            raise ValueError(f"--episode_length must be >= 0, got {self.episode_length}")
+            raise ValueError(f"SACConfig.episode_length must be >= 0, got {self.episode_length}")
         if self.num_evals < 2:
-            raise ValueError(f"--num_evals must be >= 2 (initial + final), got {self.num_evals}")
+            raise ValueError(
+                f"SACConfig.num_evals must be >= 2 (initial + final), got {self.num_evals}"
+            )
         if not 0 <= self.min_replay_size < self.num_timesteps:
             raise ValueError(
-                f"--min_replay_size must be in [0, num_timesteps), got {self.min_replay_size} "
-                f"with num_timesteps {self.num_timesteps} (no training would happen)"
+                "SACConfig.min_replay_size must be in [0, num_timesteps), got "
+                f"{self.min_replay_size} with num_timesteps {self.num_timesteps} (no training "
+                "would happen)"
             )
         if not self.hidden_layer_sizes or min(self.hidden_layer_sizes) < 1:
             raise ValueError(
-                f"--hidden_layer_sizes must be positive, got {self.hidden_layer_sizes}"
+                f"SACConfig.hidden_layer_sizes must be positive, got {self.hidden_layer_sizes}"
             )
         for key in ("learning_rate", "tau", "discounting", "reward_scaling"):
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"--{key} must be finite and > 0, got {value}")
+                raise ValueError(f"SACConfig.{key} must be finite and > 0, got {value}")
         if not (math.isfinite(self.alpha_learning_rate) and self.alpha_learning_rate >= 0):
             raise ValueError(
-                f"--alpha_learning_rate must be finite and >= 0, got {self.alpha_learning_rate}"
+                "SACConfig.alpha_learning_rate must be finite and >= 0, got "
+                f"{self.alpha_learning_rate}"
             )
         if math.isinf(self.target_entropy):
-            raise ValueError(f"--target_entropy must be finite or nan, got {self.target_entropy}")
+            raise ValueError(
+                f"SACConfig.target_entropy must be finite or nan, got {self.target_entropy}"
+            )
         if self.tau > 1 or self.discounting > 1:
             raise ValueError(
-                f"--tau and --discounting must be <= 1, got {self.tau}, {self.discounting}"
+                f"SACConfig.tau and discounting must be <= 1, got {self.tau}, {self.discounting}"
             )
 
 
