@@ -51,10 +51,15 @@ class MBRLConfig:
     dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
     warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
     plan_margin: int = option(40, "steps I2C plans past the episode")
+    reference: bool = option(
+        True,
+        "also plan on the true dynamics from the same states, for comparison (a real "
+        "system has none: false)",
+    )
     resume: str = option("", "continue the killed run in this directory")
 
     #: options a resumed run may change (the others must match the killed run's)
-    RESUME_FREE = ("resume", "iterations", "budget")
+    RESUME_FREE = ("resume", "iterations", "budget", "reference")
     POSITIVE_INTS = (
         "explore_episodes",
         "explore_horizon",
@@ -240,13 +245,15 @@ def _learning_curve(history: list, task: Task):
     steps = [h["env_steps"] for h in history]
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     ax.plot(steps, [h[f"eval_{label}"] for h in history], "o-", label=f"mean evaluation {label}")
-    ax.plot(
-        steps,
-        [h[f"true_dynamics_{label}"] for h in history],
-        "k--",
-        lw=0.8,
-        label="I2C on the true dynamics",
-    )
+    reference = [h.get(f"true_dynamics_{label}") for h in history]
+    if any(r is not None for r in reference):  # --reference false: none
+        ax.plot(
+            steps,
+            [np.nan if r is None else r for r in reference],
+            "k--",
+            lw=0.8,
+            label="I2C on the true dynamics",
+        )
     for h in history:
         ax.annotate(
             f"{h['n_success']}/{len(h['eval_returns'])}",
@@ -335,11 +342,14 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
         start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
         buffer = buffer.add(jax.tree.map(jnp.asarray, _as_transitions(data)))
 
-    # the reference: the same I2C on the true dynamics from the same states (not data)
-    reference = jax.jit(make_i2c(task.problem, i2c))(x0)
-    ref_eval = evaluate(env, PerState.controllers(reference.controller), x0, horizon=episode)
-    ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
-    ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
+    # the reference: the same I2C on the true dynamics from the same states (not data);
+    # None with --reference false
+    ref_score = None
+    if config.reference:
+        reference = jax.jit(make_i2c(task.problem, i2c))(x0)
+        ref_eval = evaluate(env, PerState.controllers(reference.controller), x0, horizon=episode)
+        ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
+        ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
     if config.resume:
         ctx.log(f"resumed {config.resume} after iteration {start} ({len(data[0])} transitions)")
     else:

@@ -30,6 +30,10 @@ from jmbrl.loop.mpc import make_receding_horizon, shift_controller
 TINY = ["--explore_episodes", "20", "--explore_horizon", "20", "--episodes", "2"]
 TINY += ["--initial_states", "2", "--epochs", "3", "--layers", "1", "--hidden", "16"]
 TINY += ["--num_features", "16", "--budget", "1200", "--solved_cost", "1"]
+# a few I2C iterations, no plan margin and no true-dynamics reference plan: these runs check
+# the accounting and the resume, not convergence (the first run keeps the reference on)
+TINY += ["--max_iterations", "3", "--plan_margin", "0"]
+NO_REF = ["--reference", "false"]
 
 
 def _metrics(path):
@@ -44,6 +48,7 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
     assert main(["mbrl-pendulum", *TINY, "--iterations", "2", "--quiet", "--out", str(full)]) == 0
     got = _metrics(full)
     assert got["env_steps"] == [400 + 400, 400 + 800]  # exploration + 2 episodes x 200 each
+    assert isinstance(got["true_dynamics_cost"], float)  # the reference plan ran
     assert got["solved"] is False and got["solved_at_env_steps"] is None  # cost bar of 1
     assert len(got["eval_cost"]) == 2 and len(got["history"][0]["eval_costs"]) == 2
     for name in ("learning_curve.png", "model_vs_env.png", "state.npz"):
@@ -57,7 +62,8 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
     )
     # kill a run as soon as its first iteration is saved, then resume it
     killed = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "experiments.run", "mbrl-pendulum", *TINY, "--iterations", "2"]
+    cmd = [sys.executable, "-m", "experiments.run", "mbrl-pendulum", *TINY, *NO_REF]
+    cmd += ["--iterations", "2"]
     env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}  # compiled, as here
     proc = subprocess.Popen([*cmd, "--quiet", "--out", str(killed)], env=env)
     try:
@@ -70,13 +76,14 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
         proc.wait()
     assert not (killed / "metrics.json").exists() or proc.returncode == 0
     resumed = tmp_path / "resumed"
-    args = ["mbrl-pendulum", *TINY, "--iterations", "2", "--resume", str(killed)]
+    args = ["mbrl-pendulum", *TINY, *NO_REF, "--iterations", "2", "--resume", str(killed)]
     assert main([*args, "--quiet", "--out", str(resumed)]) == 0
     again = _metrics(resumed)
+    assert again["true_dynamics_cost"] is None  # --reference false, free on a resume
     assert again["env_steps"] == got["env_steps"]
     np.testing.assert_allclose(again["eval_cost"], got["eval_cost"], rtol=1e-6)
     # a run stopped at an iteration boundary (its limit of 1) and resumed with a limit of 2
-    args = ["mbrl-pendulum", *TINY, "--quiet"]
+    args = ["mbrl-pendulum", *TINY, *NO_REF, "--quiet"]
     assert main([*args, "--iterations", "1", "--out", str(tmp_path / "one")]) == 0
     resumed = ["--iterations", "2", "--resume", str(tmp_path / "one")]
     assert main([*args, *resumed, "--out", str(tmp_path / "two")]) == 0
@@ -142,7 +149,7 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     out = tmp_path / "qube"
     tiny = ["--explore_episodes", "2", "--explore_horizon", "50", "--episodes", "1"]
     tiny += ["--initial_states", "2", "--epochs", "2", "--layers", "1", "--hidden", "16"]
-    tiny += ["--num_features", "16", "--max_iterations", "2", "--budget", "1400"]
+    tiny += ["--num_features", "16", "--max_iterations", "2", "--budget", "1400", *NO_REF]
     assert main(["mbrl-qube", *tiny, "--iterations", "2", "--quiet", "--out", str(out)]) == 0
     got = _metrics(out)
     hist = got["history"]
