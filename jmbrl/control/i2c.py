@@ -340,10 +340,9 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
     per-state matrices are tiny (2x2, 3x3, 27 Gauss-Hermite nodes): vmapping the unbatched
     passes (batch axis first) left XLA's CPU fusions with minor axes of size 2-27 and batched
     LAPACK calls on 2x2/3x3 matrices; with the batch minor, every small-matrix entry is a
-    contiguous vector over the states (see :mod:`jmbrl.inference.linalg`). Measured on the
-    thesis pendulum (``benchmarks/bench_i2c.py``, 2 shared CPU cores), with the kernels of
-    :mod:`jmbrl.inference` below: N = 1000 657 -> 126 ms per I2C iteration, N = 10 10.0 ->
-    4.3 ms; compile time unchanged (3.1 s).
+    contiguous vector over the states (see :mod:`jmbrl.inference.linalg`). It made I2C
+    several times faster per iteration at N = 1000 and about twice at N = 10, at the same
+    compile time (``benchmarks/bench_i2c.py``; the figures are in BENCHMARKS.md).
     """
     config = I2CConfig() if config is None else config
     n = problem.state_dim

@@ -199,7 +199,7 @@ class BatchLastEnv(Env):
 
     Why: ``vmap`` of a single-env step computes on ``[B, n]`` arrays, whose tiny minor axis XLA's
     CPU backend vectorises poorly; ``[n, B]`` makes every state component a contiguous vector
-    (about 1.5x faster pendulum roll-outs at batch 1024, BENCHMARKS.md). Results equal the
+    (faster batched pendulum roll-outs; the figures are in BENCHMARKS.md). Results equal the
     vmapped env's (tested). Use ``vmap`` (or brax's ``VmapWrapper``) for brax's trainers, which
     expect the batch first.
     """

@@ -151,7 +151,8 @@ def observe(params: PendulumParams, x: jax.Array) -> jax.Array:
 
     In float32 the sine and cosine come from :func:`jmbrl.utils.fastmath.sincos` (one fused
     range reduction, under one ulp from the exact values): the observation is the only trig
-    of the env's step, and this makes batched roll-outs about 2x faster (BENCHMARKS.md).
+    of the env's step, and the fused one makes batched roll-outs markedly faster
+    (BENCHMARKS.md).
     """
     del params
     sin_theta, cos_theta = sincos(x[0])
@@ -213,7 +214,7 @@ class PendulumEnv(FunctionalEnv):
     def step(self, state, action):
         """One step; for the thesis variant the cos/sin of the pre-step angle are read from
         ``state.obs`` (``observe`` put them there) instead of being recomputed, which makes
-        roll-outs about 1.3x faster on CPU (BENCHMARKS.md). The result is the same as the
+        roll-outs faster on CPU (BENCHMARKS.md). The result is the same as the
         generic step of the pure functions (tested); the gym variant uses the generic step.
         """
         return self.step_unchecked(state, check_action_shape(action, self.action_size))
@@ -240,7 +241,7 @@ class PendulumEnv(FunctionalEnv):
 
     def dynamics_and_command(self, params, x, u):
         # The barrier stops XLA from fusing (and so recomputing sin(theta)) the step into both
-        # the next state and the observation; measured 1.6x faster roll-outs on CPU.
+        # the next state and the observation (faster roll-outs on CPU: BENCHMARKS.md).
         x_next = jax.lax.optimization_barrier(dynamics(params, x, u))
         return x_next, jnp.clip(u, -params.max_torque, params.max_torque)
 

@@ -8,7 +8,7 @@ unbatched and ``vmap``-able over keys and initial states::
 
 For large batches, ``initial=False`` (no ``x_0`` prepended) with ``out_axes=1`` keeps the
 scan's own time-major ``[T, B, ...]`` layout, so XLA copies no trajectory after the loop
-(1.4-1.6x faster on CPU, see BENCHMARKS.md)::
+(faster on CPU, see BENCHMARKS.md)::
 
     fast = jax.vmap(lambda k: rollout(env, policy, k, 200, initial=False), out_axes=1)
 

@@ -219,8 +219,8 @@ def psd_solve(a: jax.Array, b: jax.Array, jitter: tuple[float, ...] = DEFAULT_JI
 #
 # Everything above is unbatched and meant to be ``vmap``-ed, which puts the batch axis first:
 # ``[N, n, n]``. For I2C's 2x2/3x3 covariances that layout is slow on CPU: batched LAPACK
-# calls and fusions over tiny minor axes ran at ~10 ns per element (profile of the N = 1000
-# filter). Here the batch axes are *last* (``[n, n, *B]``, ``[n, *B]``), so each entry of a
+# calls and fusions over tiny minor axes were most of the N = 1000 filter's time in a
+# profile. Here the batch axes are *last* (``[n, n, *B]``, ``[n, *B]``), so each entry of a
 # small matrix is a contiguous ``[*B]`` vector and the closed-form (unrolled) factorisation
 # and solves below are plain vectorised elementwise code. Not exported: helpers for the
 # batched passes (``jmbrl.control.i2c``); they never raise (a failed factorisation is

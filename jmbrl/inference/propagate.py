@@ -255,8 +255,7 @@ def map_bl(f: Callable, x: jax.Array):
 
 #: Below this many node values per call, :func:`map_points_bl` skips its conditional: its two
 #: compiled copies of ``f`` cost more compile time than the duplicated evaluations cost at run
-#: time on small batches (I2C pendulum, N = 10: with the conditional 2.5-3.7 instead of 4.3 ms
-#: per iteration, but 4.2-4.6 instead of 2.75 s to compile).
+#: time on small batches (measured on the I2C pendulum at N = 10; BENCHMARKS.md).
 MIN_ELEMENTS_COMPUTED_ONCE = 4096
 
 
@@ -268,8 +267,8 @@ def map_points_bl(f: Callable, points: jax.Array):
     elementwise producer into *every* consumer fusion (and removes
     ``lax.optimization_barrier`` before fusion), so the cost at the nodes, read by the
     nudge's five reductions, was evaluated five times; a conditional's outputs are
-    materialised once. With ``cos`` at ~6 ns per element on CPU that was most of the
-    N = 1000 pendulum filter (micro-benchmark of the nudge: 1.7 ms -> 0.4 ms).
+    materialised once. With XLA's CPU ``cos`` that was most of the N = 1000 pendulum
+    filter's time (a micro-benchmark of the nudge; BENCHMARKS.md).
     """
 
     def at_nodes(x):
@@ -307,7 +306,7 @@ def sigma_points_bl(
     xi = as_dtype(nodes.xi, dtype)
     # points[p, i] = mean[i] + sum_k xi[p, k] L[i, k], the sum over k unrolled: one
     # elementwise fusion (a reduce over k could not fuse with the add of the mean, so the
-    # [p, n, *B] nodes were written twice; I2C at N = 1000: 150 -> 132 ms per iteration)
+    # [p, n, *B] nodes were written twice, a measurable share of I2C at N = 1000)
     unit = (1,) * (gaussian.mean.ndim - 1)
     points = jnp.asarray(gaussian.mean, dtype)[None]
     for k in range(n):

@@ -76,7 +76,7 @@ def predict(post: BLRPosterior, phi: jax.Array) -> tuple[jax.Array, jax.Array]:
     Written for any leading batch shape (not ``vmap``-ed over points): the batch becomes one
     ``[B, D] @ [D, D]`` product whose rows are squared and summed, where ``vmap`` of the
     one-point form left XLA a ``[D, B]`` layout and an extra transpose and reduction pass
-    (the head took 35 of 65 ms for 14 000 points, against 13 ms now; BENCHMARKS.md).
+    (the head was then about half of a 14 000-point prediction; BENCHMARKS.md).
     """
     mean = phi @ post.mean
     lphi = phi @ post.chol

@@ -178,7 +178,7 @@ class RandomFourierFeatures(nn.Module):
             "log_amplitude", nn.initializers.constant(jnp.log(self.init_amplitude)), ()
         )
         proj = h @ omega / jnp.exp(log_lengthscale) + phase
-        # fused float32 cosine (exact jnp.cos in float64): XLA's own costs ~6 ns an element,
-        # a fifth of a training step at the thesis sizes (jmbrl.utils.fastmath)
+        # fused float32 cosine (exact jnp.cos in float64): XLA's own, and its derivative,
+        # were a large share of a training step at the thesis sizes (jmbrl.utils.fastmath)
         cos_proj = sincos(proj)[1]
         return jnp.exp(log_amplitude) * jnp.sqrt(2.0 / self.num_features) * cos_proj

@@ -1,12 +1,12 @@
 """A fused float32 ``sincos`` for the environments' hot paths.
 
-Why by hand: XLA's CPU ``sin`` and ``cos`` each do their own range reduction and cost about
-6 ns per float32 element on the development machine (BENCHMARKS.md), which is most of a
-batched pendulum step; jax, numpy-on-jax and the other chosen libraries offer no fused or
-fast variant. This one reduces once (Cody-Waite, three-part pi/2) and evaluates the Cephes
-``sinf``/``cosf`` minimax polynomials on ``[-pi/4, pi/4]``, about 10x faster under jit, with
-an absolute error below 1.1e-7 (under one float32 ulp of 1) for ``|x| <= 1e4`` (1600 turns;
-tested against float64 numpy, jitted and eager). Beyond that the products ``q * C1`` and
+Why by hand: XLA's CPU ``sin`` and ``cos`` each do their own range reduction and are slow
+per float32 element (BENCHMARKS.md), which is most of a batched pendulum step; jax,
+numpy-on-jax and the other chosen libraries offer no fused or fast variant. This one reduces
+once (Cody-Waite, three-part pi/2) and evaluates the Cephes ``sinf``/``cosf`` minimax
+polynomials on ``[-pi/4, pi/4]``, several times faster under jit, with an absolute error
+below 1.1e-7 (under one float32 ulp of 1) for ``|x| <= 1e4`` (1600 turns; tested against
+float64 numpy, jitted and eager). Beyond that the products ``q * C1`` and
 ``q * C2`` of the reduction are no longer exact in float32 and the error grows (about 1e-6
 at ``|x| = 1e5`` and 1e-2 at ``1e6`` when XLA does not fuse them into multiply-adds), far
 outside any angle a pendulum episode reaches. Other dtypes (float64
@@ -14,8 +14,8 @@ under x64) use ``jnp.sin``/``jnp.cos``, so float64 references stay exact.
 
 Derivatives come from a ``custom_jvp`` rule, ``d sin = cos dx`` and ``d cos = -sin dx``, with
 the values the forward pass already computed, instead of autodiff through the reduction and
-the polynomials: exact to the same 1.1e-7, and it took an SNGP training epoch at the thesis
-sizes (whose random Fourier features are cosines) from about 180 to 150 ms (BENCHMARKS.md).
+the polynomials: exact to the same 1.1e-7, and it made an SNGP training epoch at the thesis
+sizes (whose random Fourier features are cosines) markedly faster (BENCHMARKS.md).
 """
 
 from __future__ import annotations

@@ -4,10 +4,9 @@ A batched roll-out returns fresh output buffers on every call (a pendulum roll-o
 environments x 200 steps returns 6.5 MB). glibc's ``malloc`` can serve blocks of that size
 with ``mmap`` and give them back to the kernel with ``munmap`` when JAX frees them (whether it
 does depends on an adaptive threshold, so on what the process allocated before); then the
-next call writes into pages the kernel must map and zero again: about 1600 minor page
-faults, i.e. about 2 ms, per call on the development machine, which is more than the
-roll-out itself (BENCHMARKS.md). :func:`retain_freed_memory` asks glibc to keep such blocks
-in the heap for reuse instead.
+next call writes into pages the kernel must map and zero again: thousands of minor page
+faults per call, which took longer than the roll-out itself (BENCHMARKS.md).
+:func:`retain_freed_memory` asks glibc to keep such blocks in the heap for reuse instead.
 
 Why by hand: neither JAX (its CPU client allocates with the system ``malloc``) nor the other
 chosen libraries expose the allocator; glibc's own knob is ``mallopt``, reached here with
