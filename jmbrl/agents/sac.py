@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax as _optax
 
-from jmbrl.utils.io import atomic_write_bytes, atomic_write_json
+from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
 
 with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
     from brax.envs.base import Env, State, Wrapper
@@ -460,12 +460,6 @@ def _brax_train_call(env: Env, config: SACConfig, episode_length: int, progress_
 PARAMS_SHA256_KEY = "params_sha256"
 
 
-def _sha256(data: bytes) -> str:
-    import hashlib
-
-    return hashlib.sha256(data).hexdigest()
-
-
 def save_policy(
     path: str | os.PathLike,
     params: Params,
@@ -496,7 +490,7 @@ def save_policy(
         "config": dataclasses.asdict(config),
         "param_shapes": {k: list(v.shape) for k, v in _flat_shapes(params[1]).items()},
         "extra": extra or {},
-        PARAMS_SHA256_KEY: _sha256(payload),
+        PARAMS_SHA256_KEY: sha256_hex(payload),
     }
     atomic_write_bytes(path / PARAMS_FILE, payload)
     atomic_write_json(path / SPEC_FILE, spec)  # last: a complete spec means complete params
@@ -507,15 +501,7 @@ def _checksum_problem(data: bytes, spec: dict) -> str:
     """Why ``data`` (the params file's bytes) fails the spec's checksum; ``""`` if it does not
     (or the spec, of an older checkpoint, records none)."""
     recorded = spec.get(PARAMS_SHA256_KEY)
-    if recorded is None:
-        return ""
-    actual = _sha256(data)
-    if actual == recorded:
-        return ""
-    return (
-        f"is corrupt or was modified after it was written (SHA-256 checksum mismatch: "
-        f"{SPEC_FILE} records {recorded}, the file hashes to {actual})"
-    )
+    return "" if recorded is None else checksum_mismatch(data, recorded, SPEC_FILE)
 
 
 def _flat_shapes(tree) -> dict[str, np.ndarray]:

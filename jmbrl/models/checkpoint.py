@@ -23,7 +23,6 @@ still load, unverified: there is nothing to check them against.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -36,7 +35,7 @@ import numpy as np
 
 from jmbrl.models.sngp import SNGP, MLPRegressor, NeuralLinear
 from jmbrl.models.transforms import Whitening
-from jmbrl.utils.io import atomic_write_bytes, atomic_write_json
+from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
 
 __all__ = ["load", "load_kind", "read_info", "save"]
 
@@ -103,10 +102,6 @@ def save(
     return path
 
 
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
 def _envelope(payload: bytes) -> bytes:
     """``payload`` wrapped with its SHA-256.
 
@@ -117,7 +112,7 @@ def _envelope(payload: bytes) -> bytes:
     serialised payload bytes, not re-serialised arrays, needs no canonical encoding.
     """
     return flax.serialization.msgpack_serialize(
-        {"format": _ENVELOPE_FORMAT, "sha256": _sha256(payload), "payload": payload}
+        {"format": _ENVELOPE_FORMAT, "sha256": sha256_hex(payload), "payload": payload}
     )
 
 
@@ -153,12 +148,9 @@ def _payload(file: Path, data: bytes) -> Any:
             f"{file} is not a jmbrl model checkpoint or is corrupt (keys {sorted(outer)}; "
             f"expected format {_ENVELOPE_FORMAT!r} with sha256 and payload)"
         )
-    actual = _sha256(payload)
-    if actual != recorded:
-        raise ValueError(
-            f"{file} is corrupt or was modified after it was written (SHA-256 checksum "
-            f"mismatch: recorded {recorded}, the payload hashes to {actual})"
-        )
+    mismatch = checksum_mismatch(payload, recorded, "its envelope")
+    if mismatch:
+        raise ValueError(f"{file} {mismatch}")
     return _unpack(file, payload, "payload")
 
 

@@ -15,6 +15,7 @@ removed by the next write of the same ``name`` once it is older than
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -31,9 +32,11 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "checksum_mismatch",
     "current_umask",
     "remove_stale_temporaries",
     "save_figure",
+    "sha256_hex",
     "to_jsonable",
 ]
 
@@ -46,6 +49,23 @@ STALE_TMP_SECONDS = 60.0
 # mkstemp's random part: lowercase letters, digits and "_" (no dot, so ``.a.`` does not match
 # the temporaries of a target named ``a.b``, whose names are ``.a.b.<random>.tmp``).
 _TMP_RANDOM = "[a-z0-9_]+"
+
+
+def sha256_hex(data: bytes) -> str:
+    """The SHA-256 of ``data`` as hex: the checksum both checkpoint formats record."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def checksum_mismatch(data: bytes, recorded: str, where: str) -> str:
+    """``""`` if ``data`` hashes to ``recorded``; else why not, as a phrase that follows a file
+    name ("is corrupt or was modified ... (SHA-256 checksum mismatch: <where> records ...)")."""
+    actual = sha256_hex(data)
+    if actual == recorded:
+        return ""
+    return (
+        f"is corrupt or was modified after it was written (SHA-256 checksum mismatch: {where} "
+        f"records {recorded}, the file hashes to {actual})"
+    )
 
 
 def current_umask() -> int:
