@@ -60,35 +60,14 @@ class MBRLConfig:
 
     #: options a resumed run may change (the others must match the killed run's)
     RESUME_FREE = ("resume", "iterations", "budget", "reference")
-    POSITIVE_INTS = (
-        "explore_episodes",
-        "explore_horizon",
-        "episodes",
-        "iterations",
-        "budget",
-        "initial_states",
-        "layers",
-        "hidden",
-        "num_features",
-        "epochs",
-        "batch_size",
-        "max_iterations",
-    )
-    POSITIVE_FLOATS = ("noise_std", "learning_rate", "alpha", "dynamics_jitter")
+    #: keys that must be > 0 beyond the shared value table of experiments/core.py (which
+    #: already checks sizes, rates, alpha, dither_std, plan_margin and noise_correlation)
+    POSITIVE_FLOATS = ("noise_std", "dynamics_jitter")
 
     def validate(self) -> None:
-        for key in self.POSITIVE_INTS:
-            if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
         for key in self.POSITIVE_FLOATS:
             if not getattr(self, key) > 0:  # also NaN
                 raise ValueError(f"--{key} must be > 0, got {getattr(self, key)}")
-        if not self.dither_std >= 0:
-            raise ValueError(f"--dither_std must be >= 0, got {self.dither_std}")
-        if self.plan_margin < 0:
-            raise ValueError(f"--plan_margin must be >= 0, got {self.plan_margin}")
-        if not 0 <= self.noise_correlation < 1:
-            raise ValueError(f"--noise_correlation must be in [0, 1), got {self.noise_correlation}")
         if self.explore_episodes * self.explore_horizon > self.budget:
             raise ValueError(
                 "the exploration alone (--explore_episodes x --explore_horizon = "

@@ -83,9 +83,7 @@ class MBRLQubeConfig(MBRLConfig):
     POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "solved_return")
 
     def validate(self) -> None:
-        super().validate()
-        if not self.barrier >= 0:
-            raise ValueError(f"--barrier must be >= 0, got {self.barrier}")
+        super().validate()  # --barrier >= 0 is in the shared value table
         if not 0 <= self.barrier_from < 2:
             raise ValueError(f"--barrier_from must be in [0, 2) rad, got {self.barrier_from}")
 
