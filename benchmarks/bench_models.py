@@ -75,11 +75,7 @@ def _time(fn, *args, reps: int) -> tuple[float, float, list[float]]:
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(*args))  # warm-up
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
+    times = _timed_reps(compiled, args, reps)
     return compile_s, statistics.median(times), times
 
 

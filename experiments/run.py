@@ -56,6 +56,15 @@ def _raise_interrupted(signum, frame):
     raise Interrupted(signum)
 
 
+def _where(err: BaseException) -> str:
+    """``file:line in function`` of the innermost frame of ``err``'s traceback."""
+    frames = traceback.extract_tb(err.__traceback__)
+    if not frames:
+        return ""
+    f = frames[-1]
+    return f"{f.filename}:{f.lineno} in {f.name}"
+
+
 def _mark_failed(ctx: RunContext, err: BaseException, started: float) -> None:
     """Write ``failed.json``: a directory without ``metrics.json`` is not a result."""
     ctx.write_json(
@@ -66,9 +75,7 @@ def _mark_failed(ctx: RunContext, err: BaseException, started: float) -> None:
             "interrupted": isinstance(err, Interrupted),
             "wall_s": time.perf_counter() - started,
             "failed_at": _dt.datetime.now().isoformat(timespec="seconds"),
-            "where": traceback.format_exception(err)[-2].strip()[:400]
-            if err.__traceback__ is not None
-            else "",
+            "where": _where(err),
         },
     )
 
