@@ -1,8 +1,9 @@
-"""The SAC expert: a thin wrapper around brax's SAC trainer for the jmbrl environments.
+"""The SAC expert: brax's SAC algorithm for the jmbrl environments.
 
-``brax.training.agents.sac.train.train`` does the work (jax 0.9.2, see
-``docs/dependencies.md`` §8); this module adds what the project needs around
-it::
+Training runs in :mod:`jmbrl.agents.sac_train`, a loop around brax's networks, losses,
+replay buffer and acting (jax 0.9.2 and brax 0.14.2, see ``docs/dependencies.md`` §8). It
+follows brax's ``sac.train`` key for key, and its whole state can be saved and resumed. This
+module adds what the project needs around it::
 
     env = jmbrl.envs.make("Pendulum-v0")
     make_policy, params, metrics = train_sac(env, SACConfig(num_timesteps=20_000))
@@ -25,9 +26,9 @@ it::
   ``policy.json`` also records the SHA-256 of ``params.msgpack`` (``params_sha256``), checked
   on load; a spec without it (older checkpoints) loads unverified.
 
-What brax's trainer cannot do that the thesis (mushroom-rl) did, and whether it matters:
+How this SAC differs from the thesis's (mushroom-rl), and whether it matters:
 
-* The entropy-temperature optimiser is fixed inside brax: Adam with learning rate 3e-4 and
+* brax's defaults of the entropy temperature: Adam with learning rate 3e-4 and
   initial ``alpha = 1`` (the thesis used ``lr_alpha = 5e-5`` on Qube-500, 3e-4 on the
   committed Qube-100 agent), and the target entropy is ``-0.5 * action_size`` (mushroom-rl
   and SB3: ``-action_size``). On the pendulum and on Qube-100 the brax defaults solve the
@@ -35,11 +36,8 @@ What brax's trainer cannot do that the thesis (mushroom-rl) did, and whether it 
   not swing up in 480 000 steps, while the thesis's ``5e-5`` and ``-1`` swing up and hold in
   10/10 evaluation episodes (``qube-sac``'s defaults). So it matters, and :class:`SACConfig`
   has ``alpha_learning_rate`` and
-  ``target_entropy``: when either differs from brax's value, :func:`train_sac` swaps brax's
-  alpha optimiser and alpha loss for the duration of the call (see :func:`_brax_overrides`;
-  the swap checks that brax's source still builds them the way it patches, so a brax upgrade
-  fails loudly rather than silently training with the defaults). Copying brax's 500-line
-  trainer for two constants would be the worse trade.
+  ``target_entropy`` (brax's trainer builds its alpha optimiser with the fixed 3e-4, one
+  reason for the loop of :mod:`jmbrl.agents.sac_train`).
 * Actor and critics share one learning rate (the thesis used 3e-4 for both: no difference).
 * The replay pre-fill (``min_replay_size``) is collected with the initial, untrained policy,
   as mushroom-rl's ``initial_replay_size``; mushroom's separate ``warmup_transitions`` (no
@@ -52,13 +50,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import io
 import json
 import math
 import os
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -66,7 +62,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax as _optax
 
 from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
 
@@ -74,7 +69,6 @@ with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import
     from brax.envs.base import Env, State, Wrapper
     from brax.training.acme import running_statistics, specs
     from brax.training.agents.sac import networks as sac_networks
-    from brax.training.agents.sac import train as brax_sac
 
 __all__ = [
     "PARAMS_FILE",
@@ -277,17 +271,23 @@ def train_sac(
     config: SACConfig,
     progress: Callable[[int, dict[str, float]], None] | None = None,
     scale: float | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume_from: str | os.PathLike | None = None,
 ) -> tuple[Callable[..., Policy], Params, dict[str, Any]]:
-    """Train SAC on ``env`` with brax's trainer.
+    """Train SAC on ``env`` (:func:`jmbrl.agents.sac_train.train`, brax's algorithm).
 
     Args:
-        env: an unwrapped jmbrl (brax) ``Env``; brax adds the episode, vmap and auto-reset
-            wrappers.
+        env: an unwrapped jmbrl (brax) ``Env``; the episode, vmap and auto-reset wrappers
+            are added.
         config: :class:`SACConfig` (validated here).
         progress: called after every evaluation as ``progress(env_steps, metrics)`` with
             brax's metrics as floats (``eval/episode_reward``, ``training/critic_loss``, ...).
             An exception raised in it stops training and propagates.
         scale: the action bound (default :func:`action_scale`).
+        checkpoint_dir: if given, the whole training state (networks, optimisers, replay
+            buffer, env states, keys) is saved there after every evaluation.
+        resume_from: the ``checkpoint_dir`` of a stopped run with the same config: training
+            continues after its last evaluation and ends as the uninterrupted run would.
 
     Returns:
         ``(make_policy, params, metrics)``: ``make_policy(params, deterministic=True)`` gives
@@ -299,157 +299,28 @@ def train_sac(
     config.validate()
     scale = action_scale(env) if scale is None else float(scale)
     episode_length = config.episode_length or int(env.horizon)
-    history: dict[str, list[float]] = {
-        k: []
-        for k in (
-            "env_steps",
-            "eval_return",
-            "eval_return_std",
-            "critic_loss",
-            "actor_loss",
-            "alpha",
-            "wall_s",
-        )
-    }
     t0 = time.perf_counter()
 
-    def _progress(step, raw_metrics):
-        metrics = {k: float(np.asarray(v)) for k, v in raw_metrics.items()}
-        history["env_steps"].append(int(step))
-        history["eval_return"].append(metrics.get("eval/episode_reward", math.nan))
-        history["eval_return_std"].append(metrics.get("eval/episode_reward_std", math.nan))
-        for key in ("critic_loss", "actor_loss", "alpha"):
-            history[key].append(metrics.get(f"training/{key}", math.nan))
-        history["wall_s"].append(time.perf_counter() - t0)
+    def _progress(step, metrics):
         if progress is not None:
             progress(int(step), metrics)
 
     wrapped = ScaledActionWrapper(env, scale)
-    with warnings.catch_warnings():
-        # brax 0.14.2 calls jax.device_put_replicated, deprecated (not yet removed) in 0.9.2.
-        warnings.filterwarnings(
-            "ignore", "jax.device_put_replicated is deprecated", DeprecationWarning
-        )
-        _, params, final = _brax_train(wrapped, config, episode_length, _progress)
-    metrics: dict[str, Any] = {k: float(np.asarray(v)) for k, v in final.items()}
+    from jmbrl.agents import sac_train
+
+    _, params, final, history = sac_train.train(
+        wrapped,
+        config,
+        episode_length,
+        progress=_progress,
+        checkpoint_dir=checkpoint_dir,
+        resume_from=resume_from,
+    )
+    metrics: dict[str, Any] = dict(final)
     metrics["history"] = history
     metrics["train_s"] = time.perf_counter() - t0
     make = policy_factory(config, env.observation_size, env.action_size, scale)
     return make, params, metrics
-
-
-class _OptaxAlphaShim:
-    """``optax`` as brax's SAC trainer sees it, except that its first ``adam`` call (the
-    alpha optimiser, ``optax.adam(learning_rate=3e-4)``) gets ``alpha_lr``."""
-
-    def __init__(self, alpha_lr: float):
-        self._alpha_lr = alpha_lr
-        self._first = True
-
-    def __getattr__(self, name):
-        return getattr(_optax, name)
-
-    def adam(self, learning_rate, *args, **kwargs):
-        if self._first:
-            self._first = False
-            learning_rate = self._alpha_lr
-        return _optax.adam(learning_rate, *args, **kwargs)
-
-
-class _LossesEntropyShim:
-    """brax's ``sac.losses`` with the alpha loss (Haarnoja et al. 2018, eq. 18) rebuilt for
-    another entropy target; the critic and actor losses are brax's own."""
-
-    def __init__(self, losses_module, target_entropy: float):
-        self._losses = losses_module  # brax's own module (the shim replaces it meanwhile)
-        self._target = float(target_entropy)
-
-    def __getattr__(self, name):
-        return getattr(self._losses, name)
-
-    def make_losses(self, sac_network, reward_scaling, discounting, action_size):
-        _, critic_loss, actor_loss = self._losses.make_losses(
-            sac_network=sac_network,
-            reward_scaling=reward_scaling,
-            discounting=discounting,
-            action_size=action_size,
-        )
-        dist = sac_network.parametric_action_distribution
-        target = self._target
-
-        def alpha_loss(log_alpha, policy_params, normalizer_params, transitions, key):
-            params = sac_network.policy_network.apply(
-                normalizer_params, policy_params, transitions.observation
-            )
-            action = dist.sample_no_postprocessing(params, key)
-            log_prob = dist.log_prob(params, action)
-            return jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(-log_prob - target))
-
-        return alpha_loss, critic_loss, actor_loss
-
-
-@contextlib.contextmanager
-def _brax_overrides(config: SACConfig):
-    """Swap brax's fixed alpha optimiser / entropy target for the config's, if they differ."""
-    patch_lr = config.alpha_learning_rate != BRAX_ALPHA_LR
-    patch_entropy = not math.isnan(config.target_entropy)
-    if not (patch_lr or patch_entropy):
-        yield
-        return
-    import inspect
-
-    source = inspect.getsource(brax_sac.train)
-    alpha_line = source.find("alpha_optimizer = optax.adam(learning_rate=3e-4)")
-    first_adam = source.find("optax.adam(")
-    if (
-        alpha_line < 0
-        or first_adam != alpha_line + len("alpha_optimizer = ")
-        or "sac_losses.make_losses(" not in source
-    ):
-        raise NotImplementedError(
-            "this brax version builds its SAC alpha optimiser or losses differently from "
-            "0.14.2; alpha_learning_rate / target_entropy cannot be applied"
-        )
-    saved = brax_sac.optax, brax_sac.sac_losses
-    try:
-        if patch_lr:
-            brax_sac.optax = _OptaxAlphaShim(config.alpha_learning_rate)
-        if patch_entropy:
-            brax_sac.sac_losses = _LossesEntropyShim(saved[1], config.target_entropy)
-        yield
-    finally:
-        brax_sac.optax, brax_sac.sac_losses = saved
-
-
-def _brax_train(env: Env, config: SACConfig, episode_length: int, progress_fn):
-    with _brax_overrides(config):
-        return _brax_train_call(env, config, episode_length, progress_fn)
-
-
-def _brax_train_call(env: Env, config: SACConfig, episode_length: int, progress_fn):
-    return brax_sac.train(
-        environment=env,
-        num_timesteps=config.num_timesteps,
-        episode_length=episode_length,
-        num_envs=config.num_envs,
-        num_eval_envs=config.num_eval_envs,
-        learning_rate=config.learning_rate,
-        discounting=config.discounting,
-        seed=config.seed,
-        batch_size=config.batch_size,
-        num_evals=config.num_evals,
-        normalize_observations=config.normalize_observations,
-        reward_scaling=config.reward_scaling,
-        tau=config.tau,
-        min_replay_size=config.min_replay_size,
-        max_replay_size=min(config.max_replay_size, config.num_timesteps),
-        grad_updates_per_step=config.grad_updates_per_step,
-        deterministic_eval=config.deterministic_eval,
-        network_factory=functools.partial(
-            sac_networks.make_sac_networks, hidden_layer_sizes=tuple(config.hidden_layer_sizes)
-        ),
-        progress_fn=progress_fn,
-    )
 
 
 # --------------------------------------------------------------------------- checkpoints

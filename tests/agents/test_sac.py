@@ -38,7 +38,7 @@ TINY = SACConfig(
 
 @pytest.fixture(scope="module")
 def trained():
-    """One tiny training run shared by the tests below (jit on: brax's trainer is pmapped)."""
+    """One tiny training run shared by the tests below (jit on: eager SAC steps take seconds each)."""
     env = make("Pendulum-v0")
     calls = []
     with jax.disable_jit(False):
@@ -186,16 +186,11 @@ def test_sac_swings_up_the_thesis_pendulum():
 @pytest.mark.parametrize(
     "overrides", [{"alpha_learning_rate": 0.0}, {"target_entropy": 50.0}], ids=["lr0", "target50"]
 )
-def test_alpha_learning_rate_and_target_entropy_reach_brax(overrides):
+def test_alpha_learning_rate_and_target_entropy_take_effect(overrides):
     """References, by Adam's sign-like steps: with step size 0 log(alpha) never moves, so
     alpha stays exactly 1; with an entropy target far above any tanh-Gaussian's entropy
     the alpha-loss gradient is always negative, so log(alpha) only rises, by at most the step
-    size (3e-4) per update (brax's default target lets it fall below 1 on this problem).
-    brax's own trainer is restored afterwards."""
-    import optax
-
-    from jmbrl.agents import sac as sac_module
-
+    size (3e-4) per update (brax's default target lets it fall below 1 on this problem)."""
     env = make("Pendulum-v0")
     config = dataclasses.replace(TINY, **overrides)
     with jax.disable_jit(False):
@@ -206,5 +201,3 @@ def test_alpha_learning_rate_and_target_entropy_reach_brax(overrides):
     else:
         updates = TINY.num_timesteps - TINY.min_replay_size  # one update per env step
         assert 1.05 < alpha <= np.exp(3e-4 * (updates + 10))
-    assert sac_module.brax_sac.optax is optax
-    assert not isinstance(sac_module.brax_sac.sac_losses, sac_module._LossesEntropyShim)

@@ -1,0 +1,531 @@
+"""The SAC training loop: brax's algorithm and pieces, driven by a state that can be saved.
+
+:func:`jmbrl.agents.sac.train_sac` runs this loop. It is built from brax's own pieces:
+
+* the networks and their tanh-Gaussian policy (``brax.training.agents.sac.networks``);
+* the three losses (``sac.losses``);
+* the gradient step (``gradients.gradient_update_fn``);
+* the replay queue (``replay_buffers.UniformSamplingQueue``);
+* the acting and episode wrappers (``acting``, ``envs.training.wrap``).
+
+It follows brax 0.14.2's ``sac.train`` key for key: the same config trains the same
+parameters (``tests/agents/test_sac_train.py`` compares the two). Why a loop of its own
+instead of calling ``sac.train``:
+
+* **Resume.** Everything the run depends on is one pytree, :class:`Carry`: the networks,
+  their optimisers, the temperature, the observation normaliser, the replay buffer, the
+  training envs' states, the training key and the evaluation key. brax's trainer keeps all of
+  this in the locals of one call; its ``restore_checkpoint_path`` brings back only the
+  policy and the normaliser. Here :func:`train` writes the carry after every evaluation
+  (:func:`save_state`). A run restarted from that state ends bit-identically to one that
+  was never stopped.
+* **The temperature's settings.** brax builds the alpha optimiser inside ``train`` with a
+  fixed step size of 3e-4. Here it is ``optax.adam(config.alpha_learning_rate)``. The entropy
+  target goes through brax's own alpha loss: ``make_losses`` uses ``action_size`` only for
+  its target ``-0.5 * action_size``, so ``action_size = -2 * target`` gives the target.
+  No global of brax is touched.
+
+The loop runs in one process on one device (brax's ``pmap`` over local devices is left out).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import io
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
+
+with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
+    from brax import envs as brax_envs
+    from brax.envs.base import Env, State
+    from brax.training import acting, gradients, replay_buffers
+    from brax.training.acme import running_statistics, specs
+    from brax.training.agents.sac import losses as sac_losses
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.types import Transition
+
+if TYPE_CHECKING:
+    from jmbrl.agents.sac import SACConfig
+
+__all__ = [
+    "STATE_FILE",
+    "STATE_SPEC_FILE",
+    "Carry",
+    "TrainState",
+    "load_state",
+    "save_state",
+    "train",
+]
+
+STATE_FILE = "sac_state.msgpack"
+STATE_SPEC_FILE = "sac_state.json"
+_STATE_FORMAT = "jmbrl-sac-train-state"
+_STATE_VERSION = 1
+_HISTORY_KEYS = (
+    "env_steps",
+    "eval_return",
+    "eval_return_std",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "wall_s",
+)
+
+
+class TrainState(NamedTuple):
+    """The learner: networks, their optimisers, the temperature and the normaliser."""
+
+    policy_params: Any
+    policy_optimizer_state: Any
+    q_params: Any
+    q_optimizer_state: Any
+    target_q_params: Any
+    log_alpha: jax.Array  # [] log of the entropy temperature
+    alpha_optimizer_state: Any
+    normalizer_params: running_statistics.RunningStatisticsState
+    env_steps: jax.Array  # [] int32
+    gradient_steps: jax.Array  # [] int32
+
+
+class Carry(NamedTuple):
+    """Everything a run depends on between two evaluations (saved by :func:`save_state`)."""
+
+    learner: TrainState
+    env_state: State  # the training envs, batch [num_envs]
+    buffer: replay_buffers.ReplayBufferState
+    key: jax.Array  # the training key (brax's ``local_key``)
+    eval_key: jax.Array  # the evaluator's key
+
+
+@dataclasses.dataclass(frozen=True)
+class _Schedule:
+    """How brax's ``sac.train`` splits ``num_timesteps`` (the same arithmetic)."""
+
+    prefill_actor_steps: int
+    epochs: int  # evaluations after the initial one
+    steps_per_epoch: int
+
+    @classmethod
+    def of(cls, config: SACConfig) -> _Schedule:
+        prefill = -(-config.min_replay_size // config.num_envs)
+        epochs = max(config.num_evals - 1, 1)
+        steps = -(-(config.num_timesteps - prefill * config.num_envs) // (epochs * config.num_envs))
+        return cls(prefill, epochs, steps)
+
+
+def _pieces(env: Env, config: SACConfig, episode_length: int):
+    """The wrapped envs, networks, buffer, update functions and the pure epoch programs."""
+    train_env = brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=1)
+    eval_env = brax_envs.training.EvalWrapper(
+        brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=1)
+    )
+    obs_size, action_size = int(train_env.observation_size), int(train_env.action_size)
+    normalize = running_statistics.normalize if config.normalize_observations else (lambda x, y: x)
+    network = sac_networks.make_sac_networks(
+        observation_size=obs_size,
+        action_size=action_size,
+        preprocess_observations_fn=normalize,
+        hidden_layer_sizes=tuple(config.hidden_layer_sizes),
+    )
+    make_policy = sac_networks.make_inference_fn(network)
+    alpha_optimizer = optax.adam(learning_rate=config.alpha_learning_rate)
+    policy_optimizer = optax.adam(learning_rate=config.learning_rate)
+    q_optimizer = optax.adam(learning_rate=config.learning_rate)
+
+    dummy_obs = jnp.zeros((obs_size,))
+    replay_buffer = replay_buffers.UniformSamplingQueue(
+        max_replay_size=min(config.max_replay_size, config.num_timesteps),
+        dummy_data_sample=Transition(
+            observation=dummy_obs,
+            action=jnp.zeros((action_size,)),
+            reward=0.0,
+            discount=0.0,
+            next_observation=dummy_obs,
+            extras={"state_extras": {"truncation": 0.0}, "policy_extras": {}},
+        ),
+        sample_batch_size=config.batch_size * config.grad_updates_per_step,
+    )
+    # brax's alpha loss targets -0.5 * action_size and uses action_size for nothing else
+    # (losses.py); -2 * target hands it another target.
+    target = config.target_entropy
+    entropy_size = action_size if math.isnan(target) else -2.0 * float(target)
+    alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
+        sac_network=network,
+        reward_scaling=config.reward_scaling,
+        discounting=config.discounting,
+        action_size=entropy_size,
+    )
+    alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_optimizer, pmap_axis_name=None)
+    critic_update = gradients.gradient_update_fn(critic_loss, q_optimizer, pmap_axis_name=None)
+    actor_update = gradients.gradient_update_fn(actor_loss, policy_optimizer, pmap_axis_name=None)
+    schedule = _Schedule.of(config)
+    tau = config.tau
+
+    def init(seed: int) -> Carry:
+        # brax: rng -> (rng, randomisation key); rng -> (global, local); local folded with
+        # the process index; global -> (policy, q); local -> (local, buffer, env, eval).
+        rng, _ = jax.random.split(jax.random.PRNGKey(seed))
+        global_key, local_key = jax.random.split(rng)
+        local_key = jax.random.fold_in(local_key, 0)
+        key_policy, key_q = jax.random.split(global_key)
+        log_alpha = jnp.asarray(0.0, dtype=jnp.float32)
+        policy_params = network.policy_network.init(key_policy)
+        q_params = network.q_network.init(key_q)
+        learner = TrainState(
+            policy_params=policy_params,
+            policy_optimizer_state=policy_optimizer.init(policy_params),
+            q_params=q_params,
+            q_optimizer_state=q_optimizer.init(q_params),
+            target_q_params=q_params,
+            log_alpha=log_alpha,
+            alpha_optimizer_state=alpha_optimizer.init(log_alpha),
+            normalizer_params=running_statistics.init_state(
+                specs.Array((obs_size,), jnp.dtype("float32"))
+            ),
+            env_steps=jnp.zeros((), jnp.int32),
+            gradient_steps=jnp.zeros((), jnp.int32),
+        )
+        local_key, rb_key, env_key, eval_key = jax.random.split(local_key, 4)
+        env_state = train_env.reset(jax.random.split(env_key, config.num_envs))
+        buffer = replay_buffer.init(jax.random.split(rb_key, 1)[0])
+        return Carry(learner, env_state, buffer, local_key, eval_key)
+
+    def sgd_step(carry, transitions):
+        s, key = carry
+        key, key_alpha, key_critic, key_actor = jax.random.split(key, 4)
+        a_loss, log_alpha, alpha_opt = alpha_update(
+            s.log_alpha,
+            s.policy_params,
+            s.normalizer_params,
+            transitions,
+            key_alpha,
+            optimizer_state=s.alpha_optimizer_state,
+        )
+        alpha = jnp.exp(s.log_alpha)
+        c_loss, q_params, q_opt = critic_update(
+            s.q_params,
+            s.policy_params,
+            s.normalizer_params,
+            s.target_q_params,
+            alpha,
+            transitions,
+            key_critic,
+            optimizer_state=s.q_optimizer_state,
+        )
+        p_loss, policy_params, policy_opt = actor_update(
+            s.policy_params,
+            s.normalizer_params,
+            s.q_params,
+            alpha,
+            transitions,
+            key_actor,
+            optimizer_state=s.policy_optimizer_state,
+        )
+        target = jax.tree.map(lambda x, y: x * (1 - tau) + y * tau, s.target_q_params, q_params)
+        s = s._replace(
+            policy_params=policy_params,
+            policy_optimizer_state=policy_opt,
+            q_params=q_params,
+            q_optimizer_state=q_opt,
+            target_q_params=target,
+            log_alpha=log_alpha,
+            alpha_optimizer_state=alpha_opt,
+            gradient_steps=s.gradient_steps + 1,
+        )
+        metrics = {
+            "critic_loss": c_loss,
+            "actor_loss": p_loss,
+            "alpha_loss": a_loss,
+            "alpha": jnp.exp(log_alpha),
+        }
+        return (s, key), metrics
+
+    def experience(s: TrainState, env_state, buffer, key):
+        policy = make_policy((s.normalizer_params, s.policy_params))
+        env_state, transitions = acting.actor_step(
+            train_env, env_state, policy, key, extra_fields=("truncation",)
+        )
+        normalizer = running_statistics.update(s.normalizer_params, transitions.observation)
+        s = s._replace(normalizer_params=normalizer, env_steps=s.env_steps + config.num_envs)
+        return s, env_state, replay_buffer.insert(buffer, transitions)
+
+    def prefill(carry: Carry) -> Carry:
+        prefill_key, local_key = jax.random.split(carry.key)
+
+        def step(c, _):
+            s, env_state, buffer, key = c
+            key, next_key = jax.random.split(key)
+            s, env_state, buffer = experience(s, env_state, buffer, key)
+            return (s, env_state, buffer, next_key), None
+
+        start = (carry.learner, carry.env_state, carry.buffer, jax.random.split(prefill_key, 1)[0])
+        (s, env_state, buffer, _), _ = jax.lax.scan(
+            step, start, None, length=schedule.prefill_actor_steps
+        )
+        return carry._replace(learner=s, env_state=env_state, buffer=buffer, key=local_key)
+
+    def training_step(s, env_state, buffer, key):
+        experience_key, training_key = jax.random.split(key)
+        s, env_state, buffer = experience(s, env_state, buffer, experience_key)
+        buffer, transitions = replay_buffer.sample(buffer)
+        transitions = jax.tree.map(
+            lambda x: x.reshape((config.grad_updates_per_step, -1) + x.shape[1:]), transitions
+        )
+        (s, _), metrics = jax.lax.scan(sgd_step, (s, training_key), transitions)
+        metrics["buffer_current_size"] = replay_buffer.size(buffer)
+        return s, env_state, buffer, metrics
+
+    def epoch(carry: Carry) -> tuple[Carry, dict[str, jax.Array]]:
+        epoch_key, local_key = jax.random.split(carry.key)
+
+        def step(c, _):
+            s, env_state, buffer, key = c
+            key, next_key = jax.random.split(key)
+            s, env_state, buffer, metrics = training_step(s, env_state, buffer, key)
+            return (s, env_state, buffer, next_key), metrics
+
+        start = (carry.learner, carry.env_state, carry.buffer, jax.random.split(epoch_key, 1)[0])
+        (s, env_state, buffer, _), metrics = jax.lax.scan(
+            step, start, None, length=schedule.steps_per_epoch
+        )
+        carry = carry._replace(learner=s, env_state=env_state, buffer=buffer, key=local_key)
+        return carry, jax.tree.map(jnp.mean, metrics)
+
+    eval_policy = functools.partial(make_policy, deterministic=config.deterministic_eval)
+
+    def evaluate(learner: TrainState, eval_key: jax.Array):
+        """brax's ``Evaluator.run_evaluation`` with its key passed in and returned."""
+        eval_key, unroll_key = jax.random.split(eval_key)
+        first = eval_env.reset(jax.random.split(unroll_key, config.num_eval_envs))
+        final, _ = acting.generate_unroll(
+            eval_env,
+            first,
+            eval_policy((learner.normalizer_params, learner.policy_params)),
+            unroll_key,
+            unroll_length=episode_length,
+        )
+        stats = final.info["eval_metrics"]
+        return eval_key, stats.episode_metrics, stats.episode_steps
+
+    return init, jax.jit(prefill), jax.jit(epoch), jax.jit(evaluate), schedule, make_policy
+
+
+def _eval_metrics(episode_metrics, episode_steps) -> dict[str, float]:
+    """brax's evaluation metrics (mean and std over episodes) from one unroll."""
+    metrics = {}
+    lengths = np.maximum(np.asarray(episode_steps), 1.0).astype(float)
+    for fn, suffix in ((np.mean, ""), (np.std, "_std")):
+        for name, value in episode_metrics.items():
+            value = np.asarray(value)
+            value = value / lengths if name.endswith("per_step") else value
+            metrics[f"eval/episode_{name}{suffix}"] = float(fn(value))
+    metrics["eval/avg_episode_length"] = float(np.mean(episode_steps))
+    return metrics
+
+
+def train(
+    env: Env,
+    config: SACConfig,
+    episode_length: int,
+    progress: Callable[[int, dict[str, float]], None] | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume_from: str | os.PathLike | None = None,
+) -> tuple[Callable[..., Any], tuple[Any, Any], dict[str, float], dict[str, list[float]]]:
+    """Train SAC on ``env`` (an unbatched brax env whose actions are in ``[-1, 1]``).
+
+    Args:
+        env: the env; the episode, vmap and auto-reset wrappers are added here.
+        config: the (validated) settings.
+        episode_length: steps per episode of training and evaluation.
+        progress: ``progress(env_steps, metrics)`` after every evaluation (the initial one
+            included), ``metrics`` as floats under brax's names (``eval/episode_reward``,
+            ``training/critic_loss``, ``training/alpha``, ``training/sps``, ...). An
+            exception raised in it stops training and propagates; the state of that
+            evaluation is already saved.
+        checkpoint_dir: if given, the carry is saved there after every evaluation
+            (:func:`save_state`, atomic; the previous state stays valid until the new one
+            is complete).
+        resume_from: a ``checkpoint_dir`` of an earlier run with the same config and
+            episode length; training continues after its last saved evaluation.
+
+    Returns:
+        ``(make_policy, params, metrics, history)``: brax's ``make_inference_fn`` of the
+        networks (acting in ``[-1, 1]``), ``(normalizer_params, policy_params)``, the last
+        evaluation's metrics and the learning curve (one entry per evaluation: env_steps,
+        eval_return, eval_return_std, critic_loss, actor_loss, alpha, wall_s).
+    """
+    init, prefill, epoch, evaluate, schedule, make_policy = _pieces(env, config, episode_length)
+    t0 = time.perf_counter()
+    carry = init(config.seed)
+    history: dict[str, list[float]] = {k: [] for k in _HISTORY_KEYS}
+    done_epochs, wall_offset, metrics = 0, 0.0, {}
+
+    def record(step: int, metrics: dict[str, float]) -> None:
+        history["env_steps"].append(int(step))
+        history["eval_return"].append(metrics.get("eval/episode_reward", math.nan))
+        history["eval_return_std"].append(metrics.get("eval/episode_reward_std", math.nan))
+        for key in ("critic_loss", "actor_loss", "alpha"):
+            history[key].append(metrics.get(f"training/{key}", math.nan))
+        history["wall_s"].append(wall_offset + time.perf_counter() - t0)
+
+    def checkpoint(done: int) -> None:
+        if checkpoint_dir is not None:
+            save_state(checkpoint_dir, carry, config, episode_length, done, history)
+
+    def run_eval(training_metrics: dict[str, float]) -> dict[str, float]:
+        nonlocal carry
+        t = time.perf_counter()
+        eval_key, episode_metrics, episode_steps = evaluate(carry.learner, carry.eval_key)
+        carry = carry._replace(eval_key=eval_key)
+        out = {**training_metrics, **_eval_metrics(episode_metrics, episode_steps)}
+        out["eval/epoch_eval_time"] = time.perf_counter() - t
+        return out
+
+    if resume_from is not None:
+        carry, done_epochs, history = load_state(resume_from, carry, config, episode_length)
+        wall_offset = history["wall_s"][-1] if history["wall_s"] else 0.0
+    else:
+        if config.num_evals > 1:
+            metrics = run_eval({})
+            record(0, metrics)
+            checkpoint(-1)  # -1: the initial evaluation, before the pre-fill
+            if progress is not None:
+                progress(0, metrics)
+    if done_epochs < 1:  # not yet past the pre-fill (-1: resumed after the initial evaluation)
+        carry = prefill(carry)
+        done_epochs = 0
+    for index in range(done_epochs, schedule.epochs):
+        t = time.perf_counter()
+        carry, raw = epoch(carry)
+        raw = {k: float(np.asarray(v)) for k, v in raw.items()}
+        seconds = time.perf_counter() - t
+        training = {f"training/{k}": v for k, v in raw.items()}
+        training["training/sps"] = config.num_envs * schedule.steps_per_epoch / seconds
+        metrics = run_eval(training)
+        step = int(carry.learner.env_steps)
+        record(step, metrics)
+        checkpoint(index + 1)
+        if progress is not None:
+            progress(step, metrics)
+    params = (carry.learner.normalizer_params, carry.learner.policy_params)
+    return make_policy, params, metrics, history
+
+
+# --------------------------------------------------------------------------- the state
+# Format: STATE_FILE holds flax's msgpack of the carry; STATE_SPEC_FILE (written after it)
+# the config, the episode length, how many evaluations after the initial one are done
+# (-1: only the initial evaluation, the pre-fill not yet run), the learning curve so far and
+# the SHA-256 of STATE_FILE. A complete spec vouches for a complete, unmodified state.
+
+
+def save_state(
+    path: str | os.PathLike,
+    carry: Carry,
+    config: SACConfig,
+    episode_length: int,
+    done_epochs: int,
+    history: dict[str, list[float]],
+) -> Path:
+    """Write the carry after ``done_epochs`` evaluations (atomically); returns ``path``."""
+    from flax import serialization
+
+    path = Path(path)
+    payload = serialization.to_bytes(jax.tree.map(np.asarray, carry))
+    spec = {
+        "format": _STATE_FORMAT,
+        "version": _STATE_VERSION,
+        "config": dataclasses.asdict(config),
+        "episode_length": int(episode_length),
+        "done_epochs": int(done_epochs),
+        "env_steps": int(carry.learner.env_steps),
+        "history": history,
+        "sha256": sha256_hex(payload),
+    }
+    atomic_write_bytes(path / STATE_FILE, payload)
+    atomic_write_json(path / STATE_SPEC_FILE, spec)
+    return path
+
+
+def load_state(
+    path: str | os.PathLike, template: Carry, config: SACConfig, episode_length: int
+) -> tuple[Carry, int, dict[str, list[float]]]:
+    """Read a :func:`save_state` directory into ``template``'s structure.
+
+    Returns ``(carry, done_epochs, history)``.
+
+    Raises:
+        FileNotFoundError: the directory or one of its files is missing.
+        ValueError: not a jmbrl SAC training state, a state of another config or episode
+            length, or bytes whose SHA-256 differs from the recorded one (each names the file).
+    """
+    from flax import serialization
+
+    path = Path(path)
+    spec_file, state_file = path / STATE_SPEC_FILE, path / STATE_FILE
+    for file in (spec_file, state_file):
+        if not file.is_file():
+            raise FileNotFoundError(
+                f"no SAC training state at {path}: {file} is missing (a run saves it after "
+                "its first evaluation)"
+            )
+    try:
+        spec = json.loads(spec_file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{spec_file} is not valid JSON: {err}") from None
+    if not isinstance(spec, dict) or spec.get("format") != _STATE_FORMAT:
+        raise ValueError(f"{spec_file} is not a jmbrl SAC training state")
+    if spec.get("version") != _STATE_VERSION:
+        raise ValueError(
+            f"{spec_file}: state version {spec.get('version')}, this code reads "
+            f"version {_STATE_VERSION}"
+        )
+    want, saved = _jsonable(dataclasses.asdict(config)), _jsonable(spec.get("config"))
+    if saved != want or spec.get("episode_length") != episode_length:
+        saved = saved if isinstance(saved, dict) else {}
+        changed = [k for k in want if saved.get(k) != want[k]] or ["episode_length"]
+        raise ValueError(
+            f"{spec_file} is the state of a run with other settings (differs in {changed}); "
+            "a resume needs the same settings"
+        )
+    data = state_file.read_bytes()
+    corrupt = checksum_mismatch(data, spec.get("sha256", ""), STATE_SPEC_FILE)
+    if corrupt:
+        raise ValueError(f"{state_file} {corrupt}")
+    try:
+        carry = serialization.from_bytes(template, data)
+    except Exception as err:  # msgpack / structure errors of many types
+        raise ValueError(
+            f"{state_file} does not match the networks and envs of its config: "
+            f"{type(err).__name__}: {err}"
+        ) from None
+    # JSON has no NaN (atomic_write_json writes null): the curve's gaps come back as NaN
+    history = {
+        k: [math.nan if v is None else v for v in spec.get("history", {}).get(k, [])]
+        for k in _HISTORY_KEYS
+    }
+    return jax.tree.map(jnp.asarray, carry), int(spec["done_epochs"]), history
+
+
+def _jsonable(value):
+    """``value`` with NaN (or null, as JSON has no NaN) as ``None``, for comparing configs."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value

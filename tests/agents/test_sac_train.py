@@ -1,0 +1,149 @@
+"""jmbrl's SAC loop (jmbrl.agents.sac_train): the same parameters as brax's own
+``sac.train`` (the independent reference), a resume that ends bit-identically to a run that
+was never stopped, and training states that cannot lie."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import warnings
+
+import jax
+import numpy as np
+import pytest
+
+from jmbrl.agents import sac_train
+from jmbrl.agents.sac import SACConfig, ScaledActionWrapper
+from jmbrl.envs import make
+
+CONFIG = SACConfig(
+    num_timesteps=300,
+    episode_length=25,
+    hidden_layer_sizes=(8, 8),
+    batch_size=16,
+    min_replay_size=32,
+    num_evals=3,
+    num_eval_envs=2,
+)
+EPISODE = 25
+
+pytestmark = pytest.mark.compiled  # eager SAC steps take seconds each
+
+
+def _env():
+    return ScaledActionWrapper(make("Pendulum-v0"), 2.0)
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """One uninterrupted run that saves its state after every evaluation."""
+    directory = tmp_path_factory.mktemp("full")
+    with jax.disable_jit(False):
+        _, params, metrics, history = sac_train.train(
+            _env(), CONFIG, EPISODE, checkpoint_dir=directory
+        )
+    return directory, params, metrics, history
+
+
+def _max_diff(a, b) -> float:
+    diffs = jax.tree.map(lambda x, y: float(np.max(np.abs(np.asarray(x) - np.asarray(y)))), a, b)
+    return max(jax.tree.leaves(diffs))
+
+
+def test_the_loop_trains_the_parameters_brax_trains(full_run):
+    """brax 0.14.2's sac.train with the same settings and seed: the loop follows its key
+    splits, so only float rounding (pmap against jit) may differ."""
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as brax_sac
+
+    _, params, metrics, history = full_run
+    returns = []
+    with jax.disable_jit(False), warnings.catch_warnings():
+        # brax 0.14.2 calls jax.device_put_replicated, deprecated in jax 0.9.2
+        warnings.filterwarnings("ignore", "jax.device_put_replicated", DeprecationWarning)
+        _, brax_params, brax_metrics = brax_sac.train(
+            environment=_env(),
+            num_timesteps=CONFIG.num_timesteps,
+            episode_length=EPISODE,
+            num_envs=1,
+            num_eval_envs=CONFIG.num_eval_envs,
+            learning_rate=CONFIG.learning_rate,
+            discounting=CONFIG.discounting,
+            seed=CONFIG.seed,
+            batch_size=CONFIG.batch_size,
+            num_evals=CONFIG.num_evals,
+            tau=CONFIG.tau,
+            min_replay_size=CONFIG.min_replay_size,
+            max_replay_size=CONFIG.num_timesteps,
+            deterministic_eval=CONFIG.deterministic_eval,
+            network_factory=functools.partial(
+                sac_networks.make_sac_networks, hidden_layer_sizes=CONFIG.hidden_layer_sizes
+            ),
+            progress_fn=lambda step, m: returns.append(float(m["eval/episode_reward"])),
+        )
+    assert _max_diff(params, brax_params) < 1e-5
+    np.testing.assert_allclose(history["eval_return"], returns, rtol=1e-5)
+    for key in ("critic_loss", "actor_loss", "alpha"):
+        np.testing.assert_allclose(
+            metrics[f"training/{key}"], float(brax_metrics[f"training/{key}"]), rtol=1e-4
+        )
+    # brax's schedule: 32 pre-fill steps, then 2 epochs of ceil(268 / 2) steps
+    assert history["env_steps"] == [0, 32 + 134, 32 + 268]
+
+
+def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
+    """Stopped after its first evaluation past the pre-fill (the progress hook raises), then
+    resumed from the saved state: the same parameters and learning curve, to the bit."""
+    _, params, _, history = full_run
+    calls = []
+
+    def stop_at_second(step, metrics):
+        calls.append(step)
+        if len(calls) == 2:
+            raise _Stop
+
+    with jax.disable_jit(False):
+        with pytest.raises(_Stop):
+            sac_train.train(
+                _env(), CONFIG, EPISODE, progress=stop_at_second, checkpoint_dir=tmp_path
+            )
+        spec = json.loads((tmp_path / sac_train.STATE_SPEC_FILE).read_text())
+        assert spec["done_epochs"] == 1 and spec["env_steps"] == calls[1]
+        resumed = []
+        _, params2, _, history2 = sac_train.train(
+            _env(),
+            CONFIG,
+            EPISODE,
+            progress=lambda step, m: resumed.append(step),
+            checkpoint_dir=tmp_path,
+            resume_from=tmp_path,
+        )
+    assert resumed == history["env_steps"][2:]  # only what was left
+    assert _max_diff(params, params2) == 0.0
+    for key in ("env_steps", "eval_return", "critic_loss", "alpha"):
+        np.testing.assert_array_equal(history[key], history2[key], err_msg=key)
+
+
+def test_states_of_other_settings_or_damaged_bytes_are_refused(full_run, tmp_path):
+    directory, *_ = full_run
+    with jax.disable_jit(False):
+        template = sac_train._pieces(_env(), CONFIG, EPISODE)[0](CONFIG.seed)
+    other = dataclasses.replace(CONFIG, batch_size=8)
+    with pytest.raises(ValueError, match=r"other settings.*batch_size"):
+        sac_train.load_state(directory, template, other, EPISODE)
+    with pytest.raises(ValueError, match="episode_length"):
+        sac_train.load_state(directory, template, CONFIG, EPISODE + 1)
+    with pytest.raises(FileNotFoundError, match="sac_state.json is missing"):
+        sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
+    for name in (sac_train.STATE_FILE, sac_train.STATE_SPEC_FILE):
+        (tmp_path / name).write_bytes((directory / name).read_bytes())
+    data = bytearray((tmp_path / sac_train.STATE_FILE).read_bytes())
+    data[len(data) // 2] ^= 0x01  # one flipped bit in the payload
+    (tmp_path / sac_train.STATE_FILE).write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"sac_state.msgpack .*checksum"):
+        sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
