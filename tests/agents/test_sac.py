@@ -38,7 +38,7 @@ TINY = SACConfig(
 
 @pytest.fixture(scope="module")
 def trained():
-    """One tiny training run shared by the tests below (jit on: eager SAC steps take seconds each)."""
+    """One tiny training run shared by the tests below (jit on: eager SAC is slow)."""
     env = make("Pendulum-v0")
     calls = []
     with jax.disable_jit(False):

@@ -35,7 +35,7 @@ def _env():
     return ScaledActionWrapper(make("Pendulum-v0"), 2.0)
 
 
-class _Stop(Exception):
+class _StopError(Exception):
     pass
 
 
@@ -105,10 +105,10 @@ def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
     def stop_at_second(step, metrics):
         calls.append(step)
         if len(calls) == 2:
-            raise _Stop
+            raise _StopError
 
     with jax.disable_jit(False):
-        with pytest.raises(_Stop):
+        with pytest.raises(_StopError):
             sac_train.train(
                 _env(), CONFIG, EPISODE, progress=stop_at_second, checkpoint_dir=tmp_path
             )
