@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import json
 import math
 import sys
 import time
@@ -33,6 +34,7 @@ __all__ = [
     "Experiment",
     "RunContext",
     "check_finite",
+    "check_resume",
     "check_values",
     "config_from_args",
     "register",
@@ -278,6 +280,37 @@ def new_run_dir(name: str, out: str | None, root: str | Path = "runs") -> Path:
         n += 1
     path.mkdir(parents=True)
     return path
+
+
+def check_resume(run_dir: Path, config: Any, experiment: str, free: tuple[str, ...]) -> None:
+    """A resumed run must be the same experiment with the same settings as the run in
+    ``run_dir`` (its ``config.json``); only the keys in ``free`` may change. Raises
+    :class:`ConfigError` naming each differing ``--key`` with both values."""
+    try:
+        saved = json.loads((Path(run_dir) / "config.json").read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"--resume {run_dir}: cannot read its config.json: {err}") from None
+    if saved.get("experiment", experiment) != experiment:
+        raise ConfigError(
+            f"--resume {run_dir} is a {saved.get('experiment')} run, not {experiment}"
+        )
+    saved = saved.get("config", {})
+    now = dataclasses.asdict(config)
+    differ = sorted(k for k in now if k not in free and _as_json(saved.get(k)) != _as_json(now[k]))
+    if differ:
+        raise ConfigError(
+            f"--resume {run_dir} ran with other settings: "
+            + ", ".join(f"--{k} {saved.get(k)} (now {now[k]})" for k in differ)
+        )
+
+
+def _as_json(value: Any) -> Any:
+    """``value`` as config.json holds it: tuples as lists, NaN as null."""
+    if isinstance(value, list | tuple):
+        return [_as_json(v) for v in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
 
 
 @dataclasses.dataclass

@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, option
+from experiments.core import ConfigError, RunContext, check_resume, option
 
 __all__ = ["MBRLConfig", "Task", "run_loop", "sngp_model"]
 
@@ -198,25 +198,6 @@ def _load_state(path: Path, task: str):
     return out
 
 
-def _check_resume_config(run_dir: Path, config: MBRLConfig, task: str) -> None:
-    """The resumed run must be the same experiment with the same settings (only
-    ``RESUME_FREE`` may change)."""
-    try:
-        saved = json.loads((run_dir / "config.json").read_text())
-    except (OSError, ValueError) as err:
-        raise ConfigError(f"--resume {run_dir}: cannot read its config.json: {err}") from None
-    if saved.get("experiment", task) != task:
-        raise ConfigError(f"--resume {run_dir} is a {saved.get('experiment')} run, not {task}")
-    saved = saved.get("config", {})
-    now = dataclasses.asdict(config)
-    differ = sorted(k for k in now if k not in config.RESUME_FREE and saved.get(k) != now[k])
-    if differ:
-        raise ConfigError(
-            f"--resume {run_dir} ran with other settings: "
-            + ", ".join(f"--{k} {saved.get(k)} (now {now[k]})" for k in differ)
-        )
-
-
 def _learning_curve(history: list, task: Task):
     import matplotlib.pyplot as plt
 
@@ -317,7 +298,7 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     buffer = TransitionBuffer.create(config.budget, env.state_size, env.action_size)
 
     if config.resume:  # checked before any work
-        _check_resume_config(Path(config.resume), config, task.name)
+        check_resume(Path(config.resume), config, task.name, config.RESUME_FREE)
         start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
         buffer = buffer.add(jax.tree.map(jnp.asarray, _as_transitions(data)))
 

@@ -4,6 +4,10 @@ Trains :func:`jmbrl.agents.sac.train_sac` (brax's SAC) for ``--steps`` environme
 logging every evaluation, then rolls the deterministic policy out for 10 episodes. Writes
 
 * ``policy/`` — the checkpoint (:func:`jmbrl.agents.sac.load_policy` reads it);
+* ``sac_state/`` — the whole training state after the latest evaluation (networks,
+  optimisers, replay buffer, env states, keys; :mod:`jmbrl.agents.sac_train`):
+  ``--resume DIR`` continues a stopped run from it in a new run directory and ends as the
+  uninterrupted run would;
 * ``learning_curve.png`` — evaluation return (mean and std over the evaluation episodes) and
   the critic loss / temperature against environment steps;
 * ``rollouts.png`` — the 10 evaluation roll-outs: pendulum angle, velocity, torque and
@@ -22,11 +26,12 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register
+from experiments.core import RunContext, check_finite, check_resume, option, register
 
 __all__ = ["PendulumSACConfig", "QubeSACConfig", "run_pendulum", "run_qube"]
 
@@ -58,6 +63,12 @@ class _SACSettings:
         "entropy target (nan: brax's -0.5 * action size; thesis/SB3: -1)",
         allow_nan=True,
     )
+    resume: str = option("", "continue the stopped run in this directory (from its sac_state/)")
+
+    #: options a resumed run may change (the others must match the stopped run's)
+    RESUME_FREE = ("resume",)
+    #: where a run saves its training state after every evaluation
+    STATE_DIR = "sac_state"
 
     def sac_config(self):
         from jmbrl.agents.sac import SACConfig
@@ -88,6 +99,14 @@ class _SACSettings:
         if self.steps < 2:
             raise ValueError(f"--steps must be >= 2, got {self.steps}")
         self.sac_config().validate()
+        if self.resume:
+            from jmbrl.agents.sac_train import STATE_SPEC_FILE
+
+            if not (Path(self.resume) / self.STATE_DIR / STATE_SPEC_FILE).is_file():
+                raise ValueError(
+                    f"--resume {self.resume}: no {self.STATE_DIR}/{STATE_SPEC_FILE} there (not "
+                    "a SAC run, or stopped before its first evaluation)"
+                )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,7 +228,18 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
             f"{m.get('training/sps', float('nan')):7.0f} steps/s"
         )
 
-    make_policy, params, train_metrics = train_sac(env, sac_config, progress=progress)
+    resume_from = None
+    if config.resume:  # the same experiment and settings, checked before any work
+        check_resume(Path(config.resume), config, ctx.name, config.RESUME_FREE)
+        resume_from = Path(config.resume) / config.STATE_DIR
+        ctx.log(f"resuming {config.resume} from its last evaluation")
+    make_policy, params, train_metrics = train_sac(
+        env,
+        sac_config,
+        progress=progress,
+        checkpoint_dir=ctx.out_dir / config.STATE_DIR,
+        resume_from=resume_from,
+    )
     history = train_metrics["history"]
     check_finite("training losses", np.asarray(history["critic_loss"][1:]))
     extra = {"kind": kind}

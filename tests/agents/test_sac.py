@@ -132,20 +132,30 @@ def test_config_validation_names_the_problem():
         dataclasses.replace(TINY, hidden_layer_sizes=()).validate()
 
 
+EXPERIMENT_ARGS = ["pendulum-sac", "--steps", "1000", "--min_replay_size", "100"]
+EXPERIMENT_ARGS += ["--hidden_layer_sizes", "16,16", "--batch_size", "32", "--num_evals", "3"]
+EXPERIMENT_ARGS += ["--eval_episodes", "3", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def experiment_run(tmp_path_factory):
+    """One uninterrupted ``pendulum-sac`` run (jit on)."""
+    out = tmp_path_factory.mktemp("sac") / "run"
+    with jax.disable_jit(False):
+        assert main([*EXPERIMENT_ARGS, "--out", str(out)]) == 0
+    return out
+
+
 @pytest.mark.compiled
-def test_pendulum_sac_experiment_writes_checkpoint_plots_and_metrics(tmp_path):
-    out = tmp_path / "run"
-    args = ["pendulum-sac", "--steps", "1000", "--min_replay_size", "100"]
-    args += ["--hidden_layer_sizes", "16,16", "--batch_size", "32", "--num_evals", "2"]
-    args += ["--eval_episodes", "3", "--quiet", "--out", str(out)]
-    assert main(args) == 0
+def test_pendulum_sac_experiment_writes_checkpoint_plots_and_metrics(experiment_run):
+    out = experiment_run
     for name in ("learning_curve.png", "rollouts.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     metrics = json.loads((out / "metrics.json").read_text())
     assert len(metrics["eval_returns"]) == 3
     np.testing.assert_allclose(metrics["mean_return"], np.mean(metrics["eval_returns"]), rtol=1e-6)
     assert metrics["env_steps"] >= 1000 and metrics["train_s"] > 0
-    assert len(metrics["history"]["env_steps"]) == 2
+    assert len(metrics["history"]["env_steps"]) == 3
     env = make("Pendulum-v0")
     make_pol, params, spec = load_policy(out / "policy", env=env)
     assert spec["config"].hidden_layer_sizes == (16, 16)
@@ -155,6 +165,48 @@ def test_pendulum_sac_experiment_writes_checkpoint_plots_and_metrics(tmp_path):
         keys
     )
     np.testing.assert_allclose(returns, metrics["eval_returns"], rtol=1e-5)
+
+
+@pytest.mark.compiled
+def test_an_interrupted_sac_run_resumes_to_the_uninterrupted_result(
+    experiment_run, tmp_path, monkeypatch
+):
+    """SIGINT at the second evaluation (raised where the progress line is logged), then
+    ``--resume``: the policy is bit-identical to the uninterrupted run's, and so are the
+    learning curve and the evaluation returns."""
+    import signal
+
+    from experiments import core
+    from experiments.run import Interrupted
+
+    lines = []
+    log = core.RunContext.log
+
+    def log_then_interrupt(self, message):
+        log(self, message)
+        if "eval return" in message:
+            lines.append(message)
+            if len(lines) == 2:
+                raise Interrupted(signal.SIGINT)
+
+    stopped, resumed = tmp_path / "stopped", tmp_path / "resumed"
+    with monkeypatch.context() as patch:
+        patch.setattr(core.RunContext, "log", log_then_interrupt)
+        with jax.disable_jit(False):
+            assert main([*EXPERIMENT_ARGS, "--out", str(stopped)]) == 128 + signal.SIGINT
+    assert (stopped / "failed.json").is_file() and not (stopped / "metrics.json").exists()
+    # other settings, or a directory without a SAC state, are refused before any work
+    assert main([*EXPERIMENT_ARGS, "--batch_size", "16", "--resume", str(stopped)]) == 2
+    assert main([*EXPERIMENT_ARGS, "--resume", str(tmp_path)]) == 2
+    with jax.disable_jit(False):
+        assert main([*EXPERIMENT_ARGS, "--resume", str(stopped), "--out", str(resumed)]) == 0
+    want = json.loads((experiment_run / "metrics.json").read_text())
+    got = json.loads((resumed / "metrics.json").read_text())
+    assert got["eval_returns"] == want["eval_returns"]
+    for key in ("env_steps", "eval_return", "critic_loss", "alpha"):
+        assert got["history"][key] == want["history"][key], key
+    a = (experiment_run / "policy" / PARAMS_FILE).read_bytes()
+    assert (resumed / "policy" / PARAMS_FILE).read_bytes() == a
 
 
 def test_qube_sac_config_accepts_the_other_timings():
