@@ -26,7 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from jmbrl.utils.io import atomic_write_json, save_figure
+from jmbrl.utils.io import atomic_write_json, config_differences, save_figure
 
 __all__ = [
     "REGISTRY",
@@ -296,21 +296,12 @@ def check_resume(run_dir: Path, config: Any, experiment: str, free: tuple[str, .
         )
     saved = saved.get("config", {})
     now = dataclasses.asdict(config)
-    differ = sorted(k for k in now if k not in free and _as_json(saved.get(k)) != _as_json(now[k]))
+    differ = [k for k in config_differences(saved, now) if k not in free]
     if differ:
         raise ConfigError(
             f"--resume {run_dir} ran with other settings: "
             + ", ".join(f"--{k} {saved.get(k)} (now {now[k]})" for k in differ)
         )
-
-
-def _as_json(value: Any) -> Any:
-    """``value`` as config.json holds it: tuples as lists, NaN as null."""
-    if isinstance(value, list | tuple):
-        return [_as_json(v) for v in value]
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    return value
 
 
 @dataclasses.dataclass

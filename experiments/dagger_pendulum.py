@@ -13,16 +13,23 @@ Writes ``dagger_rounds.png`` (return of the executed policy and training loss pe
 ``dagger_rollouts.png`` (the policy's roll-outs), the policy checkpoint ``policy/`` and
 ``metrics.json`` (``policy_env_cost``, ``mixture_env_cost``, ``i2c_env_cost`` per initial
 state, ``far_policy_env_cost``, ``rounds``, ``train_s``).
+
+After every round the DAgger state goes to ``dagger_state/``
+(:func:`jmbrl.agents.dagger.save_dagger_state`). ``--resume DIR`` continues a stopped run
+from it in a new run directory: the I2C expert is solved again (the same program and seed
+give the same controllers) and DAgger goes on with the next round, ending as the
+uninterrupted run would.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register
+from experiments.core import RunContext, check_finite, check_resume, option, register
 
 __all__ = ["DaggerPendulumConfig", "run"]
 
@@ -45,6 +52,12 @@ class DaggerPendulumConfig:
     layers: int = option(2, "policy residual layers")
     num_features: int = option(256, "random Fourier features")
     learning_rate: float = option(1e-3, "Adam step size (thesis: 1e-4 over many more epochs)")
+    resume: str = option("", "continue the stopped run in this directory (its dagger_state/)")
+
+    #: options a resumed run may change (the others must match the stopped run's)
+    RESUME_FREE = ("resume",)
+    #: where a run saves its DAgger state after every round
+    STATE_DIR = "dagger_state"
 
     def validate(self) -> None:
         for key in ("initial_states", "rounds", "episodes_per_round", "epochs_per_round"):
@@ -52,6 +65,14 @@ class DaggerPendulumConfig:
                 raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
         if not 0.0 <= self.beta0 <= 1.0:
             raise ValueError(f"--beta0 must be in [0, 1], got {self.beta0}")
+        if self.resume:
+            from jmbrl.agents.dagger import DAGGER_SPEC_FILE
+
+            if not (Path(self.resume) / self.STATE_DIR / DAGGER_SPEC_FILE).is_file():
+                raise ValueError(
+                    f"--resume {self.resume}: no {self.STATE_DIR}/{DAGGER_SPEC_FILE} there (not "
+                    "a dagger-pendulum run, or stopped before its first round ended)"
+                )
 
 
 def _plot_rounds(history):
@@ -89,13 +110,22 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         pendulum_problem,
         plot_policy_rollouts,
     )
-    from jmbrl.agents.dagger import DAggerConfig, dagger, mixture_from_i2c, mixture_policy
+    from jmbrl.agents.dagger import (
+        DAggerConfig,
+        dagger,
+        load_dagger_state,
+        mixture_from_i2c,
+        mixture_policy,
+        save_dagger_state,
+    )
     from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy, sngp_learner
     from jmbrl.control import I2CConfig, make_i2c, temperature
     from jmbrl.envs import PendulumEnv, pendulum
     from jmbrl.models import SNGP
     from jmbrl.models.train import TrainConfig
 
+    if config.resume:  # the same experiment and settings, checked before any work
+        check_resume(Path(config.resume), config, ctx.name, config.RESUME_FREE)
     p, problem = pendulum_problem()
     bound, horizon = float(p.max_torque), int(p.horizon)
     key_x0, key_dagger = jax.random.split(jax.random.key(config.seed))
@@ -137,6 +167,10 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         beta0=config.beta0,
         keep_best=config.keep_best,
     )
+    state = None
+    if config.resume:
+        state = load_dagger_state(Path(config.resume) / config.STATE_DIR, learner, dcfg)
+        ctx.log(f"resuming {config.resume} after DAgger round {state.next_round}")
     t0 = time.perf_counter()
     out = dagger(
         expert,
@@ -147,6 +181,8 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         config=dcfg,
         key=key_dagger,
         log=ctx.log,
+        state=state,
+        on_round=lambda s: save_dagger_state(ctx.out_dir / config.STATE_DIR, s, dcfg),
     )
     train_s = time.perf_counter() - t0
     policy = learner.policy(out.params)

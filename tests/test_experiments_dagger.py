@@ -12,16 +12,26 @@ import pytest
 from experiments.run import main
 from jmbrl.agents.sngp_policy import load_sngp_policy
 
+DAGGER_ARGS = ["dagger-pendulum", "--initial_states", "2", "--rounds", "2"]
+DAGGER_ARGS += ["--episodes_per_round", "2", "--epochs_per_round", "2", "--hidden", "8"]
+DAGGER_ARGS += ["--num_features", "16", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def dagger_run(tmp_path_factory):
+    """One uninterrupted tiny ``dagger-pendulum`` run (jit on)."""
+    out = tmp_path_factory.mktemp("dagger") / "run"
+    with jax.disable_jit(False):
+        assert main([*DAGGER_ARGS, "--out", str(out)]) == 0
+    return out
+
 
 @pytest.mark.compiled
-def test_dagger_pendulum_writes_policy_plots_and_metrics(tmp_path):
+def test_dagger_pendulum_writes_policy_plots_and_metrics(dagger_run):
     """Reference: the saved SNGP policy checkpoint, reloaded and rolled out here with the
     thesis pendulum equations in NumPy, reproduces the reported policy cost; the buffer grows
     by one round of roll-outs per round."""
-    out = tmp_path / "run"
-    args = ["dagger-pendulum", "--initial_states", "2", "--rounds", "2", "--episodes_per_round"]
-    args += ["2", "--epochs_per_round", "2", "--hidden", "8", "--num_features", "16"]
-    assert main([*args, "--quiet", "--out", str(out)]) == 0
+    out = dagger_run
     for name in ("dagger_rounds.png", "dagger_rollouts.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     metrics = json.loads((out / "metrics.json").read_text())
@@ -41,6 +51,43 @@ def test_dagger_pendulum_writes_policy_plots_and_metrics(tmp_path):
             thd = x[1] + 0.05 * (1.5 * 9.80665 * np.sin(x[0]) - 0.01 * x[1] + 3.0 * u)
             x = np.array([x[0] + 0.05 * thd, thd])
         np.testing.assert_allclose(cost, metrics["far_policy_env_cost"][i], rtol=5e-3)
+
+
+@pytest.mark.compiled
+def test_an_interrupted_dagger_run_resumes_to_the_uninterrupted_result(
+    dagger_run, tmp_path, monkeypatch
+):
+    """SIGINT right after round 1 (raised where its line is logged; the state is saved after
+    the line), then ``--resume``: the same rounds and policy costs as the uninterrupted run."""
+    import signal
+
+    from experiments import core
+    from experiments.run import Interrupted
+
+    log = core.RunContext.log
+    saved = []
+
+    def interrupt_after_round_one(self, message):
+        log(self, message)
+        if saved:  # the message after round 1's: the state of round 1 is on disk
+            raise Interrupted(signal.SIGINT)
+        saved.extend([message] if message.startswith("DAgger round 1/") else [])
+
+    stopped, resumed = tmp_path / "stopped", tmp_path / "resumed"
+    with monkeypatch.context() as patch:
+        patch.setattr(core.RunContext, "log", interrupt_after_round_one)
+        with jax.disable_jit(False):
+            assert main([*DAGGER_ARGS, "--out", str(stopped)]) == 128 + signal.SIGINT
+    spec = json.loads((stopped / "dagger_state" / "dagger_state.json").read_text())
+    assert spec["next_round"] == 1 and not (stopped / "metrics.json").exists()
+    assert main([*DAGGER_ARGS, "--rounds", "3", "--resume", str(stopped)]) == 2  # other settings
+    with jax.disable_jit(False):
+        assert main([*DAGGER_ARGS, "--resume", str(stopped), "--out", str(resumed)]) == 0
+    want = json.loads((dagger_run / "metrics.json").read_text())
+    got = json.loads((resumed / "metrics.json").read_text())
+    assert got["rounds"] == want["rounds"]
+    for key in ("policy_env_cost", "far_policy_env_cost", "i2c_env_cost"):
+        assert got[key] == want[key], key
 
 
 @pytest.mark.compiled

@@ -22,6 +22,12 @@ observation with the expert's mean action, appends the pairs to a bounded FIFO b
 (10 000 by default) and retrains the learner on the buffer for ``epochs_per_round`` epochs.
 (The original's "DAgger" never executed the learner.) The loop over rounds is a Python loop
 (each round is a few compiled programs: the batched roll-out, the labelling, the training).
+
+**Resume.** After every round :func:`dagger` hands ``on_round`` a :class:`DAggerState`
+(the learner's params, the key, the buffer, the history, the visited states, the best round
+so far). :func:`save_dagger_state` writes it and :func:`load_dagger_state` reads it back
+(a payload and a checked spec, :func:`jmbrl.utils.io.write_checked`). ``dagger(...,
+state=loaded)`` continues with the next round and ends as the uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -41,13 +47,16 @@ from jmbrl.inference.linalg import cholesky
 __all__ = [
     "DAggerConfig",
     "DAggerResult",
+    "DAggerState",
     "Learner",
     "Mixture",
     "dagger",
+    "load_dagger_state",
     "mixture_action",
     "mixture_from_i2c",
     "mixture_log_weights",
     "mixture_policy",
+    "save_dagger_state",
 ]
 
 
@@ -209,6 +218,29 @@ class DAggerResult(NamedTuple):
     best_round: int = -1
 
 
+class DAggerState(NamedTuple):
+    """Where a DAgger run stands after round ``next_round - 1`` (what a resume continues from).
+
+    Attributes:
+        next_round: the round to run next (rounds done so far).
+        params: the learner's params after the last round's fit.
+        key: the key the next round splits.
+        buffer: ``(observations [B, o], actions [B, m])``, the aggregated data set.
+        history: one dict per round done (see :class:`DAggerResult`).
+        visited: ``[next_round, episodes, horizon, o]``.
+        best: with ``keep_best``, ``(learner return, round, params)`` of the best round so far;
+            else ``None``.
+    """
+
+    next_round: int
+    params: Any
+    key: jax.Array
+    buffer: tuple[np.ndarray, np.ndarray]
+    history: list
+    visited: np.ndarray
+    best: tuple[float, int, Any] | None = None
+
+
 def dagger(
     expert: Callable,
     learner: Learner,
@@ -218,6 +250,8 @@ def dagger(
     config: DAggerConfig,
     key: jax.Array,
     log: Callable[[str], None] | None = None,
+    state: DAggerState | None = None,
+    on_round: Callable[[DAggerState], None] | None = None,
 ) -> DAggerResult:
     """Distil ``expert`` into ``learner`` by DAgger.
 
@@ -231,10 +265,23 @@ def dagger(
         config: :class:`DAggerConfig`.
         key: PRNG key.
         log: called with one line per round.
+        state: a :class:`DAggerState` of an earlier run with the same arguments (e.g. from
+            :func:`load_dagger_state`): the run continues with its ``next_round``.
+        on_round: called with the :class:`DAggerState` after every round (e.g. to save it);
+            an exception raised in it stops the run and propagates.
     """
-    key, key_init = jax.random.split(key)
-    params = learner.init(key_init)
     T, E = config.horizon, config.episodes_per_round
+    if state is None:
+        key, key_init = jax.random.split(key)
+        state = DAggerState(0, learner.init(key_init), key, (None, None), [], np.zeros((0,)))
+    elif not 0 < state.next_round <= config.rounds:
+        raise ValueError(
+            f"DAgger state after {state.next_round} rounds cannot continue a run of "
+            f"{config.rounds} rounds"
+        )
+    params, key, (buf_x, buf_u) = state.params, state.key, state.buffer
+    history, best = list(state.history), state.best  # best: (learner return, round, params)
+    visited = list(state.visited) if state.next_round else []
 
     def run_episode(params, beta, x0, key):
         policy = learner.policy(params)
@@ -253,10 +300,7 @@ def dagger(
         return xs, labels, jnp.sum(r)
 
     episodes = jax.jit(jax.vmap(run_episode, in_axes=(None, None, 0, 0)))
-    buf_x = buf_u = None
-    history, visited = [], []
-    best = None  # (learner return, round, params) with keep_best
-    for r in range(config.rounds):
+    for r in range(state.next_round, config.rounds):
         beta = config.beta0 * config.beta_decay**r
         key, k_x0, k_ep, k_fit = jax.random.split(key, 4)
         x0 = initial_states(k_x0, E)
@@ -291,6 +335,12 @@ def dagger(
         history.append(entry)
         if log is not None:
             log(line)
+        if on_round is not None:
+            on_round(
+                DAggerState(
+                    r + 1, params, key, (buf_x, buf_u), list(history), np.stack(visited), best
+                )
+            )
     if best is not None:
         params, best_round = best[2], best[1]
         if log is not None:
@@ -298,3 +348,96 @@ def dagger(
     else:
         best_round = config.rounds - 1
     return DAggerResult(params, (buf_x, buf_u), history, np.stack(visited), best_round)
+
+
+# --------------------------------------------------------------------------- the state
+DAGGER_STATE_FILE = "dagger_state.msgpack"
+DAGGER_SPEC_FILE = "dagger_state.json"
+_STATE_FORMAT = "jmbrl-dagger-state"
+_STATE_VERSION = 1
+
+
+def _key_data(key: jax.Array) -> np.ndarray:
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    return np.asarray(jax.random.key_data(key) if typed else key)
+
+
+def save_dagger_state(path, state: DAggerState, config: DAggerConfig) -> Any:
+    """Write ``state`` (after ``state.next_round`` rounds of a run with ``config``) to the
+    directory ``path`` atomically: ``dagger_state.msgpack`` (params, best params, key,
+    buffer, visited states) and then ``dagger_state.json`` (config, round, history, best
+    round and return, the payload's SHA-256). Returns ``path``."""
+    from flax import serialization
+
+    from jmbrl.utils.io import write_checked
+
+    best_return, best_round, best_params = state.best or (None, -1, state.params)
+    payload = {
+        "params": serialization.to_state_dict(jax.tree.map(np.asarray, state.params)),
+        "best_params": serialization.to_state_dict(jax.tree.map(np.asarray, best_params)),
+        "key": _key_data(state.key),
+        "key_typed": np.asarray(jnp.issubdtype(state.key.dtype, jax.dtypes.prng_key)),
+        "buffer_x": np.asarray(state.buffer[0]),
+        "buffer_u": np.asarray(state.buffer[1]),
+        "visited": np.asarray(state.visited),
+    }
+    spec = {
+        "format": _STATE_FORMAT,
+        "version": _STATE_VERSION,
+        "config": dataclasses.asdict(config),
+        "next_round": int(state.next_round),
+        "history": state.history,
+        "best_return": best_return,
+        "best_round": int(best_round),
+    }
+    data = serialization.msgpack_serialize(payload)
+    return write_checked(path, DAGGER_STATE_FILE, data, DAGGER_SPEC_FILE, spec)
+
+
+def load_dagger_state(path, learner: Learner, config: DAggerConfig) -> DAggerState:
+    """Read a :func:`save_dagger_state` directory (the learner gives the params' structure).
+
+    Raises:
+        FileNotFoundError: the directory or one of its files is missing.
+        ValueError: not a jmbrl DAgger state, of another config, corrupt (SHA-256 mismatch),
+            or params that do not fit the learner; each names the file.
+    """
+    from pathlib import Path
+
+    from flax import serialization
+
+    from jmbrl.utils.io import config_differences, read_checked
+
+    spec, data = read_checked(
+        path, DAGGER_STATE_FILE, DAGGER_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "DAgger state"
+    )
+    changed = config_differences(spec.get("config"), dataclasses.asdict(config))
+    if changed:
+        raise ValueError(
+            f"{Path(path) / DAGGER_SPEC_FILE} is the state of a run with other settings "
+            f"(differs in {changed}); a resume needs the same settings"
+        )
+    template = learner.init(jax.random.key(0))
+    try:
+        raw = serialization.msgpack_restore(data)
+        params = serialization.from_state_dict(template, raw["params"])
+        best_params = serialization.from_state_dict(template, raw["best_params"])
+        shapes = [np.shape(x) for x in jax.tree.leaves(template)]
+        for tree in (params, best_params):
+            if [np.shape(x) for x in jax.tree.leaves(tree)] != shapes:
+                raise ValueError("parameter shapes differ from the learner's")
+        key = jnp.asarray(raw["key"])
+        if bool(raw["key_typed"]):
+            key = jax.random.wrap_key_data(key)
+        buffer = (np.asarray(raw["buffer_x"]), np.asarray(raw["buffer_u"]))
+        visited = np.asarray(raw["visited"])
+    except Exception as err:  # msgpack / structure errors of many types
+        raise ValueError(
+            f"{Path(path) / DAGGER_STATE_FILE} does not fit this learner: "
+            f"{type(err).__name__}: {err}"
+        ) from None
+    best = None
+    if spec.get("best_return") is not None:
+        best = (float(spec["best_return"]), int(spec["best_round"]), best_params)
+    params = jax.tree.map(jnp.asarray, params)
+    return DAggerState(int(spec["next_round"]), params, key, buffer, spec["history"], visited, best)

@@ -34,7 +34,6 @@ import contextlib
 import dataclasses
 import functools
 import io
-import json
 import math
 import os
 import time
@@ -47,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
+from jmbrl.utils.io import config_differences, read_checked, write_checked
 
 with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
     from brax import envs as brax_envs
@@ -443,7 +442,6 @@ def save_state(
     """Write the carry after ``done_epochs`` evaluations (atomically); returns ``path``."""
     from flax import serialization
 
-    path = Path(path)
     payload = serialization.to_bytes(jax.tree.map(np.asarray, carry))
     spec = {
         "format": _STATE_FORMAT,
@@ -453,11 +451,8 @@ def save_state(
         "done_epochs": int(done_epochs),
         "env_steps": int(carry.learner.env_steps),
         "history": history,
-        "sha256": sha256_hex(payload),
     }
-    atomic_write_bytes(path / STATE_FILE, payload)
-    atomic_write_json(path / STATE_SPEC_FILE, spec)
-    return path
+    return write_checked(path, STATE_FILE, payload, STATE_SPEC_FILE, spec)
 
 
 def load_state(
@@ -474,42 +469,20 @@ def load_state(
     """
     from flax import serialization
 
-    path = Path(path)
-    spec_file, state_file = path / STATE_SPEC_FILE, path / STATE_FILE
-    for file in (spec_file, state_file):
-        if not file.is_file():
-            raise FileNotFoundError(
-                f"no SAC training state at {path}: {file} is missing (a run saves it after "
-                "its first evaluation)"
-            )
-    try:
-        spec = json.loads(spec_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{spec_file} is not valid JSON: {err}") from None
-    if not isinstance(spec, dict) or spec.get("format") != _STATE_FORMAT:
-        raise ValueError(f"{spec_file} is not a jmbrl SAC training state")
-    if spec.get("version") != _STATE_VERSION:
+    spec, data = read_checked(
+        path, STATE_FILE, STATE_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "SAC training state"
+    )
+    changed = config_differences(spec.get("config"), dataclasses.asdict(config))
+    if changed or spec.get("episode_length") != episode_length:
         raise ValueError(
-            f"{spec_file}: state version {spec.get('version')}, this code reads "
-            f"version {_STATE_VERSION}"
+            f"{Path(path) / STATE_SPEC_FILE} is the state of a run with other settings "
+            f"(differs in {changed or ['episode_length']}); a resume needs the same settings"
         )
-    want, saved = _jsonable(dataclasses.asdict(config)), _jsonable(spec.get("config"))
-    if saved != want or spec.get("episode_length") != episode_length:
-        saved = saved if isinstance(saved, dict) else {}
-        changed = [k for k in want if saved.get(k) != want[k]] or ["episode_length"]
-        raise ValueError(
-            f"{spec_file} is the state of a run with other settings (differs in {changed}); "
-            "a resume needs the same settings"
-        )
-    data = state_file.read_bytes()
-    corrupt = checksum_mismatch(data, spec.get("sha256", ""), STATE_SPEC_FILE)
-    if corrupt:
-        raise ValueError(f"{state_file} {corrupt}")
     try:
         carry = serialization.from_bytes(template, data)
     except Exception as err:  # msgpack / structure errors of many types
         raise ValueError(
-            f"{state_file} does not match the networks and envs of its config: "
+            f"{Path(path) / STATE_FILE} does not match the networks and envs of its config: "
             f"{type(err).__name__}: {err}"
         ) from None
     # JSON has no NaN (atomic_write_json writes null): the curve's gaps come back as NaN
@@ -518,14 +491,3 @@ def load_state(
         for k in _HISTORY_KEYS
     }
     return jax.tree.map(jnp.asarray, carry), int(spec["done_epochs"]), history
-
-
-def _jsonable(value):
-    """``value`` with NaN (or null, as JSON has no NaN) as ``None``, for comparing configs."""
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    return value

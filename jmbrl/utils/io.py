@@ -33,11 +33,14 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "checksum_mismatch",
+    "config_differences",
     "current_umask",
+    "read_checked",
     "remove_stale_temporaries",
     "save_figure",
     "sha256_hex",
     "to_jsonable",
+    "write_checked",
 ]
 
 
@@ -185,3 +188,75 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
     fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return atomic_write_bytes(path, buffer.getvalue())
+
+
+# ----------------------------------------------------------- a payload with a checked spec
+# The layout of the resumable training states (SAC's, DAgger's): a binary payload file and
+# a JSON spec written after it that records the payload's SHA-256, so a complete spec vouches
+# for a complete, unmodified payload.
+def write_checked(
+    directory: str | os.PathLike, payload_name: str, payload: bytes, spec_name: str, spec: dict
+) -> Path:
+    """Write ``directory/payload_name``, then ``directory/spec_name`` (``spec`` plus
+    ``"sha256"`` of the payload), each atomically; returns ``directory``."""
+    directory = Path(directory)
+    atomic_write_bytes(directory / payload_name, payload)
+    atomic_write_json(directory / spec_name, {**spec, "sha256": sha256_hex(payload)})
+    return directory
+
+
+def read_checked(
+    directory: str | os.PathLike,
+    payload_name: str,
+    spec_name: str,
+    fmt: str,
+    version: int,
+    what: str,
+) -> tuple[dict, bytes]:
+    """Read a :func:`write_checked` pair: ``(spec, payload)``.
+
+    ``fmt`` and ``version`` must match the spec's ``format`` and ``version``; ``what`` names
+    the thing in messages ("SAC training state").
+
+    Raises:
+        FileNotFoundError: the directory or one of the two files is missing.
+        ValueError: the spec is not JSON, of another format or version, or the payload's
+            SHA-256 differs from the recorded one; each message names the file.
+    """
+    directory = Path(directory)
+    spec_file, payload_file = directory / spec_name, directory / payload_name
+    for file in (spec_file, payload_file):
+        if not file.is_file():
+            raise FileNotFoundError(f"no {what} at {directory}: {file} is missing")
+    try:
+        spec = json.loads(spec_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{spec_file} is not valid JSON: {err}") from None
+    if not isinstance(spec, dict) or spec.get("format") != fmt:
+        raise ValueError(f"{spec_file} is not a jmbrl {what}")
+    if spec.get("version") != version:
+        raise ValueError(
+            f"{spec_file}: {what} version {spec.get('version')}, this code reads version {version}"
+        )
+    payload = payload_file.read_bytes()
+    corrupt = checksum_mismatch(payload, str(spec.get("sha256", "")), spec_name)
+    if corrupt:
+        raise ValueError(f"{payload_file} {corrupt}")
+    return spec, payload
+
+
+def config_differences(saved: Any, now: dict) -> list[str]:
+    """The keys of ``now`` (a config as a dict) whose values differ from ``saved`` (the same
+    config read back from JSON: tuples as lists, NaN as null)."""
+    saved = saved if isinstance(saved, dict) else {}
+    return [k for k in now if _json_form(saved.get(k)) != _json_form(now[k])]
+
+
+def _json_form(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_form(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_form(v) for v in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value

@@ -268,3 +268,62 @@ def _linear_learner_on(n: int):
         return lambda key, x, t: jnp.concatenate([x, jnp.ones(1, x.dtype)]) @ params
 
     return Learner(lambda key: jnp.zeros((n + 1, 1)), fit, policy)
+
+
+class _StopError(Exception):
+    pass
+
+
+@pytest.mark.x64
+def test_a_run_resumed_from_its_saved_state_ends_as_the_uninterrupted_run(tmp_path):
+    """Reference: the uninterrupted run. Every random draw (initial states, the expert's
+    coin, the learner's noisy fit) comes from the key, so a resume that lost or repeated
+    any of it would differ. Stopped after round 2 of 4 (the state saved, then the hook
+    raises), loaded and continued: params, best round, history, buffer and visited states
+    are identical."""
+    from jmbrl.agents.dagger import load_dagger_state, save_dagger_state
+
+    good = _linear_learner()
+
+    def noisy_fit(params, obs, actions, key):
+        params, info = good.fit(params, obs, actions, key)
+        return params + 0.05 * jax.random.normal(key, params.shape), info
+
+    learner = Learner(good.init, noisy_fit, good.policy)
+    config = DAggerConfig(rounds=4, episodes_per_round=2, horizon=5, beta0=0.5, keep_best=True)
+    kwargs = dict(
+        expert=lambda key, x, t: jnp.asarray(K_EXPERT) @ x,
+        learner=learner,
+        step=lambda x, u: jnp.asarray(A) @ x + jnp.asarray(B) @ u,
+        reward=lambda x, u: -(x @ x + 0.1 * u @ u),
+        initial_states=lambda key, n: jax.random.normal(key, (n, 2)),
+        config=config,
+        key=jax.random.key(3),
+    )
+    full = dagger(**kwargs)
+
+    def save_then_stop(state):
+        save_dagger_state(tmp_path, state, config)
+        if state.next_round == 2:
+            raise _StopError
+
+    with pytest.raises(_StopError):
+        dagger(**kwargs, on_round=save_then_stop)
+    state = load_dagger_state(tmp_path, learner, config)
+    assert state.next_round == 2 and state.visited.shape == (2, 2, 5, 2)
+    resumed = dagger(**kwargs, state=state)
+    np.testing.assert_array_equal(resumed.params, full.params)
+    assert resumed.best_round == full.best_round
+    assert resumed.history == full.history
+    for got, want in zip(resumed.buffer, full.buffer, strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(resumed.visited, full.visited)
+    # a state of other settings, or with damaged bytes, is refused, naming the file
+    with pytest.raises(ValueError, match=r"other settings.*rounds"):
+        load_dagger_state(tmp_path, learner, dataclasses.replace(config, rounds=5))
+    payload = tmp_path / "dagger_state.msgpack"
+    data = bytearray(payload.read_bytes())
+    data[-1] ^= 0x01
+    payload.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"dagger_state.msgpack .*checksum"):
+        load_dagger_state(tmp_path, learner, config)
