@@ -14,11 +14,15 @@ the evaluations), ``process_s`` (the same plus importing jax/brax/jmbrl, from pr
 this machine (2 cores, default settings, [64, 64]): Stable-Baselines3 SAC 63 s, SBX SAC 28 s.
 
 ``--quick`` runs only the default setting; the full run tries a few settings and seeds.
+``--trainer both`` runs every setting with jmbrl's loop (:mod:`jmbrl.agents.sac_train`) and
+with brax's own ``sac.train`` (the same settings and seed, hence the same learning curve up
+to float rounding), alternating, so the two loops' speeds compare on the same machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -46,7 +50,42 @@ class _SolvedError(Exception):
     pass
 
 
-def _one(overrides: dict, seed: int, eval_every: int) -> dict:
+def _brax_train(env, config, progress) -> None:
+    """brax 0.14.2's own trainer with the settings of ``config`` (brax's entropy defaults)."""
+    import functools
+    import warnings
+
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as brax_sac
+
+    from jmbrl.agents.sac import ScaledActionWrapper, action_scale
+
+    with warnings.catch_warnings():  # brax calls jax.device_put_replicated (deprecated)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        brax_sac.train(
+            environment=ScaledActionWrapper(env, action_scale(env)),
+            num_timesteps=config.num_timesteps,
+            episode_length=config.episode_length,
+            num_envs=config.num_envs,
+            num_eval_envs=config.num_eval_envs,
+            learning_rate=config.learning_rate,
+            discounting=config.discounting,
+            seed=config.seed,
+            batch_size=config.batch_size,
+            num_evals=config.num_evals,
+            tau=config.tau,
+            min_replay_size=config.min_replay_size,
+            max_replay_size=min(config.max_replay_size, config.num_timesteps),
+            grad_updates_per_step=config.grad_updates_per_step,
+            deterministic_eval=config.deterministic_eval,
+            network_factory=functools.partial(
+                sac_networks.make_sac_networks, hidden_layer_sizes=config.hidden_layer_sizes
+            ),
+            progress_fn=progress,
+        )
+
+
+def _one(overrides: dict, seed: int, eval_every: int, trainer: str = "jmbrl") -> dict:
     """Run one setting in this process; returns the result dict."""
     from jmbrl.agents.sac import SACConfig, train_sac
     from jmbrl.envs import make
@@ -73,7 +112,10 @@ def _one(overrides: dict, seed: int, eval_every: int) -> dict:
 
     solved = False
     try:
-        train_sac(env, config, progress=progress)
+        if trainer == "brax":
+            _brax_train(env, config, progress)
+        else:
+            train_sac(env, config, progress=progress)
     except _SolvedError:
         solved = True
     now = time.perf_counter()
@@ -87,6 +129,7 @@ def _one(overrides: dict, seed: int, eval_every: int) -> dict:
         "first_eval_s": curve[0][2],
         "config": {k: v for k, v in overrides.items()},
         "seed": seed,
+        "trainer": trainer,
     }
 
 
@@ -96,11 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="write the results as JSON here")
     parser.add_argument("--seeds", type=int, default=2, help="seeds per setting (full run)")
     parser.add_argument("--eval_every", type=int, default=500, help="env steps between evals")
+    parser.add_argument(
+        "--trainer",
+        choices=("jmbrl", "brax", "both"),
+        default="jmbrl",
+        help="jmbrl's loop, brax's sac.train, or both alternately (the same settings)",
+    )
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one setting
     args = parser.parse_args(argv)
     if args.one:
         spec = json.loads(args.one)
-        print(json.dumps(_one(spec["overrides"], spec["seed"], args.eval_every)))
+        result = _one(spec["overrides"], spec["seed"], args.eval_every, spec["trainer"])
+        print(json.dumps(result))
         return 0
 
     names = [DEFAULT] if args.quick else list(SETTINGS)
@@ -112,32 +162,35 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     results = []
-    for name in names:
-        for seed in seeds:
-            spec = json.dumps({"overrides": SETTINGS[name], "seed": seed})
-            cmd = [sys.executable, "-m", "benchmarks.bench_sac", "--one", spec]
-            cmd += ["--eval_every", str(args.eval_every)]
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if proc.returncode != 0:
-                print(f"{name} seed {seed}: FAILED\n{proc.stderr[-2000:]}", flush=True)
-                continue
-            result = json.loads(proc.stdout.strip().splitlines()[-1])
-            result["setting"] = name
-            results.append(result)
-            if result["solved"]:
-                print(
-                    f"{name:<28} seed {seed}: solved at {result['env_steps']:>6d} steps, "
-                    f"{result['solve_s']:6.1f} s from train_sac ({result['process_s']:6.1f} s "
-                    f"with imports; first eval, i.e. compile + pre-fill, at "
-                    f"{result['first_eval_s']:.1f} s), return {result['final_return']:.1f}",
-                    flush=True,
-                )
-            else:
-                print(
-                    f"{name:<28} seed {seed}: NOT solved in {result['env_steps']} steps "
-                    f"(last return {result['final_return']:.1f})",
-                    flush=True,
-                )
+    trainers = ("jmbrl", "brax") if args.trainer == "both" else (args.trainer,)
+    for name, seed, trainer in itertools.product(names, seeds, trainers):
+        # one fresh process per (setting, seed, trainer)
+        spec = json.dumps({"overrides": SETTINGS[name], "seed": seed, "trainer": trainer})
+        cmd = [sys.executable, "-m", "benchmarks.bench_sac", "--one", spec]
+        cmd += ["--eval_every", str(args.eval_every)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            print(f"{name} seed {seed} {trainer}: FAILED\n{proc.stderr[-2000:]}", flush=True)
+            continue
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        result["setting"] = name
+        results.append(result)
+        if result["solved"]:
+            print(
+                f"{name:<28} seed {seed} {trainer:<5}: solved at {result['env_steps']:>6d} "
+                f"steps, "
+                f"{result['solve_s']:6.1f} s from the trainer's start ({result['process_s']:6.1f} s "
+                f"with imports; first eval, i.e. compile + pre-fill, at "
+                f"{result['first_eval_s']:.1f} s), return {result['final_return']:.1f}",
+                flush=True,
+            )
+        else:
+            print(
+                f"{name:<28} seed {seed} {trainer:<5}: NOT solved in {result['env_steps']} "
+                f"steps "
+                f"(last return {result['final_return']:.1f})",
+                flush=True,
+            )
     if args.out:
         from jmbrl.utils.io import atomic_write_json
 
