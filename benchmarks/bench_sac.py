@@ -178,10 +178,10 @@ def main(argv: list[str] | None = None) -> int:
         if result["solved"]:
             print(
                 f"{name:<28} seed {seed} {trainer:<5}: solved at {result['env_steps']:>6d} "
-                f"steps, "
-                f"{result['solve_s']:6.1f} s from the trainer's start ({result['process_s']:6.1f} s "
-                f"with imports; first eval, i.e. compile + pre-fill, at "
-                f"{result['first_eval_s']:.1f} s), return {result['final_return']:.1f}",
+                f"steps, {result['solve_s']:6.1f} s from the trainer's start "
+                f"({result['process_s']:6.1f} s with imports; first eval, i.e. compile + "
+                f"pre-fill, at {result['first_eval_s']:.1f} s), return "
+                f"{result['final_return']:.1f}",
                 flush=True,
             )
         else:

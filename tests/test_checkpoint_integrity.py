@@ -338,3 +338,42 @@ def test_sac_round_trip_still_exact(tmp_path):
     assert dataclasses.asdict(spec["config"]) == dataclasses.asdict(SAC_CONFIG)
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(loaded), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# ------------------------------------------------------------- resumable states (write_checked)
+def test_a_kill_between_the_payload_and_the_spec_leaves_the_previous_state_loadable(
+    tmp_path, monkeypatch
+):
+    """Reference: hashlib's digest of the bytes written, and the previous pair read back
+    unchanged after a write that dies between its payload and its spec (the spec's atomic
+    write raises, as a kill there would stop it); the next complete write removes the
+    orphaned payload."""
+    from jmbrl.utils import io as jio
+
+    spec = {"format": "test-state", "version": 1, "round": 1}
+    jio.write_checked(tmp_path, "state.msgpack", b"first", "state.json", spec)
+    saved = json.loads((tmp_path / "state.json").read_text())
+    assert saved["sha256"] == hashlib.sha256(b"first").hexdigest()
+
+    def killed(path, value):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(jio, "atomic_write_json", killed)
+        with pytest.raises(KeyboardInterrupt):
+            jio.write_checked(tmp_path, "state.msgpack", b"second", "state.json", spec)
+    assert len(list(tmp_path.glob("state.*.msgpack"))) == 2  # the new payload, orphaned
+    got, payload, _ = jio.read_checked(tmp_path, "state.json", "test-state", 1, "test state")
+    assert payload == b"first" and got["round"] == 1
+    jio.write_checked(tmp_path, "state.msgpack", b"third", "state.json", {**spec, "round": 3})
+    assert [p.name for p in tmp_path.glob("state.*.msgpack")] == [
+        f"state.{hashlib.sha256(b'third').hexdigest()[:16]}.msgpack"
+    ]
+    got, payload, _ = jio.read_checked(tmp_path, "state.json", "test-state", 1, "test state")
+    assert payload == b"third" and got["round"] == 3
+    with pytest.raises(ValueError, match="version 1, this code reads version 2"):
+        jio.read_checked(tmp_path, "state.json", "test-state", 2, "test state")
+    with pytest.raises(ValueError, match="is not a jmbrl other state"):
+        jio.read_checked(tmp_path, "state.json", "other", 1, "other state")
+    with pytest.raises(FileNotFoundError, match="state.json is missing"):
+        jio.read_checked(tmp_path / "nowhere", "state.json", "test-state", 1, "test state")

@@ -351,7 +351,7 @@ def dagger(
 
 
 # --------------------------------------------------------------------------- the state
-DAGGER_STATE_FILE = "dagger_state.msgpack"
+DAGGER_STATE_FILE = "dagger_state.msgpack"  # base name: written as dagger_state.<sha>.msgpack
 DAGGER_SPEC_FILE = "dagger_state.json"
 _STATE_FORMAT = "jmbrl-dagger-state"
 _STATE_VERSION = 1
@@ -364,7 +364,7 @@ def _key_data(key: jax.Array) -> np.ndarray:
 
 def save_dagger_state(path, state: DAggerState, config: DAggerConfig) -> Any:
     """Write ``state`` (after ``state.next_round`` rounds of a run with ``config``) to the
-    directory ``path`` atomically: ``dagger_state.msgpack`` (params, best params, key,
+    directory ``path`` atomically: ``dagger_state.<sha>.msgpack`` (params, best params, key,
     buffer, visited states) and then ``dagger_state.json`` (config, round, history, best
     round and return, the payload's SHA-256). Returns ``path``."""
     from flax import serialization
@@ -391,7 +391,8 @@ def save_dagger_state(path, state: DAggerState, config: DAggerConfig) -> Any:
         "best_round": int(best_round),
     }
     data = serialization.msgpack_serialize(payload)
-    return write_checked(path, DAGGER_STATE_FILE, data, DAGGER_SPEC_FILE, spec)
+    write_checked(path, DAGGER_STATE_FILE, data, DAGGER_SPEC_FILE, spec)
+    return path
 
 
 def load_dagger_state(path, learner: Learner, config: DAggerConfig) -> DAggerState:
@@ -408,8 +409,8 @@ def load_dagger_state(path, learner: Learner, config: DAggerConfig) -> DAggerSta
 
     from jmbrl.utils.io import config_differences, read_checked
 
-    spec, data = read_checked(
-        path, DAGGER_STATE_FILE, DAGGER_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "DAgger state"
+    spec, data, file = read_checked(
+        path, DAGGER_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "DAgger state"
     )
     changed = config_differences(spec.get("config"), dataclasses.asdict(config))
     if changed:
@@ -432,10 +433,7 @@ def load_dagger_state(path, learner: Learner, config: DAggerConfig) -> DAggerSta
         buffer = (np.asarray(raw["buffer_x"]), np.asarray(raw["buffer_u"]))
         visited = np.asarray(raw["visited"])
     except Exception as err:  # msgpack / structure errors of many types
-        raise ValueError(
-            f"{Path(path) / DAGGER_STATE_FILE} does not fit this learner: "
-            f"{type(err).__name__}: {err}"
-        ) from None
+        raise ValueError(f"{file} does not fit this learner: {type(err).__name__}: {err}") from None
     best = None
     if spec.get("best_return") is not None:
         best = (float(spec["best_return"]), int(spec["best_round"]), best_params)

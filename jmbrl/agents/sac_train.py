@@ -70,7 +70,7 @@ __all__ = [
     "train",
 ]
 
-STATE_FILE = "sac_state.msgpack"
+STATE_FILE = "sac_state.msgpack"  # the payload's base name: written as sac_state.<sha>.msgpack
 STATE_SPEC_FILE = "sac_state.json"
 _STATE_FORMAT = "jmbrl-sac-train-state"
 _STATE_VERSION = 1
@@ -452,7 +452,8 @@ def save_state(
         "env_steps": int(carry.learner.env_steps),
         "history": history,
     }
-    return write_checked(path, STATE_FILE, payload, STATE_SPEC_FILE, spec)
+    write_checked(path, STATE_FILE, payload, STATE_SPEC_FILE, spec)
+    return Path(path)
 
 
 def load_state(
@@ -469,8 +470,8 @@ def load_state(
     """
     from flax import serialization
 
-    spec, data = read_checked(
-        path, STATE_FILE, STATE_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "SAC training state"
+    spec, data, file = read_checked(
+        path, STATE_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "SAC training state"
     )
     changed = config_differences(spec.get("config"), dataclasses.asdict(config))
     if changed or spec.get("episode_length") != episode_length:
@@ -482,7 +483,7 @@ def load_state(
         carry = serialization.from_bytes(template, data)
     except Exception as err:  # msgpack / structure errors of many types
         raise ValueError(
-            f"{Path(path) / STATE_FILE} does not match the networks and envs of its config: "
+            f"{file} does not match the networks and envs of its config: "
             f"{type(err).__name__}: {err}"
         ) from None
     # JSON has no NaN (atomic_write_json writes null): the curve's gaps come back as NaN

@@ -191,43 +191,51 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
 
 
 # ----------------------------------------------------------- a payload with a checked spec
-# The layout of the resumable training states (SAC's, DAgger's): a binary payload file and
-# a JSON spec written after it that records the payload's SHA-256, so a complete spec vouches
-# for a complete, unmodified payload.
+# The layout of the resumable training states (SAC's, DAgger's), rewritten again and again
+# in one directory: a binary payload and a JSON spec that names the payload file and records
+# its SHA-256. The payload goes to a new file named by its hash (``state.<sha>.msgpack``)
+# and the spec is replaced after it, so a kill at any moment leaves either the old pair or the
+# new one, both complete; older payloads are removed once the new spec is in place.
 def write_checked(
     directory: str | os.PathLike, payload_name: str, payload: bytes, spec_name: str, spec: dict
 ) -> Path:
-    """Write ``directory/payload_name``, then ``directory/spec_name`` (``spec`` plus
-    ``"sha256"`` of the payload), each atomically; returns ``directory``."""
+    """Write the payload as ``directory/<stem>.<sha256[:16]><suffix>`` of ``payload_name``,
+    then ``directory/spec_name`` (``spec`` plus ``"payload"``, the file's name, and
+    ``"sha256"``), each atomically; then remove the payloads of earlier writes. Returns the
+    payload's path."""
     directory = Path(directory)
-    atomic_write_bytes(directory / payload_name, payload)
-    atomic_write_json(directory / spec_name, {**spec, "sha256": sha256_hex(payload)})
-    return directory
+    digest = sha256_hex(payload)
+    base = Path(payload_name)
+    target = directory / f"{base.stem}.{digest[:16]}{base.suffix}"
+    atomic_write_bytes(target, payload)
+    atomic_write_json(directory / spec_name, {**spec, "payload": target.name, "sha256": digest})
+    for old in directory.glob(f"{base.stem}.*{base.suffix}"):
+        if old.name != target.name:
+            old.unlink(missing_ok=True)
+    return target
 
 
 def read_checked(
     directory: str | os.PathLike,
-    payload_name: str,
     spec_name: str,
     fmt: str,
     version: int,
     what: str,
-) -> tuple[dict, bytes]:
-    """Read a :func:`write_checked` pair: ``(spec, payload)``.
+) -> tuple[dict, bytes, Path]:
+    """Read a :func:`write_checked` pair: ``(spec, payload, payload path)``.
 
     ``fmt`` and ``version`` must match the spec's ``format`` and ``version``; ``what`` names
     the thing in messages ("SAC training state").
 
     Raises:
-        FileNotFoundError: the directory or one of the two files is missing.
+        FileNotFoundError: the directory, the spec or the payload it names is missing.
         ValueError: the spec is not JSON, of another format or version, or the payload's
             SHA-256 differs from the recorded one; each message names the file.
     """
     directory = Path(directory)
-    spec_file, payload_file = directory / spec_name, directory / payload_name
-    for file in (spec_file, payload_file):
-        if not file.is_file():
-            raise FileNotFoundError(f"no {what} at {directory}: {file} is missing")
+    spec_file = directory / spec_name
+    if not spec_file.is_file():
+        raise FileNotFoundError(f"no {what} at {directory}: {spec_file} is missing")
     try:
         spec = json.loads(spec_file.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -238,11 +246,17 @@ def read_checked(
         raise ValueError(
             f"{spec_file}: {what} version {spec.get('version')}, this code reads version {version}"
         )
+    name = str(spec.get("payload", ""))
+    payload_file = directory / name
+    if not name or Path(name).name != name:
+        raise ValueError(f"{spec_file} names no payload file in its directory ({name!r})")
+    if not payload_file.is_file():
+        raise FileNotFoundError(f"no {what} at {directory}: {payload_file} is missing")
     payload = payload_file.read_bytes()
     corrupt = checksum_mismatch(payload, str(spec.get("sha256", "")), spec_name)
     if corrupt:
         raise ValueError(f"{payload_file} {corrupt}")
-    return spec, payload
+    return spec, payload, payload_file
 
 
 def config_differences(saved: Any, now: dict) -> list[str]:

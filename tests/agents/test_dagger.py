@@ -8,6 +8,7 @@ closed-form roll-outs of a linear system, and the gains of a linear expert.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -321,9 +322,9 @@ def test_a_run_resumed_from_its_saved_state_ends_as_the_uninterrupted_run(tmp_pa
     # a state of other settings, or with damaged bytes, is refused, naming the file
     with pytest.raises(ValueError, match=r"other settings.*rounds"):
         load_dagger_state(tmp_path, learner, dataclasses.replace(config, rounds=5))
-    payload = tmp_path / "dagger_state.msgpack"
+    payload = tmp_path / json.loads((tmp_path / "dagger_state.json").read_text())["payload"]
     data = bytearray(payload.read_bytes())
     data[-1] ^= 0x01
     payload.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match=r"dagger_state.msgpack .*checksum"):
+    with pytest.raises(ValueError, match=r"dagger_state\.[0-9a-f]+\.msgpack .*checksum"):
         load_dagger_state(tmp_path, learner, config)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import shutil
 import warnings
 
 import jax
@@ -140,10 +141,14 @@ def test_states_of_other_settings_or_damaged_bytes_are_refused(full_run, tmp_pat
         sac_train.load_state(directory, template, CONFIG, EPISODE + 1)
     with pytest.raises(FileNotFoundError, match="sac_state.json is missing"):
         sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
-    for name in (sac_train.STATE_FILE, sac_train.STATE_SPEC_FILE):
-        (tmp_path / name).write_bytes((directory / name).read_bytes())
-    data = bytearray((tmp_path / sac_train.STATE_FILE).read_bytes())
+    shutil.copytree(directory, tmp_path, dirs_exist_ok=True)
+    spec = json.loads((tmp_path / sac_train.STATE_SPEC_FILE).read_text())
+    payload = tmp_path / spec["payload"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [payload.name, sac_train.STATE_SPEC_FILE]
+    )  # the payloads of earlier evaluations are gone
+    data = bytearray(payload.read_bytes())
     data[len(data) // 2] ^= 0x01  # one flipped bit in the payload
-    (tmp_path / sac_train.STATE_FILE).write_bytes(bytes(data))
-    with pytest.raises(ValueError, match=r"sac_state.msgpack .*checksum"):
+    payload.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"sac_state\.[0-9a-f]+\.msgpack .*checksum"):
         sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
