@@ -20,11 +20,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	$(PY) -m experiments.run $(ARGS)
 
-## make test: the fast suite, jit disabled
+## make test: the fast suite, jit disabled throughout (no `compiled` or `slow` test)
 test: $(STAMP)
-	JAX_DISABLE_JIT=1 JMBRL_JIT=0 $(PY) -m pytest -n $(WORKERS) --durations=15 $(ARGS)
+	JAX_DISABLE_JIT=1 JMBRL_JIT=0 $(PY) -m pytest -n $(WORKERS) --durations=15 \
+		-m "not compiled and not slow" $(ARGS)
 
-## make test-jit: the whole suite with jit on
+## make test-jit: the whole suite with jit on (the compiled and slow tests included)
 test-jit: $(STAMP)
 	JMBRL_JIT=1 $(PY) -m pytest -n $(WORKERS) --durations=15 $(ARGS)
 

@@ -1,14 +1,18 @@
 """Test modes for jmbrl.
 
-* Fast mode (default, ``make test``): jit is disabled (``JAX_DISABLE_JIT=1``), so every test
-  runs eagerly and tiny problems finish in seconds.
-* Jit mode (``make test-jit`` or ``JMBRL_JIT=1``): jit on, the compiled paths are checked.
+* Fast mode (default, ``make test``): jit is disabled (``JAX_DISABLE_JIT=1``) throughout and
+  the tests marked ``compiled`` or ``slow`` are left out, so the suite takes minutes on two
+  cores while every module is still exercised on tiny problems.
+* Jit mode (``make test-jit`` or ``JMBRL_JIT=1``): jit on, every test, the compiled paths and
+  the long end-to-end runs included. CI runs both.
 
 Markers:
 
 * ``@pytest.mark.x64`` runs a test with ``jax_enable_x64`` (float64 references).
-* ``@pytest.mark.compiled`` re-enables jit inside the test even in fast mode: long scans
-  (3000-step Qube roll-outs, large batches) are only practical compiled.
+* ``@pytest.mark.compiled`` re-enables jit inside the test: long scans (3000-step Qube
+  roll-outs, large batches, whole experiments) are only practical compiled. Jit suite only.
+* ``@pytest.mark.slow``: an eager test that takes seconds (long horizons, end-to-end paths,
+  eager-against-compiled comparisons). Jit suite only.
 
 Warnings are errors except the known third-party ones listed in ``pyproject.toml``.
 """

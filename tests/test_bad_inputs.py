@@ -110,6 +110,7 @@ def test_a_run_failing_midway_marks_its_directory(error, code, monkeypatch, tmp_
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_sigint_stops_a_real_run_with_one_line(tmp_path):
     """SIGINT to ``python -m experiments.run`` mid-run: exit code 130, one line on stderr, the
     directory marked failed (interrupted)."""

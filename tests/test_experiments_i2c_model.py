@@ -31,6 +31,7 @@ def _metrics(path):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_i2c_on_a_zero_covariance_model_of_the_true_dynamics_equals_true_i2c():
     """Reference: I2C on the true pendulum dynamics. A stochastic "model" returning
     ``Gaussian(f(x, u), 0)`` adds nothing to the propagation, so the controllers, posterior
@@ -97,6 +98,7 @@ def test_i2c_pendulum_on_an_sngp_model_converges_and_reports_both_costs(tmp_path
     np.testing.assert_allclose(got["true_dynamics_env_cost"], _metrics(ref)["env_cost"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_model_based_cli_rejects_bad_input_with_exit_code_2(tmp_path, capsys):
     """Reference: the CLI contract. Each bad input exits with 2 and a message naming it,
     and the files already saved are untouched."""

@@ -86,6 +86,7 @@ def test_bad_usage_exits_2(argv, message, capsys, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_module_entry_point_exit_code():
     """``python -m experiments.run`` in a fresh process: exit code 2 and the message on stderr."""
     proc = subprocess.run(

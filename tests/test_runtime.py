@@ -69,6 +69,7 @@ def test_reports_whether_glibc_is_there():
     assert runtime.glibc_available() is expected
 
 
+@pytest.mark.slow
 def test_repeated_large_outputs_stop_faulting():
     """Each roll-out's 6.5 MB output costs about one fault per 4 KiB page when glibc serves it
     with a fresh ``mmap``; with freed memory retained, the pages are reused and the faults

@@ -49,6 +49,7 @@ def _mixture(log_prior=None, bandwidth=0.0):
 
 @pytest.mark.x64
 @pytest.mark.parametrize("bandwidth", [0.0, 0.3])
+@pytest.mark.slow
 def test_weights_and_moments_match_numpy_near_the_trajectories(bandwidth):
     """Reference: scipy's multivariate normal densities normalised directly (eq. 5.10) and
     the mixture moments written out in NumPy (eq. 5.11 plus the spread of the means)."""
@@ -75,6 +76,7 @@ def test_weights_and_moments_match_numpy_near_the_trajectories(bandwidth):
     np.testing.assert_allclose(thesis.cov, np.einsum("k,kij->ij", w, U[:, t]), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_far_from_every_trajectory_the_nearest_component_takes_over():
     """Reference: direct density ratios underflow to 0/0 there (NumPy gives NaN); the log-space
     weights stay finite, sum to 1 and select the component nearest in Mahalanobis distance."""
@@ -130,6 +132,7 @@ def _linear_learner():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_dagger_recovers_a_linear_experts_gains_and_runs_the_learner():
     """Reference: the expert's gains, and the closed-form roll-out of the initial learner
     (zero action: x_t = A^t x0), which must be what round 0 visited (the learner ran)."""
@@ -185,6 +188,7 @@ def test_beta_one_executes_the_expert():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_keep_best_returns_the_round_whose_learner_did_best():
     """Reference: a learner whose later fits are spoilt on purpose (destabilising gains);
     the validation return of round 0 (the expert's gains) is the closed-form closed-loop

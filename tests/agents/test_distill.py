@@ -67,6 +67,7 @@ def _distrax_kl(mean_p, cov_p, mean_q, cov_q):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_moment_matching_loss_equals_distrax_kl():
     """Reference: distrax's KL[N(target) || N(prediction)], averaged over the batch, both for
     the loss on random Gaussians and for the loss the training uses on an SNGP's
@@ -196,6 +197,7 @@ def test_distils_a_linear_controller_family():
     assert np.mean(np.abs(pred - ref)) < 0.02, np.mean(np.abs(pred - ref))
 
 
+@pytest.mark.slow
 def test_policy_clips_to_bounds():
     """The policy is the predictive mean, clipped (reference: ``model.apply`` and np.clip)."""
     model = SNGP(out_dim=2, hidden=(4,), num_features=8)

@@ -91,6 +91,7 @@ def test_checkpoint_round_trip_gives_identical_actions(trained, tmp_path):
         )
 
 
+@pytest.mark.slow
 def test_missing_and_mismatched_checkpoints_raise_clear_errors(tmp_path):
     env = make("Pendulum-v0")
     config = dataclasses.replace(TINY, hidden_layer_sizes=(8, 8))

@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import shutil
 import warnings
 
 import jax
@@ -29,8 +28,6 @@ CONFIG = SACConfig(
 )
 EPISODE = 25
 
-pytestmark = pytest.mark.compiled  # eager SAC steps take seconds each
-
 
 def _env():
     return ScaledActionWrapper(make("Pendulum-v0"), 2.0)
@@ -40,7 +37,7 @@ class _StopError(Exception):
     pass
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module")  # jit on: eager SAC steps take seconds each
 def full_run(tmp_path_factory):
     """One uninterrupted run that saves its state after every evaluation."""
     directory = tmp_path_factory.mktemp("full")
@@ -56,6 +53,7 @@ def _max_diff(a, b) -> float:
     return max(jax.tree.leaves(diffs))
 
 
+@pytest.mark.compiled
 def test_the_loop_trains_the_parameters_brax_trains(full_run):
     """brax 0.14.2's sac.train with the same settings and seed: the loop follows its key
     splits, so only float rounding (pmap against jit) may differ."""
@@ -97,6 +95,7 @@ def test_the_loop_trains_the_parameters_brax_trains(full_run):
     assert history["env_steps"] == [0, 32 + 134, 32 + 268]
 
 
+@pytest.mark.compiled
 def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
     """Stopped after its first evaluation past the pre-fill (the progress hook raises), then
     resumed from the saved state: the same parameters and learning curve, to the bit."""
@@ -130,23 +129,30 @@ def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
         np.testing.assert_array_equal(history[key], history2[key], err_msg=key)
 
 
-def test_states_of_other_settings_or_damaged_bytes_are_refused(full_run, tmp_path):
-    directory, *_ = full_run
-    with jax.disable_jit(False):
-        template = sac_train._pieces(_env(), CONFIG, EPISODE)[0](CONFIG.seed)
+def test_a_saved_state_reads_back_exactly_and_other_settings_or_damage_are_refused(tmp_path):
+    """Reference: the carry written (every leaf compared), the settings it was saved with and
+    the bytes this test flips. A fresh carry (no training: eager and quick)."""
+    init = sac_train._pieces(_env(), CONFIG, EPISODE)[0]
+    carry = init(CONFIG.seed)
+    history = {k: [0.5, float("nan")] for k in sac_train._HISTORY_KEYS}
+    sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, 1, history)
+    template = init(CONFIG.seed + 1)  # other values, the same structure
+    loaded, done, got_history = sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
+    assert done == 1 and _max_diff(loaded, carry) == 0.0
+    assert got_history["alpha"][0] == 0.5 and np.isnan(got_history["alpha"][1])
     other = dataclasses.replace(CONFIG, batch_size=8)
     with pytest.raises(ValueError, match=r"other settings.*batch_size"):
-        sac_train.load_state(directory, template, other, EPISODE)
+        sac_train.load_state(tmp_path, template, other, EPISODE)
     with pytest.raises(ValueError, match="episode_length"):
-        sac_train.load_state(directory, template, CONFIG, EPISODE + 1)
+        sac_train.load_state(tmp_path, template, CONFIG, EPISODE + 1)
     with pytest.raises(FileNotFoundError, match="sac_state.json is missing"):
-        sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
-    shutil.copytree(directory, tmp_path, dirs_exist_ok=True)
+        sac_train.load_state(tmp_path / "nowhere", template, CONFIG, EPISODE)
+    sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, 2, history)
     spec = json.loads((tmp_path / sac_train.STATE_SPEC_FILE).read_text())
     payload = tmp_path / spec["payload"]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         [payload.name, sac_train.STATE_SPEC_FILE]
-    )  # the payloads of earlier evaluations are gone
+    )  # the payload of the earlier save is gone
     data = bytearray(payload.read_bytes())
     data[len(data) // 2] ^= 0x01  # one flipped bit in the payload
     payload.write_bytes(bytes(data))

@@ -297,6 +297,7 @@ def test_action_bounds_clip_the_mean_not_the_draws():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_tvlgc_is_a_vmappable_pytree():
     """Reference: per-controller NumPy means vs jax.vmap over a stack of 5 controllers (and
     states), jax.tree.map indexing gives back each controller, jit takes it as an argument."""
@@ -380,6 +381,7 @@ def test_constant_controller_dtype():
         assert ctrl.K.dtype == ctrl.k.dtype == ctrl.cov.dtype == jnp.float32
 
 
+@pytest.mark.slow
 def test_zero_covariance_draws_equal_the_mean():
     """Reference: N(mean, 0) is a point mass; a singular [[1, 1], [1, 1]] covariance gives
     draws whose difference of components is exactly 0 (they lie on its range)."""

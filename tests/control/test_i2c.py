@@ -77,7 +77,11 @@ def np_filter_smoother(K, k, U, m0, S0, alpha, target, jitter):
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("rule", [cubature(), GaussHermite(2), Linearization()], ids=str)
+@pytest.mark.parametrize(
+    "rule",
+    [pytest.param(cubature(), marks=pytest.mark.slow), GaussHermite(2), Linearization()],
+    ids=str,
+)
 def test_filter_and_smoother_equal_kalman_and_rts(rule):
     """Reference: NumPy Kalman filter + RTS smoother; every dynamics rule is exact on the
     affine dynamics and the exact quadratic nudge is a Gaussian measurement update."""
@@ -234,6 +238,7 @@ def test_batched_equals_single_runs():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_jit_and_eager_agree():
     """Reference: the same solve with jit disabled and enabled."""
     problem, config, x0 = _tiny()
@@ -292,6 +297,7 @@ def test_bad_inputs():
 
 
 @pytest.mark.parametrize("bad", ["nan-mean", "non-pd-cov"])
+@pytest.mark.slow
 def test_a_bad_initial_state_is_flagged_alone(bad):
     """Reference: the same solve with a good state in the bad one's place. Only the bad
     state gets ``ok = False``; every other state's controller and cost history are

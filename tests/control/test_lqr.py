@@ -125,6 +125,7 @@ def solve(problem, horizon):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_long_horizon_first_gain_is_the_infinite_horizon_gain():
     """Reference: scipy.linalg.solve_discrete_are (with the cross term s = N) and its gain
     K = -(R + B^T P B)^-1 (B^T P A + N^T); the finite-horizon P_0 and K_0 converge to them."""
@@ -236,6 +237,7 @@ def test_controller_act_batches_and_traced_time():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_lqr_jitted_equals_eager_and_flags_non_pd_with_nan():
     """Under jax.jit the solution equals the eager one; a problem with R + B^T P B not
     positive definite raises eagerly and gives NaN gains under jit."""
@@ -253,6 +255,7 @@ def test_lqr_jitted_equals_eager_and_flags_non_pd_with_nan():
     assert np.all(np.isnan(np.asarray(K)))
 
 
+@pytest.mark.slow
 def test_lqr_rejects_wrong_shapes():
     """Clear ValueErrors name the argument and the expected shape."""
     eye2, eye1 = np.eye(2), np.eye(1)
@@ -309,6 +312,7 @@ def lq_as_callables(pr):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_ilqr_on_a_linear_quadratic_problem_is_lqr():
     """Reference: :func:`lqr` on the same problem. iLQR takes the full Newton step in its first
     iteration and stops at the second (2 iterations), with the LQR gains, offsets, trajectory
@@ -335,6 +339,7 @@ def test_ilqr_on_a_linear_quadratic_problem_is_lqr():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_ilqr_respects_active_action_bounds():
     """With tight bounds every action stays inside them, the cost never increases over the
     iterations and is no lower than the unconstrained LQR optimum (a relaxation)."""

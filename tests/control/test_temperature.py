@@ -412,6 +412,7 @@ def batch_of_stats():
 
 
 @pytest.mark.parametrize("strategy", STRATEGIES, ids=IDS)
+@pytest.mark.slow
 def test_vmap_matches_per_state(strategy):
     """Reference: per-state calls of update() / initial() vs jax.vmap over a batch of 5 states."""
     singles, stacked, alphas = batch_of_stats()

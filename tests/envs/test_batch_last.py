@@ -33,6 +33,7 @@ def _policy(gains):
         ("Qube-100-v0", (0.1, 1.0, 0.1, 1.0, 0.05, 0.05), (0.1, 4.0 * np.pi - 0.3, 0.0, 8.0)),
     ],
 )
+@pytest.mark.slow
 def test_batch_last_steps_equal_the_vmapped_env(env_id, gains, start):
     env = make(env_id)
     batched = BatchLastEnv(env, B)

@@ -69,6 +69,7 @@ def test_box_warning_is_gymnasiums_own():
 
 
 @pytest.mark.parametrize(("gym_id", "kwargs", "horizon"), IDS, ids=ID_NAMES)
+@pytest.mark.slow
 def test_check_env(gym_id, kwargs, horizon):
     """Reference: gymnasium's ``check_env`` (spaces, reset/step determinism, seeding,
     render modes, close) with render_mode="rgb_array"; the registered horizon from the spec."""
@@ -161,6 +162,7 @@ def test_render_qube(gym_id):
 # ---------------------------------------------------------------------------------------
 # TimeLimit
 # ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_time_limit_truncates_at_horizon():
     """Reference: §2 horizon of 200 steps for Pendulum-v0 (gymnasium's TimeLimit): truncated
     is False for steps 1..199 and True on step 200; never terminated; a reset restarts the

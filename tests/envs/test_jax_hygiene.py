@@ -84,6 +84,7 @@ HORIZON = 50
 
 
 @pytest.mark.parametrize(("env_id", "kwargs", "x64"), JIT_CASES)
+@pytest.mark.slow
 def test_jit_matches_eager_and_step_traces_once(env_id, kwargs, x64):
     """References: (a) the same 50-step roll-out (reset included) with jit disabled,
     written as a plain Python loop of ``reset`` / ``step`` (rollout's documented key use:
@@ -344,6 +345,7 @@ def test_derivatives_finite_and_match_finite_differences(env_name):
 # 4. brax wrappers
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("env_id", "kwargs"), MAIN, ids=MAIN_NAMES)
+@pytest.mark.slow
 def test_brax_training_wrappers(env_id, kwargs):
     """Reference: brax's ``training.wrap`` (VmapWrapper + EpisodeWrapper + AutoResetWrapper)
     semantics: done and truncation at the episode length, step counter reset, auto-reset to

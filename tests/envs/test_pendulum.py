@@ -236,6 +236,7 @@ def test_matches_numpy_transcription(variant):
 
 @pytest.mark.x64
 @pytest.mark.parametrize("variant", ["thesis", "gym"])
+@pytest.mark.slow
 def test_env_step_equals_numpy_transcription(variant):
     """Reference: np_step / np_cost (float64 transcription). PendulumEnv.step (which, for the
     thesis set, reuses cos/sin from the observation) must give the transcription's state,

@@ -367,6 +367,7 @@ def _lagrangian_accelerations(x, u):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_accelerations_match_euler_lagrange():
     """qube.accelerations == q̈ from autodiff Euler–Lagrange of §1.4's T and V (1e-10)."""
     x, u = random_states(4, 200, limiter_fraction=0.0)

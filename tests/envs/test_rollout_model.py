@@ -11,6 +11,7 @@ from jmbrl.envs import episode_returns, make, qube, rollout, rollout_model
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_rollout_model_with_true_dynamics_equals_the_env_rollout():
     """Reference: :func:`rollout` of the Qube env itself. The same policy (on observations
     there, on states here) from the same reset gives the same states, rewards and dones,

@@ -75,6 +75,7 @@ def _assert_trees_close(a, b, rtol, atol):
     [Linearization(), cubature()],
     ids=["linearization", "cubature"],
 )
+@pytest.mark.slow
 def test_vmap_propagate_equals_per_element_calls(rule):
     """Reference: the per-element loop, both eager: the eager vmap path of fast-mode callers."""
     out = jax.vmap(lambda g: propagate(model, g, rule))(batch())
@@ -95,6 +96,7 @@ def _eager_per_element():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_compiled_batched_step_equals_eager_per_element_calls():
     """Reference: the eager (jax.disable_jit) per-element loop. jax.jit(jax.vmap(step)) over a
     batch of 3 Gaussians and temperatures agrees to 1e-12: vmap equals the loop, and the

@@ -56,6 +56,7 @@ def g3() -> Gaussian:
 
 
 @pytest.mark.parametrize("rule", EXACT_RULES)
+@pytest.mark.slow
 def test_every_rule_is_exact_on_affine_functions(rule):
     """Reference: A mu + b, A Sigma A^T and Sigma A^T to 1e-12 (n = 3, m = 2)."""
     a, b = jnp.asarray(A23), jnp.asarray(B2)
@@ -146,6 +147,7 @@ def _central_moment4(fn, mu, s, mean_fx):
 @pytest.mark.parametrize(
     ("num", "moment_matching"), [(100, False), (10000, False), (200, True), (20000, True)]
 )  # the antithetic runs draw N / 2: the same random shapes as the plain runs
+@pytest.mark.slow
 def test_monte_carlo_converges_within_standard_errors(num, moment_matching):
     """Reference: closed-form mean and variance of [sin x1, cos x2]; the Monte Carlo estimates
     lie within 5 standard errors, sqrt(Var / N) for the mean and sqrt((mu4 - Var^2) / N) for

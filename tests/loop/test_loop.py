@@ -190,6 +190,7 @@ def _check_against(traj, data, ref):
 
 @pytest.mark.x64
 @pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.slow
 def test_collect_in_the_env_equals_a_loop_over_env_step(env_id):
     """Reference: a Python loop over the env's own brax ``reset``/``step`` with the keys of
     ``collect``'s docstring (episode keys ``split(key, E)``, ``key_noise, key_roll =
@@ -225,6 +226,7 @@ def test_collect_in_the_env_equals_a_loop_over_env_step(env_id):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_collect_in_a_model_equals_a_python_loop():
     """Reference: a Python loop through a hand-written stochastic linear model
     ``A x + B u + 0.1 w`` with the documented step keys ``fold_in(split(key_roll)[0], t)``
@@ -348,6 +350,7 @@ def _success_reference(env_id, states, dones=None, tolerance=0.25):
 
 @pytest.mark.x64
 @pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.slow
 def test_evaluate_equals_the_env_rollout_from_the_same_states(env_id):
     """Reference: the env's own ``rollout`` (a ``lax.scan`` over ``env.step``) from the same
     initial states with each episode's ``key_roll``, gym-style returns by a Python loop and
@@ -425,6 +428,7 @@ def test_success_matches_the_numpy_definition_on_hand_made_trajectories(env_id):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_per_state_tvlgc_equals_evaluating_each_controller_alone():
     """Reference: ``evaluate`` of each TVLGC controller alone (from all the initial states,
     its own row taken); a batch of controllers as ``PerState`` gives the same trajectories,
@@ -456,6 +460,7 @@ def test_per_state_tvlgc_equals_evaluating_each_controller_alone():
 
 
 @pytest.mark.parametrize("correlation", [0.0, 0.8])
+@pytest.mark.slow
 def test_noise_sequence_is_stationary_ar1(correlation):
     """Reference: the AR(1) facts, by Monte Carlo over 4000 sequences: mean 0, standard
     deviation ``std`` at every step (stationary from t = 0) and ``corr(e_t, e_{t+k}) = c^k``
@@ -552,6 +557,7 @@ def _fit_pendulum_model():
     return dm
 
 
+@pytest.mark.slow
 def test_check_model_fits_env(pendulum_model):
     """Reference: the sizes by construction (a pendulum model: 2-dim states, inputs
     2 + 1 angle + 1 action = 4): it fits Pendulum-v0 and not the Qube (4-dim states,
@@ -566,6 +572,7 @@ def test_check_model_fits_env(pendulum_model):
         check_model_fits_env(dm._replace(spec=DynamicsSpec((1,), 2.0)), make("Pendulum-v0"))
 
 
+@pytest.mark.slow
 def test_model_step_and_mean_dynamics_are_the_predictive(pendulum_model):
     """Reference: ``predict(dm, x, u)``: its mean for ``model_step(dm, "mean")`` and
     ``mean_dynamics``; ``mean + cholesky(cov) @ normal(key)`` (NumPy Cholesky) for
@@ -624,6 +631,7 @@ def test_env_facts_match_the_modules_and_params(env_id):
         np.testing.assert_allclose(env.step(state, u).pipeline_state, want, **TOL)
 
 
+@pytest.mark.slow
 def test_initial_states_are_the_env_resets():
     """Reference: a Python loop of ``env.reset(k).pipeline_state`` over ``split(key, num)``
     (the Qube's reset: a Gaussian draw and two zero-voltage steps)."""
@@ -635,6 +643,7 @@ def test_initial_states_are_the_env_resets():
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_evaluation_summary_and_rollout_plots():
     """Reference: NumPy mean/std/sum of the same arrays; the plot's panels follow the env
     (pendulum: angle, velocity, action, reward; Qube: angle, arm, pendulum velocity, action,

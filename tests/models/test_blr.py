@@ -212,6 +212,7 @@ def test_expected_log_likelihood_matches_monte_carlo():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_kl_matches_distrax_vectorised_gaussians():
     """Reference: distrax.MultivariateNormalFullCovariance KL with covariances Σε ⊗ S and
     Σε ⊗ s0² I (vec stacks columns)."""
@@ -239,6 +240,7 @@ def test_kl_matches_distrax_vectorised_gaussians():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_minibatch_losses_average_to_full_batch_loss():
     """Reference: the full-batch per-point loss; the KL is scaled n/N per minibatch, so the
     mean of the minibatch losses over an equal partition equals it (the original added the

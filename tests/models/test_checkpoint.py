@@ -46,6 +46,7 @@ def _whitenings():
 
 
 @pytest.mark.parametrize("cls", [SNGP, NeuralLinear, MLPRegressor])
+@pytest.mark.slow
 def test_checkpoint_round_trip_is_exact(tmp_path, cls):
     """Reference: the saved model, variables and whitenings; load returns equal config,
     bit-identical arrays and bit-identical predictions, and writes no temporary files."""

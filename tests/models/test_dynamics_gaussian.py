@@ -69,6 +69,7 @@ def test_gauss_hermite_matches_monte_carlo_total_covariance():
     np.testing.assert_array_less(np.abs(np.asarray(out.cross_cov) - cross), 4 * se_cross + 1e-8)
 
 
+@pytest.mark.slow
 def test_vanishing_input_covariance_gives_the_point_prediction():
     """Reference: predict() at the mean; the cubature result with a 1e-10 input covariance
     has the same mean and covariance (the added E[Sigma] is the point covariance)."""

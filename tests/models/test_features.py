@@ -210,6 +210,7 @@ def test_rff_variables_fixed_draws_and_learnable_hyperparameters():
     assert stats.kstest(phase, "uniform", args=(0.0, 2 * np.pi)).pvalue > 1e-3
 
 
+@pytest.mark.slow
 def test_rff_kernel_approaches_rbf_and_prior_variance_is_bounded():
     """Reference: a² exp(-|h-h'|²/(2ℓ²)) (RBF kernel, Bochner). At D = 4096 the empirical
     kernel z(h)·z(h') is within 4 a²/√D of it; the error shrinks with D; and the prior variance
