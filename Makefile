@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # pytest-xdist workers; CI and the dev machines have 2 cores
 WORKERS ?= 2
 
-.PHONY: run test test-jit bench lint format setup clean
+.PHONY: run test test-jit lab bench lint format setup clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ test: $(STAMP)
 ## make test-jit: the whole suite with jit on (the compiled and slow tests included)
 test-jit: $(STAMP)
 	JMBRL_JIT=1 $(PY) -m pytest -n $(WORKERS) --durations=15 $(ARGS)
+
+## make lab: JupyterLab on the notebooks in examples/ (installs the `notebook` extra once)
+lab: $(STAMP)
+	@$(PY) -c "import jupyterlab" 2>/dev/null || $(PY) -m pip install --quiet -e ".[dev,notebook]"
+	$(VENV)/bin/jupyter lab examples/
 
 ## make bench: benchmarks (results go in BENCHMARKS.md); TORCH_PYTHON=path/to/python (one with
 ## PyTorch) adds the A/B against the thesis's PyTorch SNGP
