@@ -73,6 +73,7 @@ def _sac_checkpoint(tmp_path, env_id="Pendulum-v0"):
 
 
 # --------------------------------------------------------------------- model checkpoints
+@pytest.mark.slow
 def test_model_checkpoint_records_the_sha256_of_its_payload(tmp_path):
     """Reference: the envelope decoded with the msgpack package and hashlib of its payload;
     the payload is the bare state (the older format) holding the saved arrays."""

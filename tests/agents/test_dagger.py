@@ -280,6 +280,7 @@ class _StopError(Exception):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_a_run_resumed_from_its_saved_state_ends_as_the_uninterrupted_run(tmp_path):
     """Reference: the uninterrupted run. Every random draw (initial states, the expert's
     coin, the learner's noisy fit) comes from the key, so a resume that lost or repeated

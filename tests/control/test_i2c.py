@@ -79,7 +79,11 @@ def np_filter_smoother(K, k, U, m0, S0, alpha, target, jitter):
 @pytest.mark.x64
 @pytest.mark.parametrize(
     "rule",
-    [pytest.param(cubature(), marks=pytest.mark.slow), GaussHermite(2), Linearization()],
+    [
+        pytest.param(cubature(), marks=pytest.mark.slow),
+        pytest.param(GaussHermite(2), marks=pytest.mark.slow),
+        Linearization(),
+    ],
     ids=str,
 )
 def test_filter_and_smoother_equal_kalman_and_rts(rule):

@@ -293,6 +293,7 @@ def test_collect_in_a_model_equals_a_python_loop():
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_collect_with_given_x0_and_per_state_policies():
     """Reference: a Python loop over ``env.step`` from each given ``x0`` with the documented
     policy keys, episode ``e`` driven by row ``e`` of the PerState (stochastic state

@@ -83,6 +83,7 @@ def test_checkpoint_round_trip_is_exact(tmp_path, cls):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_load_missing_directory_or_file_names_it(tmp_path):
     """Reference: the file deleted by the test is the one the error names."""
     with pytest.raises(FileNotFoundError, match="model.json is missing"):
@@ -95,6 +96,7 @@ def test_load_missing_directory_or_file_names_it(tmp_path):
         checkpoint.load(path)
 
 
+@pytest.mark.slow
 def test_load_wrong_class_and_save_errors(tmp_path):
     """Reference: the class written by the test; a mismatch is a ValueError naming both."""
     model = _model(MLPRegressor)
@@ -113,6 +115,7 @@ def _flat_shapes(model):
     return {"/".join(str(k.key) for k in p): leaf.shape for p, leaf in flat}
 
 
+@pytest.mark.slow
 def test_load_into_model_of_other_shape_names_the_array(tmp_path):
     """Reference: jax.eval_shape templates of the saved and the edited config (num_features
     32 -> 48); the ValueError names one of the arrays whose shapes differ, and both shapes."""
@@ -135,6 +138,7 @@ def test_load_into_model_of_other_shape_names_the_array(tmp_path):
     assert f"expects {tuple(want[leaf])}, the file holds {tuple(have[leaf])}" in msg, msg
 
 
+@pytest.mark.slow
 def test_load_extra_layer_is_a_structure_error(tmp_path):
     """Reference: the layers added to the saved config's hidden by the test; the ValueError
     names where the structures differ and the missing layer."""

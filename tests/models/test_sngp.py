@@ -280,6 +280,7 @@ def test_mlp_regressor_fits_and_predicts_with_sngp_shapes(gap_fit, mlp_fit):
     np.testing.assert_allclose(_std(mlp_fit.pred["far"][1]), _std(c)[0, 0], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_fit_logs_progress_lines(mlp_fit):
     """Reference: the returned history: one line every log_every epochs, carrying that
     epoch's train and eval losses."""
