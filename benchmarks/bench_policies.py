@@ -74,9 +74,12 @@ def bench_dagger(rounds: int) -> dict:
     c = QubeChapter4Config()
     env = make("Qube-100-v0", reward="modified")
     p = env.params
-    model = SNGP(out_dim=1, hidden=(c.pol_hidden,) * c.pol_layers, num_features=c.pol_features)
+    model = SNGP(out_dim=1, hidden=(c.pol_hidden,) * c.pol_layers, num_features=c.pol_num_features)
     train = TrainConfig(
-        learning_rate=c.pol_lr, batch_size=c.pol_batch, max_epochs=c.epochs_per_round, log_every=0
+        learning_rate=c.pol_learning_rate,
+        batch_size=c.pol_batch_size,
+        max_epochs=c.epochs_per_round,
+        log_every=0,
     )
     learner = sngp_learner(model, 4, train, angle_dims=(0, 1), action_bound=float(p.act_max))
     config = DAggerConfig(
@@ -123,7 +126,7 @@ def bench_dagger(rounds: int) -> dict:
         "horizon": int(env.horizon),
         "epochs_per_round": c.epochs_per_round,
         "buffer_size": c.buffer_size,
-        "policy": f"SNGP {c.pol_layers}x{c.pol_hidden}, {c.pol_features} features",
+        "policy": f"SNGP {c.pol_layers}x{c.pol_hidden}, {c.pol_num_features} features",
     }
 
 

@@ -135,12 +135,19 @@ def _type_name(tp: Any) -> str:
 def describe_config(config_cls: type) -> str:
     """One line per key: ``--name TYPE (default ...)`` plus the field's help metadata."""
     hints = typing.get_type_hints(config_cls)
+    companions = getattr(config_cls, "companions", {})
+    taken = set(companions.values())
     lines = []
     for f in dataclasses.fields(config_cls):
+        if f.name in taken:  # shown with its key: --policy KIND PATH
+            continue
         help_text = f.metadata.get("help", "")
-        lines.append(
-            f"  --{f.name} {_type_name(hints[f.name])} (default {f.default!r}) {help_text}"
-        )
+        form = _type_name(hints[f.name])
+        if f.name in companions:  # --key VALUE PATH
+            form += " PATH"
+            path = next(g for g in dataclasses.fields(config_cls) if g.name == companions[f.name])
+            help_text = f"{help_text}; PATH: {path.metadata.get('help', '')}"
+        lines.append(f"  --{f.name} {form} (default {f.default!r}) {help_text}")
     return "\n".join(lines)
 
 
@@ -158,27 +165,27 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "seed": (lambda v: SEED_RANGE[0] <= v <= SEED_RANGE[1], f"in [0, {SEED_RANGE[1]}]"),
     **dict.fromkeys(
         (
-            "learning_rate alpha_learning_rate dyn_lr pol_lr sac_alpha_lr alpha reward_scaling"
-            " kl_epsilon"
+            "learning_rate alpha_learning_rate dyn_learning_rate pol_learning_rate alpha"
+            " reward_scaling kl_epsilon"
         ).split(),
         _POSITIVE,
     ),
     **dict.fromkeys(
         (
-            "batch_size budget buffer_size data_rollouts dyn_batch dyn_epochs dyn_features"
-            " dyn_hidden dyn_layers episodes episodes_per_round epochs epochs_per_round"
-            " eval_episodes eval_rollouts explore_episodes explore_horizon"
-            " grad_updates_per_step hidden hidden_layer_sizes horizon initial_states iterations"
-            " layers max_iterations max_replay_size num_envs num_features num_points"
-            " num_rollouts pendulum_steps pol_batch pol_features pol_hidden pol_layers qube_steps"
-            " rounds sac_steps steps replan_every cost_order episode"
+            "batch_size budget buffer_size data_rollouts dyn_batch_size dyn_epochs"
+            " dyn_num_features dyn_hidden dyn_layers episodes episodes_per_round epochs"
+            " epochs_per_round eval_episodes eval_rollouts explore_episodes explore_horizon"
+            " grad_updates_per_step hidden horizon initial_states iterations layers"
+            " max_iterations max_replay_size num_envs num_features num_points num_rollouts"
+            " pendulum_steps pol_batch_size pol_num_features pol_hidden pol_layers qube_steps"
+            " rounds steps replan_every cost_order episode"
         ).split(),
         _AT_LEAST_ONE,
     ),
     **dict.fromkeys(
         (
             "action_penalty barrier barrier_from bandwidth dither_std dynamics_jitter noise_std"
-            " min_replay_size plan_margin threshold beta0"
+            " min_replay_size plan_margin threshold"
         ).split(),
         _NON_NEGATIVE,
     ),
@@ -186,9 +193,26 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "eval_fraction": _UNIT_OPEN,
     "noise_correlation": _UNIT_OPEN,
     "p_sac": _UNIT_CLOSED,
+    "beta0": _UNIT_CLOSED,
     "beta_decay": _UNIT_CLOSED,
     "tau": _DISCOUNT,
     "gamma": _DISCOUNT,
+}
+
+
+#: keys renamed so that one concept has one name in every experiment (old -> new): an old
+#: key gets an error that names the new one
+RENAMED = {
+    "sac_steps": "steps",
+    "sac_alpha_lr": "alpha_learning_rate",
+    "sac_target_entropy": "target_entropy",
+    "dyn_lr": "dyn_learning_rate",
+    "pol_lr": "pol_learning_rate",
+    "dyn_batch": "dyn_batch_size",
+    "pol_batch": "pol_batch_size",
+    "dyn_features": "dyn_num_features",
+    "pol_features": "pol_num_features",
+    "hidden_layer_sizes": "hidden and --layers",
 }
 
 
@@ -229,6 +253,8 @@ def config_from_args(config_cls: type, args: list[str]):
             raise ConfigError(f"expected --key value, got {token!r}")
         key, eq, value = token[2:].partition("=")
         key = key.replace("-", "_")
+        if key not in valid and key in RENAMED:
+            raise ConfigError(f"--{key} is now --{RENAMED[key]} (one name per concept)")
         if key not in valid:
             raise ConfigError(
                 f"unknown key --{key} for {config_cls.__name__}; valid keys: "

@@ -59,12 +59,7 @@ class DaggerPendulumConfig:
     #: where a run saves its DAgger state after every round
     STATE_DIR = "dagger_state"
 
-    def validate(self) -> None:
-        for key in ("initial_states", "rounds", "episodes_per_round", "epochs_per_round"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
-        if not 0.0 <= self.beta0 <= 1.0:
-            raise ValueError(f"--beta0 must be in [0, 1], got {self.beta0}")
+    def validate(self) -> None:  # sizes and beta0: the shared value table (experiments/core.py)
         if self.resume:
             from jmbrl.agents.dagger import DAGGER_SPEC_FILE
 

@@ -50,8 +50,8 @@ class EvaluateConfig:
     dynamics: Literal["env", "sngp"] = option("env", "true environment or learned model")
     dynamics_path: str = option("", "dynamics checkpoint directory (for --dynamics sngp)")
     env: str = option("", "environment id (default: the one the checkpoint records)")
-    reward: Literal["", "modified", "original"] = option(
-        "", "Qube reward (default: the checkpoint's, else modified)"
+    reward: Literal["recorded", "modified", "original"] = option(
+        "recorded", "Qube reward (recorded: the checkpoint's, else modified)"
     )
     episodes: int = option(10, "roll-outs (sac/sngp policies; tvlgc/mixture use their x0)")
     horizon: int = option(0, "steps per roll-out (0: the environment's horizon)")
@@ -137,7 +137,8 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
         raise ConfigError(
             f"the policy at {config.policy_path} was trained on {spec.env_id}, not {config.env}"
         )
-    env = _env_for(env_id, config.reward or spec.reward)
+    reward = None if config.reward == "recorded" else config.reward
+    env = _env_for(env_id, reward or spec.reward)
     if spec.x0 is not None and spec.x0.shape[-1] != env.state_size:
         raise ConfigError(
             f"the controllers at {config.policy_path} act on {spec.x0.shape[-1]}-dim states, "

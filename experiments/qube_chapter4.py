@@ -1,7 +1,7 @@
 """``qube-chapter4``: the thesis's chapter 4 in one command (SAC expert, SNGP dynamics, SNGP
 policy by DAgger, and the four closed-loop combinations).
 
-1. **SAC expert** on the Qube (``qube-sac`` with ``--sac_steps``, written to ``sac/``), or a
+1. **SAC expert** on the Qube (``qube-sac`` with ``--steps``, written to ``sac/``), or a
    stored one with ``--sac PATH``.
 2. **Dynamics data**: ``data_rollouts`` roll-outs in the true environment where each step is,
    with probability ``p_sac`` (really 0.5 by default; the original's ``randn > 0.5`` gave
@@ -48,9 +48,11 @@ class QubeChapter4Config:
     )
     reward: Literal["modified", "original"] = option("modified", "Qube reward")
     sac: str = option("", "a stored SAC policy directory (empty: train one)")
-    sac_steps: int = option(150_000, "SAC environment steps when training")
-    sac_alpha_lr: float = option(3e-4, "SAC entropy-temperature step size (Qube-100: brax's)")
-    sac_target_entropy: float = option(
+    steps: int = option(150_000, "SAC environment steps when training")
+    alpha_learning_rate: float = option(
+        3e-4, "SAC entropy-temperature step size (Qube-100: brax's)"
+    )
+    target_entropy: float = option(
         float("nan"), "SAC entropy target (nan: brax's -0.5)", allow_nan=True
     )
     data_rollouts: int = option(100, "dynamics training roll-outs (thesis: 100)")
@@ -58,10 +60,10 @@ class QubeChapter4Config:
     noise_std: float = option(1.5, "std of the white-noise action (V), clipped to the bound")
     dyn_layers: int = option(2, "dynamics residual layers")
     dyn_hidden: int = option(128, "dynamics width")
-    dyn_features: int = option(256, "dynamics random Fourier features")
+    dyn_num_features: int = option(256, "dynamics random Fourier features")
     dyn_epochs: int = option(150, "dynamics epochs (thesis: 500)")
-    dyn_batch: int = option(2000, "dynamics minibatch")
-    dyn_lr: float = option(1e-3, "dynamics Adam step size")
+    dyn_batch_size: int = option(2000, "dynamics minibatch")
+    dyn_learning_rate: float = option(1e-3, "dynamics Adam step size")
     dyn_lr_schedule: Literal["constant", "cosine"] = option(
         "cosine", "dynamics step size: constant, or cosine decay to 1 % over the epochs"
     )
@@ -74,40 +76,16 @@ class QubeChapter4Config:
     keep_best: bool = option(True, "return the round whose learner alone did best")
     pol_layers: int = option(2, "policy residual layers (thesis: 2 x 128)")
     pol_hidden: int = option(128, "policy width")
-    pol_features: int = option(256, "policy random Fourier features")
-    pol_batch: int = option(256, "policy minibatch")
-    pol_lr: float = option(1e-3, "policy Adam step size")
+    pol_num_features: int = option(256, "policy random Fourier features")
+    pol_batch_size: int = option(256, "policy minibatch")
+    pol_learning_rate: float = option(1e-3, "policy Adam step size")
     eval_episodes: int = option(10, "roll-outs per policy x dynamics combination")
     model_rollout: Literal["mean", "sample"] = option(
         "mean", "under the SNGP dynamics: predictive mean or a draw per step"
     )
 
-    def validate(self) -> None:
-        for key in (
-            "sac_steps",
-            "data_rollouts",
-            "dyn_layers",
-            "dyn_hidden",
-            "dyn_features",
-            "dyn_epochs",
-            "dyn_batch",
-            "rounds",
-            "episodes_per_round",
-            "epochs_per_round",
-            "buffer_size",
-            "pol_layers",
-            "pol_hidden",
-            "pol_features",
-            "pol_batch",
-            "eval_episodes",
-        ):
-            if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
-        for key in ("p_sac", "beta0"):
-            if not 0.0 <= getattr(self, key) <= 1.0:
-                raise ValueError(f"--{key} must be in [0, 1], got {getattr(self, key)}")
-        if self.noise_std < 0:
-            raise ValueError(f"--noise_std must be >= 0, got {self.noise_std}")
+    # sizes, rates and probabilities are checked by the shared value table of
+    # experiments/core.py (no validate of its own)
 
 
 def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
@@ -121,10 +99,10 @@ def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
     sac_config = QubeSACConfig(
         env=config.env,
         reward=config.reward,
-        steps=config.sac_steps,
+        steps=config.steps,
         seed=config.seed,
-        alpha_learning_rate=config.sac_alpha_lr,
-        target_entropy=config.sac_target_entropy,
+        alpha_learning_rate=config.alpha_learning_rate,
+        target_entropy=config.target_entropy,
     )
     sac_config.validate()
     sub = RunContext(name=f"{ctx.name}/sac", out_dir=ctx.out_dir / "sac", quiet=ctx.quiet)
@@ -248,11 +226,13 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     # 3. SNGP dynamics ------------------------------------------------------------------------
     t0 = time.perf_counter()
     dyn_model = SNGP(
-        out_dim=4, hidden=(config.dyn_hidden,) * config.dyn_layers, num_features=config.dyn_features
+        out_dim=4,
+        hidden=(config.dyn_hidden,) * config.dyn_layers,
+        num_features=config.dyn_num_features,
     )
     dyn_train = TrainConfig(
-        learning_rate=config.dyn_lr,
-        batch_size=config.dyn_batch,
+        learning_rate=config.dyn_learning_rate,
+        batch_size=config.dyn_batch_size,
         max_epochs=config.dyn_epochs,
         log_every=max(1, config.dyn_epochs // 5),
         lr_schedule=config.dyn_lr_schedule,
@@ -270,11 +250,13 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     # 4. DAgger from SAC ----------------------------------------------------------------------
     t0 = time.perf_counter()
     pol_model = SNGP(
-        out_dim=1, hidden=(config.pol_hidden,) * config.pol_layers, num_features=config.pol_features
+        out_dim=1,
+        hidden=(config.pol_hidden,) * config.pol_layers,
+        num_features=config.pol_num_features,
     )
     pol_train = TrainConfig(
-        learning_rate=config.pol_lr,
-        batch_size=config.pol_batch,
+        learning_rate=config.pol_learning_rate,
+        batch_size=config.pol_batch_size,
         max_epochs=config.epochs_per_round,
         log_every=0,
     )

@@ -80,6 +80,13 @@ def _mark_failed(ctx: RunContext, err: BaseException, started: float) -> None:
     )
 
 
+USAGE = (
+    "usage: python -m experiments.run [NAME] [--key value ...] [--out DIR] [--quiet]\n"
+    f"  NAME defaults to {DEFAULT_EXPERIMENT}; --list shows the experiments, NAME --help "
+    "their keys"
+)
+
+
 def _split_global(argv: list[str]) -> tuple[dict, list[str]]:
     """Pull ``--out``, ``--quiet``, ``--list`` and ``--help`` out of ``argv``."""
     opts = {"out": None, "quiet": False, "list": False, "help": False}
@@ -117,6 +124,10 @@ def main(argv: list[str] | None = None) -> int:
         name = DEFAULT_EXPERIMENT
         if rest and not rest[0].startswith("-"):
             name = rest.pop(0)
+        elif opts["help"]:  # --help without a name: the general usage and the experiments
+            print(USAGE + "\n\nexperiments:")
+            print_list()
+            return 0
         if name not in REGISTRY:
             raise ConfigError(
                 f"unknown experiment {name!r}; valid experiments: {', '.join(sorted(REGISTRY))}"
@@ -132,11 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         out_dir = new_run_dir(name, opts["out"])
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
-        print(
-            "usage: python -m experiments.run [NAME] [--key value ...] [--out DIR]; "
-            "--list shows the experiments, NAME --help their keys",
-            file=sys.stderr,
-        )
+        print(USAGE, file=sys.stderr)
         return 2
 
     import jax

@@ -43,7 +43,8 @@ class _SACSettings:
     seed: int = option(0, "PRNG seed of training and evaluation")
     steps: int = option(480_000, "environment-step budget")
     horizon: int = option(0, "episode length (0: the environment's horizon)")
-    hidden_layer_sizes: tuple[int, ...] = option((64, 64), "hidden units of actor and critics")
+    hidden: int = option(64, "width of the actor's and the critics' hidden layers")
+    layers: int = option(2, "hidden layers of the actor and the critics")
     learning_rate: float = option(3e-4, "Adam learning rate of actor and critics")
     tau: float = option(0.005, "soft target update coefficient")
     gamma: float = option(0.99, "discount factor")
@@ -76,7 +77,7 @@ class _SACSettings:
         return SACConfig(
             num_timesteps=self.steps,
             episode_length=self.horizon,
-            hidden_layer_sizes=self.hidden_layer_sizes,
+            hidden_layer_sizes=(self.hidden,) * self.layers,
             learning_rate=self.learning_rate,
             tau=self.tau,
             discounting=self.gamma,
@@ -212,7 +213,7 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
     bound = action_scale(env)
     ctx.log(
         f"{ctx.name}: SAC on {env_id}, {config.steps} steps, horizon {horizon}, hidden "
-        f"{list(config.hidden_layer_sizes)}, lr {config.learning_rate}, batch "
+        f"{[config.hidden] * config.layers}, lr {config.learning_rate}, batch "
         f"{config.batch_size}, {config.num_envs} env(s) x {config.grad_updates_per_step} "
         f"update(s) per step, alpha lr {config.alpha_learning_rate}, target entropy "
         f"{config.target_entropy} (nan: brax's)"

@@ -151,7 +151,9 @@ class SNGPDynamicsConfig:
     """Settings of ``sngp-dynamics``."""
 
     seed: int = option(0, "PRNG seed")
-    env: Literal["pendulum", "qube"] = option("pendulum", "thesis pendulum or Qube-500-v0")
+    env: Literal["Pendulum-v0", "Qube-500-v0"] = option(
+        "Pendulum-v0", "environment id: the thesis pendulum or the thesis's Qube"
+    )
     data: Literal["noise", "random", "policy", "dithered", "swing-up"] = option(
         "noise",
         "roll-out policy: smooth random actions, uniform random actions, a stored policy "
@@ -185,7 +187,7 @@ class SNGPDynamicsConfig:
         """The config with every automatic (0 / auto) value replaced by the env's default:
         for the pendulum the settings that make I2C on the model work (BENCHMARKS.md, "I2C on
         a learned model"), for the Qube the thesis's."""
-        pend = self.env == "pendulum"
+        pend = self.env == "Pendulum-v0"
         auto = {
             "num_rollouts": 100 if pend else 50,
             "horizon": 50 if pend else 0,
@@ -219,7 +221,7 @@ class SNGPDynamicsConfig:
             raise ValueError(f"--noise_correlation must be in [0, 1), got {self.noise_correlation}")
         if (self.data == "policy") != bool(self.policy):
             raise ValueError("--data policy and --policy PATH go together")
-        if self.starts == "spread" and self.env != "pendulum":
+        if self.starts == "spread" and self.env != "Pendulum-v0":
             raise ValueError("--starts spread is defined for the pendulum only")
 
 
@@ -314,7 +316,7 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     config = config.resolved()
     from jmbrl.models.train import TrainConfig
 
-    env_id = "Pendulum-v0" if config.env == "pendulum" else "Qube-500-v0"
+    env_id = config.env
     env = make(env_id)
     horizon = config.horizon or env.horizon
     bound = env.action_bound
@@ -365,7 +367,7 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     rollout_rmse = np.sqrt(np.mean(err_ol**2, axis=(0, 1)))
     names = (
         ["theta", "theta_dot"]
-        if config.env == "pendulum"
+        if config.env == "Pendulum-v0"
         else ["theta", "alpha", "theta_dot", "alpha_dot"]
     )
     metrics = {

@@ -45,8 +45,13 @@ CLI_CASES = [
     (["sngp-dynamics", "--dither_std", "-0.1"], "--dither_std -0.1 must be >= 0"),
     (["pendulum-sac", "--gamma", "1.5"], "--gamma 1.5 must be in (0, 1]"),
     (["pendulum-sac", "--learning_rate", "0"], "--learning_rate 0.0 must be > 0"),
-    (["qube-chapter4", "--dyn_lr", "-1e-3"], "--dyn_lr -0.001 must be > 0"),
+    (["qube-chapter4", "--dyn_learning_rate", "-1e-3"], "--dyn_learning_rate -0.001 must be > 0"),
     (["dagger-pendulum", "--hidden", "-3"], "--hidden -3 must be >= 1"),
+    (["dagger-pendulum", "--beta0", "1.5"], "--beta0 1.5 must be in [0, 1]"),
+    # the keys renamed so that one concept has one name say what they are now
+    (["qube-chapter4", "--dyn_lr", "1e-3"], "--dyn_lr is now --dyn_learning_rate"),
+    (["qube-chapter4", "--sac_steps", "10"], "--sac_steps is now --steps"),
+    (["pendulum-sac", "--hidden_layer_sizes", "8,8"], "is now --hidden and --layers"),
     (["mbrl-pendulum", "--alpha", "0"], "--alpha 0.0 must be > 0"),
     # 0 keeps its meaning where it is the default ("choose for me"); negative does not
     (["sngp-dynamics", "--hidden", "-1"], "--hidden -1 must be >= 1 (or 0, the default)"),

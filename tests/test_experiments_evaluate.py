@@ -163,9 +163,9 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
     seed, so the same initial states) reproduces the table: the checkpoints round-trip."""
     out = tmp_path / "ch4"
     args = ["qube-chapter4", "--sac", str(sac_dir), "--data_rollouts", "2", "--dyn_epochs", "2"]
-    args += ["--dyn_hidden", "16", "--dyn_layers", "1", "--dyn_features", "32"]
+    args += ["--dyn_hidden", "16", "--dyn_layers", "1", "--dyn_num_features", "32"]
     args += ["--rounds", "2", "--episodes_per_round", "1", "--epochs_per_round", "2"]
-    args += ["--pol_hidden", "16", "--pol_layers", "1", "--pol_features", "32"]
+    args += ["--pol_hidden", "16", "--pol_layers", "1", "--pol_num_features", "32"]
     args += ["--eval_episodes", "2", "--seed", "4", "--quiet", "--out", str(out)]
     assert main(args) == 0
     got = _metrics(out)

@@ -65,6 +65,13 @@ def test_list_and_help(capsys):
     out = capsys.readouterr().out
     for field in dataclasses.fields(REGISTRY["envs-demo"].config_cls):
         assert f"--{field.name} " in out
+    # --help without a name: the usage and the list; evaluate's keys in their --key KIND PATH form
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m experiments.run") and "qube-chapter4 " in out
+    assert main(["evaluate", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "--policy {sac|sngp|tvlgc|mixture} PATH" in out and "--policy_path" not in out
 
 
 @pytest.mark.parametrize(

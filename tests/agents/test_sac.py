@@ -134,7 +134,7 @@ def test_config_validation_names_the_problem():
 
 
 EXPERIMENT_ARGS = ["pendulum-sac", "--steps", "1000", "--min_replay_size", "100"]
-EXPERIMENT_ARGS += ["--hidden_layer_sizes", "16,16", "--batch_size", "32", "--num_evals", "3"]
+EXPERIMENT_ARGS += ["--hidden", "16", "--layers", "2", "--batch_size", "32", "--num_evals", "3"]
 EXPERIMENT_ARGS += ["--eval_episodes", "3", "--quiet"]
 
 
