@@ -293,3 +293,42 @@ def test_qube_reward_kwarg(kwargs, action, expected):
     assert not terminated and not truncated
     np.testing.assert_allclose(reward, expected, rtol=1e-5)
     env.close()
+
+
+def test_native_vector_env_steps_every_copy_as_the_single_env_and_resets_next_step():
+    """Reference: each copy stepped on its own with the env's ``step`` from the same state
+    and action (vmap against a loop), and gymnasium's next-step autoreset rule: the step
+    after the horizon's truncation reports reward 0, no termination, and starts a new
+    episode that is truncated again ``horizon`` steps later."""
+    import gymnasium
+    import jax
+
+    import jmbrl  # noqa: F401  (registers the ids)
+
+    n, horizon = 2, 3
+    envs = gymnasium.make_vec(
+        "jmbrl/Pendulum-v0", n, vectorization_mode="vector_entry_point", max_episode_steps=horizon
+    )
+    assert envs.observation_space.shape == (n, 3) and envs.action_space.shape == (n, 1)
+    obs, info = envs.reset(seed=1)
+    assert obs.shape == (n, 3) and obs.dtype == np.float32
+    rng = np.random.default_rng(0)
+    single = jax.jit(envs.unwrapped.env.step)
+    for t in range(2 * horizon + 1):
+        actions = rng.uniform(-2.0, 2.0, size=(n, 1)).astype(np.float32)
+        before = envs.unwrapped._states
+        obs, reward, terminated, truncated, info = envs.step(actions)
+        if t == horizon:  # the reset step
+            np.testing.assert_array_equal(reward, 0.0)
+            assert not terminated.any() and not truncated.any()
+            continue
+        for i in range(n):
+            state_i = jax.tree.map(lambda a, i=i: a[i], before)
+            want = single(state_i, jax.numpy.asarray(actions[i]))
+            np.testing.assert_allclose(obs[i], np.asarray(want.obs), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(reward[i], float(want.reward), rtol=1e-6)
+        assert truncated.all() == (t in (horizon - 1, 2 * horizon)), t
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 1\)"):
+        envs.step(np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="finite"):
+        envs.step(np.full((n, 1), np.nan))
