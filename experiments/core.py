@@ -35,6 +35,8 @@ __all__ = [
     "RunContext",
     "check_finite",
     "check_resume",
+    "line_or_marker",
+    "symlog_axis",
     "check_values",
     "config_from_args",
     "register",
@@ -352,6 +354,26 @@ class RunContext:
 
     def write_json(self, filename: str, value: Any) -> Path:
         return atomic_write_json(self.out_dir / filename, value)
+
+
+def symlog_axis(ax, linthresh: float = 1.0) -> None:
+    """A symlog y axis whose ticks read as values: ticks at 1, 2 and 5 of every decade on
+    both sides of the linear band, labelled in plain numbers (``200``, ``-0.5``), so a curve
+    that stays inside one decade still shows where it is."""
+    from matplotlib import ticker
+
+    ax.set_yscale("symlog", linthresh=linthresh)
+    ax.yaxis.set_major_locator(
+        ticker.SymmetricalLogLocator(base=10, linthresh=linthresh, subs=(1.0, 2.0, 5.0))
+    )
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_locator(ticker.NullLocator())
+
+
+def line_or_marker(n: int) -> dict:
+    """Plot keywords for a curve of ``n`` points: with one point a line draws nothing, so
+    it gets a marker."""
+    return {"marker": "o", "ms": 4} if n == 1 else {}
 
 
 def check_finite(name: str, value: Any) -> None:

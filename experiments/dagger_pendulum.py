@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, check_resume, option, register
+from experiments.core import RunContext, check_finite, check_resume, option, register, symlog_axis
 
 __all__ = ["DaggerPendulumConfig", "run"]
 
@@ -80,7 +80,7 @@ def _plot_rounds(history):
     axes[1].plot(rounds, [h["train_loss"] for h in history], "o-", label="train")
     if "eval_loss" in history[0]:
         axes[1].plot(rounds, [h["eval_loss"] for h in history], "o-", label="eval")
-    axes[1].set_yscale("symlog")
+    symlog_axis(axes[1])
     axes[1].set_title("ELBO loss at the end of the round")
     axes[1].legend()
     for ax in axes:

@@ -42,7 +42,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register
+from experiments.core import RunContext, check_finite, line_or_marker, option, register, symlog_axis
 
 __all__ = ["I2CPendulumConfig", "plot_model_vs_env", "run", "save_controllers"]
 
@@ -153,11 +153,12 @@ def _plot_metrics(metrics: dict, iterations: np.ndarray):
     for ax, (key, label) in zip(axes, names, strict=True):
         hist = metrics[key]
         for i in range(hist.shape[1]):
-            ax.plot(np.arange(iterations[i]), hist[: iterations[i], i], lw=1)
+            n = int(iterations[i])
+            ax.plot(np.arange(n), hist[:n, i], lw=1, **line_or_marker(n))
         ax.set_xlabel("iteration")
         ax.set_title(label)
         if key != "alpha":
-            ax.set_yscale("symlog")
+            symlog_axis(ax)
         ax.grid(alpha=0.3)
     fig.suptitle(f"I2C metrics, {hist.shape[1]} initial states")
     fig.tight_layout()

@@ -21,7 +21,7 @@ import dataclasses
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register
+from experiments.core import RunContext, check_finite, option, register, symlog_axis
 
 __all__ = ["MMPendulumConfig", "run"]
 
@@ -57,7 +57,7 @@ def _plot_loss(train_loss, eval_loss):
     fig, ax = plt.subplots(figsize=(6, 3.4))
     ax.plot(train_loss, label="train")
     ax.plot(eval_loss, label="evaluation (held-out controllers)")
-    ax.set_yscale("symlog", linthresh=1e-3)
+    symlog_axis(ax, linthresh=1e-3)
     ax.set_xlabel("epoch")
     ax.set_title("moment-matching loss")
     ax.legend()

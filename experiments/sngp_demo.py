@@ -25,7 +25,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, option, register
+from experiments.core import ConfigError, RunContext, check_finite, option, register, symlog_axis
 
 __all__ = ["SNGP1DConfig", "SNGPDynamicsConfig"]
 
@@ -47,7 +47,7 @@ def _loss_figure(result):
     epochs = np.arange(1, result.epochs + 1)
     ax.plot(epochs, result.train_loss, label="train")
     ax.plot(epochs, result.eval_loss, label="evaluation")
-    ax.set_yscale("symlog")
+    symlog_axis(ax)
     ax.set(xlabel="epoch", ylabel="loss per point (symlog)", title="training loss")
     ax.legend()
     ax.grid(alpha=0.3)

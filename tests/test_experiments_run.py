@@ -199,3 +199,26 @@ def test_json_has_no_nan_and_check_finite_names_the_quantity(tmp_path):
         tmp_path / "m.json", {"x": np.array([1.0, np.inf]), "y": np.float32(2)}
     )
     assert json.loads(path.read_text()) == {"x": [1.0, None], "y": 2.0}
+
+
+def test_symlog_axes_label_values_inside_one_decade_and_single_points_get_a_marker():
+    """Reference: the data's own range (120 to 480 lies inside one decade, where a plain
+    symlog axis labels no tick) and matplotlib's drawn line (a one-point line has no
+    visible segment, so it needs a marker)."""
+    import matplotlib
+
+    matplotlib.use("agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.core import line_or_marker, symlog_axis
+
+    fig, ax = plt.subplots()
+    ax.plot(np.linspace(120, 480, 10))
+    symlog_axis(ax)
+    ax.set_ylim(110, 490)
+    fig.canvas.draw()
+    labels = [t.get_text() for t in ax.get_yticklabels()]
+    assert "200" in labels and all(text.replace(".", "").isdigit() for text in labels if text)
+    (line,) = ax.plot([0], [150.0], **line_or_marker(1))
+    assert line.get_marker() == "o" and line_or_marker(5) == {}
+    plt.close(fig)

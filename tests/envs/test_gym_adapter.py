@@ -300,10 +300,7 @@ def test_native_vector_env_steps_every_copy_as_the_single_env_and_resets_next_st
     and action (vmap against a loop), and gymnasium's next-step autoreset rule: the step
     after the horizon's truncation reports reward 0, no termination, and starts a new
     episode that is truncated again ``horizon`` steps later."""
-    import gymnasium
     import jax
-
-    import jmbrl  # noqa: F401  (registers the ids)
 
     n, horizon = 2, 3
     envs = gymnasium.make_vec(
