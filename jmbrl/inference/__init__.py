@@ -27,6 +27,7 @@ from jmbrl.inference.gaussian import (
     log_prob,
     marginal,
     sample,
+    to_distrax,
 )
 from jmbrl.inference.linalg import (
     DEFAULT_JITTER,
@@ -86,5 +87,6 @@ __all__ = [
     "sample",
     "sigma_points",
     "symmetrize",
+    "to_distrax",
     "unit_nodes",
 ]

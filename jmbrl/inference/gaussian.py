@@ -19,6 +19,10 @@ covariance that is not positive definite, so they cannot share our checked facto
 ``MultivariateNormalTri`` could take our factor but only wraps the same two triangular solves,
 behind a ~4 s import of tensorflow-probability's substrate. The tests compare against
 ``scipy.stats.multivariate_normal``.
+
+Where a user wants a distribution object (to sample, score, take KLs, or hand to other
+code), :func:`to_distrax` gives ``distrax.MultivariateNormalTri`` over the checked factor;
+distrax is imported on that call only, so the hot paths never pay for it.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ __all__ = [
     "log_prob",
     "marginal",
     "sample",
+    "to_distrax",
 ]
 
 
@@ -82,6 +87,26 @@ class LinearGaussian(NamedTuple):
     gain: jax.Array
     offset: jax.Array
     cov: jax.Array
+
+
+def to_distrax(g: Gaussian, jitter: tuple[float, ...] = DEFAULT_JITTER):
+    """``g`` as a ``distrax.MultivariateNormalTri`` (batch shape: ``g``'s leading axes).
+
+    The scale is :func:`jmbrl.inference.linalg.cholesky` of each covariance (with its tiny
+    relative jitter), so a covariance that is not positive definite raises ``ValueError``
+    eagerly, and gives a NaN scale under tracing, never a silently different distribution::
+
+        d = to_distrax(Gaussian(mean, cov))
+        d.log_prob(x), d.sample(seed=key), d.kl_divergence(to_distrax(other))
+    """
+    import distrax  # lazy: a few seconds of tensorflow-probability's substrate
+
+    def factor(cov):
+        chol = cholesky(cov, jitter)  # raises eagerly when not positive definite
+        return jnp.where(chol.ok, chol.factor, jnp.nan)  # under tracing: NaN, not a guess
+
+    scale = jnp.vectorize(factor, signature="(n,n)->(n,n)")(g.cov)
+    return distrax.MultivariateNormalTri(loc=g.mean, scale_tri=scale)
 
 
 def check_gaussian(g: Gaussian, who: str = "this function") -> int:

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from jmbrl.models import blr
 from jmbrl.models.features import MLPFeatures, RandomFourierFeatures, SpectralResidualFeatures
 
-__all__ = ["MLPRegressor", "NeuralLinear", "SNGP", "gaussian_nll"]
+__all__ = ["MLPRegressor", "NeuralLinear", "SNGP", "gaussian_nll", "predictive_distribution"]
 
 _SOFTPLUS_INV_ONE = math.log(math.e - 1.0)  # softplus^-1(1): the posterior S starts at I
 
@@ -144,6 +144,21 @@ class NeuralLinear(_HeadModel):
 
     def posterior(self, num_features):
         return self.head(num_features)
+
+
+def predictive_distribution(model: nn.Module, variables, x: jax.Array):
+    """The predictive of ``model`` (SNGP or NeuralLinear) at ``x [n, d_in]`` as a distrax
+    distribution of batch shape ``[n]`` and event shape ``[d_out]`` (a
+    ``MultivariateNormalTri`` over the checked Cholesky factor of each predictive
+    covariance, :func:`jmbrl.inference.gaussian.to_distrax`)::
+
+        dist = predictive_distribution(model, variables, x)
+        dist.log_prob(y), dist.sample(seed=key), dist.stddev()
+    """
+    from jmbrl.inference.gaussian import Gaussian, to_distrax
+
+    mean, cov = model.apply(variables, x)
+    return to_distrax(Gaussian(mean, cov))
 
 
 def gaussian_nll(mean: jax.Array, var: jax.Array, y: jax.Array) -> jax.Array:

@@ -130,3 +130,41 @@ def test_not_pd_covariance_raises_eagerly_and_is_nan_under_jit():
     assert np.isnan(float(lp))
     assert np.all(np.isnan(np.asarray(x)))
     assert np.all(np.isnan(np.asarray(c.mean)))
+
+
+@pytest.mark.slow  # distrax's import alone takes seconds
+def test_to_distrax_scores_samples_and_kls_as_scipy_and_the_closed_form():
+    """References: scipy's log-density, the closed-form KL between two normals (NumPy), the
+    Monte Carlo mean and covariance of 20 000 draws (within 5 standard errors), and the
+    eager ValueError of a covariance that is not positive definite."""
+    from scipy import stats
+
+    from jmbrl.inference import to_distrax
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    cov_p, cov_q = a @ a.T + 0.5 * np.eye(3), b @ b.T + 0.5 * np.eye(3)
+    mean_p, mean_q = rng.normal(size=3), rng.normal(size=3)
+    p = to_distrax(Gaussian(jnp.asarray(mean_p), jnp.asarray(cov_p)))
+    q = to_distrax(Gaussian(jnp.asarray(mean_q), jnp.asarray(cov_q)))
+    x = rng.normal(size=(5, 3))
+    np.testing.assert_allclose(
+        p.log_prob(jnp.asarray(x)), stats.multivariate_normal(mean_p, cov_p).logpdf(x), rtol=1e-9
+    )
+    inv_q = np.linalg.inv(cov_q)
+    d = mean_q - mean_p
+    kl = 0.5 * (
+        np.trace(inv_q @ cov_p)
+        + d @ inv_q @ d
+        - 3
+        + np.log(np.linalg.det(cov_q) / np.linalg.det(cov_p))
+    )
+    np.testing.assert_allclose(float(p.kl_divergence(q)), kl, rtol=1e-9)
+    draws = np.asarray(p.sample(seed=jax.random.key(0), sample_shape=(20_000,)))
+    se = np.sqrt(np.diag(cov_p) / 20_000)
+    assert np.all(np.abs(draws.mean(axis=0) - mean_p) < 5 * se)
+    np.testing.assert_allclose(np.cov(draws.T), cov_p, atol=0.1 * np.abs(cov_p).max())
+    batch = to_distrax(Gaussian(jnp.stack([mean_p, mean_q]), jnp.stack([cov_p, cov_q])))
+    assert batch.batch_shape == (2,) and batch.event_shape == (3,)
+    with pytest.raises(ValueError, match="positive definite"):
+        to_distrax(Gaussian(jnp.zeros(2), jnp.array([[1.0, 2.0], [2.0, 1.0]])))

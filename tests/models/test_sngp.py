@@ -373,3 +373,23 @@ def test_fit_rejects_data_left_empty_by_the_eval_split():
     x, y = np.array([[0.0], [1.0]]), np.array([[0.0], [1.0]])
     with pytest.raises(ValueError, match="(?i)train"):
         fit(MLPRegressor(hidden=(4,)), x, y, TrainConfig(max_epochs=2, eval_fraction=0.9), log=None)
+
+
+@pytest.mark.slow  # distrax's import and an eager SNGP init take seconds
+def test_sngp_predictive_distribution_scores_as_the_predictive_moments():
+    """Reference: scipy's log-density at the mean and covariance ``model.apply`` returns,
+    point by point."""
+    from scipy import stats
+
+    from jmbrl.models import SNGP
+    from jmbrl.models.sngp import predictive_distribution
+
+    model = SNGP(out_dim=2, hidden=(8,), num_features=16)
+    x = jax.random.normal(jax.random.key(0), (4, 3))
+    variables = model.init(jax.random.key(1), x)
+    dist = predictive_distribution(model, variables, x)
+    assert dist.batch_shape == (4,) and dist.event_shape == (2,)
+    mean, cov = (np.asarray(v, dtype=np.float64) for v in model.apply(variables, x))
+    y = np.asarray(jax.random.normal(jax.random.key(2), (4, 2)))
+    want = [stats.multivariate_normal(mean[i], cov[i]).logpdf(y[i]) for i in range(4)]
+    np.testing.assert_allclose(dist.log_prob(jnp.asarray(y)), want, rtol=1e-4)
