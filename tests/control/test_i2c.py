@@ -14,6 +14,7 @@ Independent references:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -256,6 +257,24 @@ def test_jit_and_eager_agree():
         eager.metrics.posterior_cost, compiled.metrics.posterior_cost, rtol=1e-9
     )
     np.testing.assert_array_equal(eager.iterations, compiled.iterations)
+
+
+@pytest.mark.compiled
+def test_warm_started_iterations_compile_once():
+    """Reference: chex's trace counter. Stepping I2C one iteration per call, as the notebook
+    does, traces ``solve`` twice (without and with a warm-start controller, two pytree
+    structures) and never again, whatever the number of calls."""
+    import chex
+
+    problem, config, x0 = _tiny()
+    config = dataclasses.replace(config, max_iterations=1)
+    one = jax.jit(chex.assert_max_traces(make_i2c(problem, config), n=2))
+    result = one(x0)
+    costs = [np.asarray(result.metrics.posterior_cost[0])]
+    for _ in range(3):
+        result = one(x0, None, result.controller)
+        costs.append(np.asarray(result.metrics.posterior_cost[0]))
+    assert np.all(np.isfinite(costs))
 
 
 @pytest.mark.compiled

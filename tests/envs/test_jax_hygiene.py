@@ -19,6 +19,7 @@ import io
 import math
 import re
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -126,10 +127,10 @@ def test_jit_matches_eager_and_step_traces_once(env_id, kwargs, x64):
 
     s0, s1, s2 = eager_states[:3]
     with jax.disable_jit(False):
-        step = jax.jit(env.step)
+        # chex raises AssertionError on a second trace (a recompile)
+        step = jax.jit(chex.assert_max_traces(env.step, n=1))
         s1_jit = step(s0, jnp.asarray(actions_np[0]))
         s2_jit = step(s1_jit, jnp.asarray(actions_np[1]))
-        assert step._cache_size() == 1
     for a, b in zip(jax.tree.leaves(s0), jax.tree.leaves(s2_jit)):
         assert a.shape == b.shape and a.dtype == b.dtype and a.weak_type == b.weak_type
     assert s2_jit.pipeline_state.dtype == dtype
