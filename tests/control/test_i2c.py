@@ -268,6 +268,7 @@ def test_warm_started_iterations_compile_once():
 
     problem, config, x0 = _tiny()
     config = dataclasses.replace(config, max_iterations=1)
+    chex.clear_trace_counter()
     one = jax.jit(chex.assert_max_traces(make_i2c(problem, config), n=2))
     result = one(x0)
     costs = [np.asarray(result.metrics.posterior_cost[0])]

@@ -127,7 +127,9 @@ def test_jit_matches_eager_and_step_traces_once(env_id, kwargs, x64):
 
     s0, s1, s2 = eager_states[:3]
     with jax.disable_jit(False):
-        # chex raises AssertionError on a second trace (a recompile)
+        # chex raises AssertionError on a second trace (a recompile); its counter is keyed
+        # by the function, which the parametrised cases share
+        chex.clear_trace_counter()
         step = jax.jit(chex.assert_max_traces(env.step, n=1))
         s1_jit = step(s0, jnp.asarray(actions_np[0]))
         s2_jit = step(s1_jit, jnp.asarray(actions_np[1]))
