@@ -105,7 +105,7 @@ def _one(overrides: dict, seed: int, eval_every: int, trainer: str = "jmbrl") ->
     t0 = time.perf_counter()
 
     def progress(step, m):
-        ret = m["eval/episode_reward"]
+        ret = float(m["eval/episode_reward"])
         curve.append((step, ret, time.perf_counter() - t0))
         if ret >= THRESHOLD:
             raise _SolvedError
