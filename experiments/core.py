@@ -9,6 +9,16 @@ An experiment is a frozen dataclass config plus a function ``run(config, ctx) ->
 against the dataclass field types (``int``, ``float``, ``bool``, ``str``, ``Literal[...]``,
 ``tuple[int, ...]`` as ``1,2,3``). Unknown names or keys exit with code 2 and list the valid
 ones.
+
+Why a parser of our own rather than ``argparse`` (or tyro, simple-parsing): the configs are
+the frozen dataclasses the experiments pass on, so parsing straight into them keeps one
+definition of every key, its type and its help text. The rules that matter here also go
+beyond argparse's: one value table shared by every experiment (:data:`VALUE_RULES`), NaN
+only where a key allows it, companions (``--policy KIND PATH``), renamed keys, and exit code
+2 before any work. That is about 150 lines; tyro and simple-parsing are not in the stack.
+Progress output is ``RunContext.log``: one flushed line with the elapsed time. That is what
+a long run in a terminal or a CI log needs; ``logging`` or tqdm would add configuration and
+nothing a reader uses.
 """
 
 from __future__ import annotations

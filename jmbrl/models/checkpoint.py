@@ -18,6 +18,12 @@ loading silently. A truncated or foreign file raises ``ValueError`` naming the f
 ``model.json`` is the human-readable copy and is not checked (the embedded metadata is the
 one used). Older checkpoints, whose ``state.msgpack`` is the bare payload with no checksum,
 still load, unverified: there is nothing to check them against.
+
+Why ``flax.serialization`` and a file layout of our own rather than orbax-checkpoint: every
+checkpoint here is written by one process. ``flax.serialization`` is flax's own format for
+exactly that case. orbax adds a dependency that is not pinned yet, and a layout of
+directories and background writers that this case does not need. Checkpoints of sharded
+state written across processes are the case for orbax (tracked in the scale-out issue).
 """
 
 from __future__ import annotations
