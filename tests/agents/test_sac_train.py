@@ -129,14 +129,41 @@ def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
         np.testing.assert_array_equal(history[key], history2[key], err_msg=key)
 
 
+def _small_carry(seed: int) -> sac_train.Carry:
+    """A carry of the real structure with small random leaves, built without networks or
+    envs (so the test runs eagerly in a second)."""
+    from brax.envs.base import State
+    from brax.training.acme import running_statistics, specs
+    from brax.training.replay_buffers import ReplayBufferState
+
+    rng = np.random.default_rng(seed)
+    leaf = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    learner = sac_train.TrainState(
+        policy_params={"w": leaf(3, 2)},
+        policy_optimizer_state=({"mu": leaf(3, 2)},),
+        q_params={"w": leaf(4, 1)},
+        q_optimizer_state=({"mu": leaf(4, 1)},),
+        target_q_params={"w": leaf(4, 1)},
+        log_alpha=leaf(),
+        alpha_optimizer_state=(leaf(),),
+        normalizer_params=running_statistics.init_state(specs.Array((3,), np.dtype("float32"))),
+        env_steps=np.int32(seed),
+        gradient_steps=np.int32(2 * seed),
+    )
+    env_state = State(leaf(1, 2), leaf(1, 3), leaf(1), leaf(1) * 0, {}, {"steps": leaf(1)})
+    buffer = ReplayBufferState(
+        data=leaf(8, 5), insert_position=np.int32(3), sample_position=np.int32(0), key=leaf(2)
+    )
+    return sac_train.Carry(learner, env_state, buffer, leaf(2), leaf(2))
+
+
 def test_a_saved_state_reads_back_exactly_and_other_settings_or_damage_are_refused(tmp_path):
     """Reference: the carry written (every leaf compared), the settings it was saved with and
-    the bytes this test flips. A fresh carry (no training: eager and quick)."""
-    init = sac_train._pieces(_env(), CONFIG, EPISODE)[0]
-    carry = init(CONFIG.seed)
+    the bytes this test flips."""
+    carry = _small_carry(1)
     history = {k: [0.5, float("nan")] for k in sac_train._HISTORY_KEYS}
     sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, 1, history)
-    template = init(CONFIG.seed + 1)  # other values, the same structure
+    template = _small_carry(2)  # other values, the same structure
     loaded, done, got_history = sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
     assert done == 1 and _max_diff(loaded, carry) == 0.0
     assert got_history["alpha"][0] == 0.5 and np.isnan(got_history["alpha"][1])
@@ -158,3 +185,14 @@ def test_a_saved_state_reads_back_exactly_and_other_settings_or_damage_are_refus
     payload.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=r"sac_state\.[0-9a-f]+\.msgpack .*checksum"):
         sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
+
+
+@pytest.mark.slow  # eager network init and env reset take seconds
+def test_the_real_carry_round_trips(tmp_path):
+    """Reference: the carry of the real networks, buffer and envs, leaf by leaf."""
+    init = sac_train._pieces(_env(), CONFIG, EPISODE)[0]
+    carry = init(CONFIG.seed)
+    history = {k: [] for k in sac_train._HISTORY_KEYS}
+    sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, -1, history)
+    loaded, done, _ = sac_train.load_state(tmp_path, init(CONFIG.seed + 1), CONFIG, EPISODE)
+    assert done == -1 and _max_diff(loaded, carry) == 0.0
