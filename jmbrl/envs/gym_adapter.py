@@ -34,7 +34,6 @@ import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
 
-from jmbrl.envs import qube
 from jmbrl.envs.base import FunctionalEnv
 from jmbrl.envs.pendulum import PendulumEnv
 from jmbrl.envs.registry import make
@@ -255,17 +254,8 @@ def _pendulum_speed_bound(params) -> float:
 
 
 def register_envs() -> None:
-    """Register the ``jmbrl/...`` ids with gymnasium (idempotent)."""
-    horizons = {"Pendulum-v0": 200, "GymPendulum-v1": 200}
-    horizons.update({k: v[2] for k, v in qube.TIMINGS.items()})
-    for env_id, horizon in horizons.items():
-        gym_id = f"jmbrl/{env_id}"
-        if gym_id in gymnasium.registry:
-            continue
-        gymnasium.register(
-            id=gym_id,
-            entry_point="jmbrl.envs.gym_adapter:JmbrlGymEnv",
-            vector_entry_point="jmbrl.envs.gym_adapter:JmbrlVectorEnv",
-            max_episode_steps=horizon,
-            kwargs={"env_id": env_id},
-        )
+    """Register the ``jmbrl/...`` ids with gymnasium (idempotent; ``import jmbrl`` already
+    did, see :func:`jmbrl.register_gym_ids`)."""
+    from jmbrl import register_gym_ids
+
+    register_gym_ids()

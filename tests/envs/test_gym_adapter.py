@@ -329,3 +329,24 @@ def test_native_vector_env_steps_every_copy_as_the_single_env_and_resets_next_st
         envs.step(np.zeros((3, 1)))
     with pytest.raises(ValueError, match="finite"):
         envs.step(np.full((n, 1), np.nan))
+
+
+def test_registered_horizons_are_the_envs_and_import_jmbrl_loads_no_env():
+    """References: each env's own ``horizon`` (the registrations are a static table, so
+    that ``import jmbrl`` need not import the envs), and ``sys.modules`` of a fresh
+    interpreter after ``import jmbrl.inference``: no brax, no mujoco, no jmbrl.envs."""
+    import subprocess
+    import sys
+
+    from jmbrl import GYM_HORIZONS
+    from jmbrl.envs import make
+
+    for env_id, horizon in GYM_HORIZONS.items():
+        assert make(env_id).horizon == horizon, env_id
+        assert gymnasium.spec(f"jmbrl/{env_id}").max_episode_steps == horizon
+    code = (
+        "import sys, jmbrl.inference; "
+        "print([m for m in ('brax', 'mujoco', 'jmbrl.envs') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
