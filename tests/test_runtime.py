@@ -86,3 +86,22 @@ def test_repeated_large_outputs_stop_faulting():
     assert result["default"] > 0.5 * pages, result
     assert result["retained"] < 0.05 * pages, result
     assert result["same"] is True
+
+
+def test_the_warp_notice_is_dropped_and_nothing_else(capsys):
+    """Reference: the lines printed inside the filter (the two notices, then other text)
+    and a fresh interpreter's stdout after importing every module that imports brax."""
+    import subprocess
+    import sys
+
+    from jmbrl.utils.quiet import without_notices
+
+    with without_notices():
+        print("Failed to import warp:", "No module named 'warp'")
+        print("a line of the user's")
+        print("Failed to import mujoco_warp:", "No module named 'warp'")
+        print("and another", 2)
+    assert capsys.readouterr().out == "a line of the user's\nand another 2\n"
+    code = "import jmbrl.envs, jmbrl.agents.sac, jmbrl.agents.sac_train"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout == ""

@@ -48,9 +48,7 @@ How this SAC differs from the thesis's (mushroom-rl), and whether it matters:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import json
 import math
 import os
@@ -64,11 +62,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
+from jmbrl.utils.quiet import import_mjx
 
-with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
-    from brax.envs.base import Env, State, Wrapper
-    from brax.training.acme import running_statistics, specs
-    from brax.training.agents.sac import networks as sac_networks
+import_mjx()  # before brax: mujoco.mjx prints a warp notice (jmbrl.utils.quiet)
+from brax.envs.base import Env, State, Wrapper  # noqa: E402
+from brax.training.acme import running_statistics, specs  # noqa: E402
+from brax.training.agents.sac import networks as sac_networks  # noqa: E402
 
 __all__ = [
     "PARAMS_FILE",

@@ -30,10 +30,8 @@ The loop runs in one process on one device (brax's ``pmap`` over local devices i
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import io
 import math
 import os
 import time
@@ -47,15 +45,16 @@ import numpy as np
 import optax
 
 from jmbrl.utils.io import config_differences, read_checked, write_checked
+from jmbrl.utils.quiet import import_mjx
 
-with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
-    from brax import envs as brax_envs
-    from brax.envs.base import Env, State
-    from brax.training import acting, gradients, replay_buffers
-    from brax.training.acme import running_statistics, specs
-    from brax.training.agents.sac import losses as sac_losses
-    from brax.training.agents.sac import networks as sac_networks
-    from brax.training.types import Transition
+import_mjx()  # before brax: mujoco.mjx prints a warp notice (jmbrl.utils.quiet)
+from brax import envs as brax_envs  # noqa: E402
+from brax.envs.base import Env, State  # noqa: E402
+from brax.training import acting, gradients, replay_buffers  # noqa: E402
+from brax.training.acme import running_statistics, specs  # noqa: E402
+from brax.training.agents.sac import losses as sac_losses  # noqa: E402
+from brax.training.agents.sac import networks as sac_networks  # noqa: E402
+from brax.training.types import Transition  # noqa: E402
 
 if TYPE_CHECKING:
     from jmbrl.agents.sac import SACConfig

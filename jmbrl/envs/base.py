@@ -21,17 +21,15 @@ layout XLA vectorises best on CPU.
 
 from __future__ import annotations
 
-import contextlib
-import io
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-# brax imports mujoco.mjx, which prints "Failed to import warp" to stdout on machines without
-# NVIDIA warp. The message is harmless on CPU; keep it off our users' terminals.
-with contextlib.redirect_stdout(io.StringIO()):
-    from brax.envs.base import Env, State
+from jmbrl.utils.quiet import import_mjx
+
+import_mjx()  # before brax: mujoco.mjx prints a warp notice (jmbrl.utils.quiet)
+from brax.envs.base import Env, State  # noqa: E402
 
 __all__ = ["BatchLastEnv", "Env", "FunctionalEnv", "State", "check_action_shape"]
 
