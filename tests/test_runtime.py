@@ -88,6 +88,7 @@ def test_repeated_large_outputs_stop_faulting():
     assert result["same"] is True
 
 
+@pytest.mark.slow  # a fresh interpreter imports jax (and brax): seconds
 def test_the_warp_notice_is_dropped_and_nothing_else(capsys):
     """Reference: the lines printed inside the filter (the two notices, then other text)
     and a fresh interpreter's stdout after importing every module that imports brax."""

@@ -331,6 +331,7 @@ def test_native_vector_env_steps_every_copy_as_the_single_env_and_resets_next_st
         envs.step(np.full((n, 1), np.nan))
 
 
+@pytest.mark.slow  # a fresh interpreter imports jax (and brax): seconds
 def test_registered_horizons_are_the_envs_and_import_jmbrl_loads_no_env():
     """References: each env's own ``horizon`` (the registrations are a static table, so
     that ``import jmbrl`` need not import the envs), and ``sys.modules`` of a fresh
