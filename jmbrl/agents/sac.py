@@ -49,7 +49,6 @@ How this SAC differs from the thesis's (mushroom-rl), and whether it matters:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -61,7 +60,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
+from jmbrl.utils.io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    checksum_mismatch,
+    read_spec,
+    sha256_hex,
+)
 from jmbrl.utils.quiet import import_mjx
 
 import_mjx()  # before brax: mujoco.mjx prints a warp notice (jmbrl.utils.quiet)
@@ -421,17 +426,7 @@ def load_policy(
                 f"no SAC policy checkpoint at {path}: {path / name} is missing "
                 "(expected the directory written by save_policy / the sac experiments)"
             )
-    try:
-        spec = json.loads((path / SPEC_FILE).read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path / SPEC_FILE} is not valid JSON: {err}") from None
-    if not isinstance(spec, dict) or spec.get("format") != _FORMAT:
-        raise ValueError(f"{path / SPEC_FILE} is not a jmbrl SAC policy checkpoint")
-    if spec.get("version") != _VERSION:
-        raise ValueError(
-            f"{path / SPEC_FILE}: checkpoint version {spec.get('version')}, this code reads "
-            f"version {_VERSION}"
-        )
+    spec = read_spec(path / SPEC_FILE, _FORMAT, _VERSION, "SAC policy checkpoint")
     try:
         config = _config_from_dict(spec["config"])
         obs_size, act_size = int(spec["observation_size"]), int(spec["action_size"])

@@ -36,6 +36,7 @@ __all__ = [
     "config_differences",
     "current_umask",
     "read_checked",
+    "read_spec",
     "remove_stale_temporaries",
     "save_figure",
     "sha256_hex",
@@ -215,6 +216,23 @@ def write_checked(
     return target
 
 
+def read_spec(spec_file: Path, fmt: str, version: int, what: str) -> dict:
+    """The JSON spec of a checkpoint, checked: a dict whose ``format`` is ``fmt`` and whose
+    ``version`` is ``version``; else ``ValueError`` naming the file (``what`` names the
+    thing in the message)."""
+    try:
+        spec = json.loads(Path(spec_file).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{spec_file} is not valid JSON: {err}") from None
+    if not isinstance(spec, dict) or spec.get("format") != fmt:
+        raise ValueError(f"{spec_file} is not a jmbrl {what}")
+    if spec.get("version") != version:
+        raise ValueError(
+            f"{spec_file}: {what} version {spec.get('version')}, this code reads version {version}"
+        )
+    return spec
+
+
 def read_checked(
     directory: str | os.PathLike,
     spec_name: str,
@@ -236,16 +254,7 @@ def read_checked(
     spec_file = directory / spec_name
     if not spec_file.is_file():
         raise FileNotFoundError(f"no {what} at {directory}: {spec_file} is missing")
-    try:
-        spec = json.loads(spec_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{spec_file} is not valid JSON: {err}") from None
-    if not isinstance(spec, dict) or spec.get("format") != fmt:
-        raise ValueError(f"{spec_file} is not a jmbrl {what}")
-    if spec.get("version") != version:
-        raise ValueError(
-            f"{spec_file}: {what} version {spec.get('version')}, this code reads version {version}"
-        )
+    spec = read_spec(spec_file, fmt, version, what)
     name = str(spec.get("payload", ""))
     payload_file = directory / name
     if not name or Path(name).name != name:
