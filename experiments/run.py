@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import gc
+import os
 import platform
 import signal
 import sys
@@ -52,8 +54,40 @@ class Interrupted(BaseException):
         self.signum = signum
 
 
+class _Pending:
+    """The signal being delivered. Python prints and drops an exception raised while it
+    runs a garbage-collection callback (JAX registers one), so a run could go on after
+    SIGINT. The handler therefore sends the signal again after half a second, until ``main``
+    has caught the Interrupted."""
+
+    timer: threading.Timer | None = None
+    caught = False
+
+
+def _in_gc_callback(frame) -> bool:
+    codes = {getattr(callback, "__code__", None) for callback in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes:
+            return True
+        frame = frame.f_back
+    return False
+
+
 def _raise_interrupted(signum, frame):
+    if _Pending.caught:
+        return
+    _Pending.timer = threading.Timer(0.5, os.kill, (os.getpid(), signum))
+    _Pending.timer.daemon = True
+    _Pending.timer.start()
+    if _in_gc_callback(frame):  # raised here it would be dropped: the resend delivers it
+        return
     raise Interrupted(signum)
+
+
+def _stop_resending() -> None:
+    _Pending.caught = True
+    if _Pending.timer is not None:
+        _Pending.timer.cancel()
 
 
 def _where(err: BaseException) -> str:
@@ -167,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     signals = (signal.SIGINT, signal.SIGTERM) if main_thread else ()
     previous = {sig: signal.getsignal(sig) for sig in signals}
+    _Pending.caught, _Pending.timer = False, None
     try:
         for sig in previous:
             signal.signal(sig, _raise_interrupted)
@@ -181,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
             _mark_failed(ctx, err, t0)
         return 2
     except Interrupted as err:
+        _stop_resending()
         _mark_failed(ctx, err, t0)
         print(f"interrupted ({err}); the run directory {out_dir} is marked failed", file=sys.stderr)
         return 128 + err.signum
@@ -194,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 1
     finally:
+        _stop_resending()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     metrics = dict(metrics)

@@ -137,12 +137,17 @@ def test_sigint_stops_a_real_run_with_one_line(tmp_path):
         text=True,
         env={**os.environ, "JAX_PLATFORMS": "cpu"},
     )
-    deadline = time.monotonic() + 120
-    while not (out / "config.json").exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    time.sleep(3.0)  # well inside the work
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "config.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(3.0)  # well inside the work
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:  # a failed test leaves no process or open pipe behind
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and "interrupted" in err
