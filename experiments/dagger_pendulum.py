@@ -9,10 +9,13 @@
 4. the final policy, the mixture and the I2C controllers are rolled out in the environment
    from the I2C initial states and from two states far from them.
 
-Writes ``dagger_rounds.png`` (return of the executed policy and training loss per round),
-``dagger_rollouts.png`` (the policy's roll-outs), the policy checkpoint ``policy/`` and
-``metrics.json`` (``policy_env_cost``, ``mixture_env_cost``, ``i2c_env_cost`` per initial
-state, ``far_policy_env_cost``, ``rounds``, ``train_s``).
+Writes ``dagger_rounds.png`` (cost of the executed policy and of the learner alone, the loss
+and the action RMSE per round), ``dagger_rollouts.png`` (the policy's roll-outs),
+``policy_fit.png`` (its point-wise fit and roll-out on an episode of the expert, thesis Fig.
+5.18), ``far_states.png`` (the policy and every I2C controller from the two far states, Figs.
+5.19-5.20), the policy checkpoint ``policy/`` and ``metrics.json`` (``policy_env_cost``,
+``mixture_env_cost``, ``i2c_env_cost`` per initial state, ``far_policy_env_cost``,
+``far_controller_env_cost``, ``rounds``, ``train_s``).
 
 After every round the DAgger state goes to ``dagger_state/``
 (:func:`jmbrl.agents.dagger.save_dagger_state`). ``--resume DIR`` continues a stopped run
@@ -29,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, check_resume, option, register, symlog_axis
+from experiments.core import RunContext, check_finite, check_resume, option, register
 
 __all__ = ["DaggerPendulumConfig", "run"]
 
@@ -70,26 +73,6 @@ class DaggerPendulumConfig:
                 )
 
 
-def _plot_rounds(history):
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
-    rounds = [h["round"] + 1 for h in history]
-    axes[0].plot(rounds, [-h["executed_return"] for h in history], "o-")
-    axes[0].set_title("cumulative cost of the executed policy")
-    axes[1].plot(rounds, [h["train_loss"] for h in history], "o-", label="train")
-    if "eval_loss" in history[0]:
-        axes[1].plot(rounds, [h["eval_loss"] for h in history], "o-", label="eval")
-    symlog_axis(axes[1])
-    axes[1].set_title("ELBO loss at the end of the round")
-    axes[1].legend()
-    for ax in axes:
-        ax.set_xlabel("DAgger round")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
-
-
 @register(
     "dagger-pendulum",
     DaggerPendulumConfig,
@@ -97,13 +80,17 @@ def _plot_rounds(history):
 )
 def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
     import jax
-    import jax.numpy as jnp
 
+    from experiments.figures import dagger_figure
     from experiments.pendulum_common import (
         closed_loop,
+        far_initial_states,
+        far_rollouts,
+        far_states_figure,
         initial_states,
         pendulum_problem,
         plot_policy_rollouts,
+        policy_fit_figure,
     )
     from jmbrl.agents.dagger import (
         DAggerConfig,
@@ -182,8 +169,9 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
     train_s = time.perf_counter() - t0
     policy = learner.policy(out.params)
     pol_cost, states, actions = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)))(x0)
-    far = jnp.array([[np.pi / 2, 0.0], [np.pi, 3.0]])
-    far_cost = costs(policy, far)
+    far = far_initial_states()
+    far_out = far_rollouts(p, problem, policy, result.controller, far)
+    far_cost = far_out[0]
     states, actions = np.asarray(states), np.asarray(actions)
     check_finite("policy roll-outs", states)
     ctx.log(
@@ -191,15 +179,24 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         f"(mixture {float(mix_cost.mean()):.1f}, I2C {float(i2c_cost.mean()):.1f}); "
         f"from far states {np.round(np.asarray(far_cost), 1).tolist()}"
     )
-    save_sngp_policy(
-        ctx.out_dir / "policy",
-        policy_model(learner, out.params),
-        env_id="Pendulum-v0",
-        trained_by="dagger-pendulum",
-    )
-    ctx.save_figure(_plot_rounds(out.history), "dagger_rounds.png")
+    pm = policy_model(learner, out.params)
+    save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="dagger-pendulum")
+    fig = dagger_figure(out.history, as_cost=True, title="DAgger from the I2C mixture")
+    ctx.save_figure(fig, "dagger_rounds.png")
     fig = plot_policy_rollouts(states, actions, float(p.dt), "SNGP policy")
     ctx.save_figure(fig, "dagger_rollouts.png")
+    fig = policy_fit_figure(  # Fig. 5.18, on the expert's episode from the first x0
+        p,
+        problem,
+        expert,
+        pm,
+        x0[0],
+        "I2C mixture (expert)",
+        "SNGP policy by DAgger on an episode of its expert",
+    )
+    ctx.save_figure(fig, "policy_fit.png")
+    fig = far_states_figure(far, float(p.dt), far_out, "SNGP policy (DAgger)")
+    ctx.save_figure(fig, "far_states.png")  # Figs. 5.19-5.20
     return {
         "policy_env_cost": np.asarray(pol_cost),
         "mean_policy_env_cost": float(pol_cost.mean()),
@@ -207,6 +204,7 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
         "i2c_env_cost": np.asarray(i2c_cost),
         "far_initial_states": np.asarray(far),
         "far_policy_env_cost": np.asarray(far_cost),
+        "far_controller_env_cost": far_out[2],
         "rounds": out.history,
         "train_s": train_s,
     }

@@ -16,8 +16,11 @@ true environment) or ``sngp`` (a dynamics checkpoint of ``sngp-dynamics`` or
 Rewards and ``done`` are the environment's, on the roll-out's own states (also under the
 model), and returns follow gym's semantics (rewards after the first ``done`` do not count).
 Writes ``rollouts.png`` and ``metrics.json`` with ``returns``, ``mean_return``,
-``std_return``, ``upright`` and ``n_upright``. A missing or mismatched checkpoint stops the
-run with exit code 2 and a message naming the file and the problem.
+``std_return``, ``upright`` and ``n_upright``. Under a learned model the same policy also runs
+in the environment from the same initial states and keys: ``env_returns``,
+``env_mean_return`` and ``env_vs_model.png`` (the first roll-out in both, thesis Fig. 5.6).
+A missing or mismatched checkpoint stops the run with exit code 2 and a message naming the
+file and the problem.
 """
 
 from __future__ import annotations
@@ -119,6 +122,30 @@ def rollouts(env, spec, step, x0: np.ndarray, key, horizon: int):
     return ev
 
 
+def _env_vs_model(env, env_ev, model_ev, policy_label: str, dyn_label: str):
+    """The first roll-out in the environment and in the model from the same initial state,
+    states and action overlaid (thesis Fig. 5.6)."""
+    from experiments.figures import Column, fit_figure, state_names
+
+    def rows(ev):
+        tr = ev.trajectory
+        return np.concatenate([np.asarray(tr.states[0, :-1]), np.asarray(tr.actions[0])], -1)
+
+    ref, pred = rows(env_ev), rows(model_ev)
+    t = np.arange(ref.shape[0]) * float(env.dt)
+    column = Column(
+        f"returns: environment {env_ev.returns[0]:.1f}, model {model_ev.returns[0]:.1f}",
+        [*state_names(env.state_size), "u"],
+        t,
+        ref,
+        pred,
+        None,
+        "environment",
+        dyn_label,
+    )
+    return fit_figure([column], f"{policy_label} policy from the same initial state")
+
+
 # ----------------------------------------------------------------------------- the run
 @register(
     "evaluate",
@@ -126,7 +153,7 @@ def rollouts(env, spec, step, x0: np.ndarray, key, horizon: int):
     "closed-loop roll-outs of a stored policy (sac|sngp|tvlgc|mixture) in env or SNGP dynamics",
 )
 def run(config: EvaluateConfig, ctx: RunContext) -> dict:
-    from jmbrl.loop import evaluation_keys, initial_states
+    from jmbrl.loop import env_step, evaluation_keys, initial_states
     from jmbrl.loop.plots import plot_rollouts
 
     spec = load_policy_spec(config.policy, config.policy_path, config.env)
@@ -181,6 +208,15 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
         f"{returns.mean():.1f}",
     )
     ctx.save_figure(fig, "rollouts.png")
+    if config.dynamics == "sngp":  # thesis Fig. 5.6: the same policy and x0 in the env
+        env_ev = rollouts(env, spec, env_step(env), x0, key_roll, horizon)
+        metrics["env_returns"] = env_ev.returns
+        metrics["env_mean_return"] = float(env_ev.returns.mean())
+        ctx.save_figure(_env_vs_model(env, env_ev, ev, spec.label, dyn_label), "env_vs_model.png")
+        ctx.log(
+            f"  the same policy and initial states in the environment: mean return "
+            f"{env_ev.returns.mean():.2f}"
+        )
     ctx.log(
         f"  mean return {returns.mean():.2f} +- {returns.std():.2f}; upright "
         f"{int(ups.sum())}/{ups.size}"

@@ -11,8 +11,11 @@
    states far from them.
 
 Writes ``mm_loss.png`` (symlog train / evaluation loss, thesis Fig. 5.13), ``mm_rollouts.png``,
-the policy checkpoint ``policy/`` and ``metrics.json`` (``policy_env_cost``, ``i2c_env_cost``,
-``far_policy_env_cost``, ``train_loss``, ``eval_loss``, ``epochs``, ``train_s``).
+``policy_fit.png`` (the policy's point-wise fit and roll-out on a held-out controller's
+episode, Fig. 5.14), ``far_states.png`` (the policy and every I2C controller from the two far
+states, Figs. 5.15-5.16), the policy checkpoint ``policy/`` and ``metrics.json``
+(``policy_env_cost``, ``i2c_env_cost``, ``far_policy_env_cost``, ``far_controller_env_cost``,
+``train_loss``, ``eval_loss``, ``epochs``, ``train_s``).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register, symlog_axis
+from experiments.core import RunContext, check_finite, option, register
 
 __all__ = ["MMPendulumConfig", "run"]
 
@@ -51,21 +54,6 @@ class MMPendulumConfig:
             raise ValueError(f"--eval_fraction must be in (0, 1), got {self.eval_fraction}")
 
 
-def _plot_loss(train_loss, eval_loss):
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.4))
-    ax.plot(train_loss, label="train")
-    ax.plot(eval_loss, label="evaluation (held-out controllers)")
-    symlog_axis(ax, linthresh=1e-3)
-    ax.set_xlabel("epoch")
-    ax.set_title("moment-matching loss")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
-
-
 @register(
     "mm-pendulum",
     MMPendulumConfig,
@@ -73,14 +61,18 @@ def _plot_loss(train_loss, eval_loss):
 )
 def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
     import jax
-    import jax.numpy as jnp
 
+    from experiments.figures import loss_figure
     from experiments.pendulum_common import (
         closed_loop,
         encode_angle,
+        far_initial_states,
+        far_rollouts,
+        far_states_figure,
         initial_states,
         pendulum_problem,
         plot_policy_rollouts,
+        policy_fit_figure,
     )
     from jmbrl.agents.distill import (
         DistillConfig,
@@ -122,8 +114,9 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
     fitted = fit_moment_matching(model, data, fit_config, key_fit, log=ctx.log)
     policy = distilled_policy(model, encode_angle, -bound, bound)(fitted.variables)
     cost, states, actions = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)))(x0)
-    far = jnp.array([[np.pi / 2, 0.0], [np.pi, 3.0]])
-    far_cost = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)[0]))(far)
+    far = far_initial_states()
+    far_out = far_rollouts(p, problem, policy, result.controller, far)
+    far_cost = far_out[0]
     states, actions = np.asarray(states), np.asarray(actions)
     check_finite("policy roll-outs", states)
     ctx.log(
@@ -139,15 +132,38 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         bound,
     )
     save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="mm-pendulum")
-    ctx.save_figure(_plot_loss(fitted.train_loss, fitted.eval_loss), "mm_loss.png")
+    fig = loss_figure(
+        fitted.train_loss,
+        fitted.eval_loss,
+        "moment-matching loss",
+        "evaluation (held-out controllers)",
+        linthresh=1e-3,
+    )
+    ctx.save_figure(fig, "mm_loss.png")
     fig = plot_policy_rollouts(states, actions, float(p.dt), "moment-matched SNGP policy")
     ctx.save_figure(fig, "mm_rollouts.png")
+    # Fig. 5.14 on the first held-out controller's episode; Figs. 5.15-5.16
+    shown = int(np.asarray(data.groups)[fitted.eval_index][0])
+    controller = jax.tree.map(lambda a: a[shown], result.controller)
+    fig = policy_fit_figure(
+        p,
+        problem,
+        controller.as_policy(),
+        pm,
+        x0[shown],
+        f"I2C controller {shown} (held out)",
+        "moment-matched SNGP policy on a held-out controller's episode",
+    )
+    ctx.save_figure(fig, "policy_fit.png")
+    fig = far_states_figure(far, float(p.dt), far_out, "moment-matched SNGP policy")
+    ctx.save_figure(fig, "far_states.png")
     return {
         "policy_env_cost": np.asarray(cost),
         "mean_policy_env_cost": float(cost.mean()),
         "i2c_env_cost": np.asarray(i2c_cost),
         "far_initial_states": np.asarray(far),
         "far_policy_env_cost": np.asarray(far_cost),
+        "far_controller_env_cost": far_out[2],
         "train_loss": fitted.train_loss,
         "eval_loss": fitted.eval_loss,
         "held_out_controllers": sorted(set(np.asarray(data.groups)[fitted.eval_index].tolist())),

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
+
 
 def pendulum_problem():
     """``(params, Problem)`` of the thesis pendulum with its true dynamics and bounds +-2."""
@@ -80,3 +82,116 @@ def plot_policy_rollouts(states, actions, dt: float, title: str):
         ax.grid(alpha=0.3)
     fig.tight_layout()
     return fig
+
+
+def far_initial_states():
+    """``[2, 2]``: the two states far from the thesis's initial-state distribution from which
+    the distilled policies and the I2C controllers are compared (thesis Figs. 5.15-5.16,
+    5.19-5.20): horizontal at rest, and hanging down spinning at 3 rad/s."""
+    import jax.numpy as jnp
+
+    return jnp.array([[np.pi / 2, 0.0], [np.pi, 3.0]])
+
+
+def far_rollouts(p, problem, policy, controllers, far, horizon: int | None = None):
+    """The policy and every I2C controller (``controllers``: a stacked TVLGC) from each row of
+    ``far [F, 2]``: ``(policy_cost [F], policy_states [F, T+1, 2], controller_cost [F, N],
+    controller_states [F, N, T+1, 2])`` as numpy, checked finite (``T`` = ``horizon`` or the
+    environment's). A controller acts with its feedback around its own nominal trajectory, as
+    in the thesis."""
+    import jax
+
+    from experiments.core import check_finite
+
+    @jax.jit
+    def run(far):
+        def run_from(policy, x):
+            return closed_loop(p, problem, policy, x, horizon)
+
+        pol_cost, pol_states, _ = jax.vmap(lambda x: run_from(policy, x))(far)
+
+        def controllers_from(x):
+            return jax.vmap(lambda c: run_from(c.as_policy(), x)[:2])(controllers)
+
+        ctrl_cost, ctrl_states = jax.vmap(controllers_from)(far)
+        return pol_cost, pol_states, ctrl_cost, ctrl_states
+
+    out = jax.tree.map(np.asarray, run(far))
+    for part, name in zip(out, ("policy cost", "policy", "controller cost", "controller")):
+        check_finite(f"{name} roll-outs from the far initial states", part)
+    return out
+
+
+def far_states_figure(far, dt: float, rollouts, policy_label: str):
+    """The distilled policy (top row) and the I2C controllers (bottom row) from each far
+    initial state (one column each): the angle from upright against time, the cumulative
+    cost in the legend (thesis Figs. 5.15/5.16 and 5.19/5.20). ``rollouts``: the output of
+    :func:`far_rollouts`."""
+    import matplotlib.pyplot as plt
+
+    pol_cost, pol_states, ctrl_cost, ctrl_states = rollouts
+    far = np.asarray(far)
+    t = np.arange(pol_states.shape[1]) * dt
+    fig, axes = plt.subplots(2, far.shape[0], figsize=(5.2 * far.shape[0], 6), squeeze=False)
+    for j, x0 in enumerate(far):
+        start = f"x0 = ({x0[0]:.2f}, {x0[1]:.2f})"
+        ax = axes[0, j]
+        ax.plot(t, np.abs(np.angle(np.exp(1j * pol_states[j, :, 0]))), "C3", lw=1.2)
+        ax.set_title(f"{policy_label} from {start}: cost {pol_cost[j]:.1f}", fontsize=9)
+        ax = axes[1, j]
+        for i in range(ctrl_states.shape[1]):
+            ax.plot(t, np.abs(np.angle(np.exp(1j * ctrl_states[j, i, :, 0]))), lw=0.8)
+        ax.set_title(
+            f"{ctrl_states.shape[1]} I2C controllers from {start}: cost "
+            f"{ctrl_cost[j].min():.1f} to {ctrl_cost[j].max():.1f}",
+            fontsize=9,
+        )
+    for ax in axes.ravel():
+        ax.set(xlabel="t (s)", ylabel="|theta| from upright")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def policy_fit_figure(p, problem, expert, pm, x0, expert_label: str, title: str):
+    """Point-wise and roll-out fit of an SNGP policy on one episode of its expert (thesis
+    Figs. 5.14 and 5.18): left, the expert's action along its own closed-loop episode from
+    ``x0 [2]`` against the policy's predictive mean ±2σ at the same states; right, the
+    policy's own roll-out from ``x0`` against the expert's (angle, velocity, action).
+    ``pm``: a :class:`jmbrl.agents.sngp_policy.PolicyModel`."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.figures import Column, fit_figure, state_names
+    from jmbrl.agents.sngp_policy import as_policy, predict_action
+
+    @jax.jit
+    def run(x0):
+        _, xs_e, us_e = closed_loop(p, problem, expert, x0)
+        mean, cov = jax.vmap(lambda x: predict_action(pm, x))(xs_e[:-1])
+        _, xs_p, us_p = closed_loop(p, problem, as_policy(pm), x0)
+        return xs_e, us_e, mean, jnp.sqrt(jnp.diagonal(cov, axis1=-2, axis2=-1)), xs_p, us_p
+
+    xs_e, us_e, mean, std, xs_p, us_p = jax.tree.map(np.asarray, run(jnp.asarray(x0)))
+    t = np.arange(us_e.shape[0]) * float(p.dt)
+    point = Column(
+        "point-wise: action at the expert's states",
+        ["u"],
+        t,
+        us_e,
+        mean,
+        std,
+        expert_label,
+        "SNGP policy",
+    )
+    roll = Column(
+        "roll-out from the same initial state",
+        [*state_names(2), "u"],
+        t,
+        np.concatenate([xs_e[:-1], us_e], axis=-1),
+        np.concatenate([xs_p[:-1], us_p], axis=-1),
+        None,
+        expert_label,
+        "SNGP policy",
+    )
+    return fit_figure([point, roll], title)

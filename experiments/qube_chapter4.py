@@ -18,6 +18,13 @@ policy by DAgger, and the four closed-loop combinations).
 5. **Evaluation**: SAC and SNGP policy x environment and SNGP dynamics (its predictive mean,
    or draws with ``--model_rollout sample``), ``eval_episodes`` roll-outs each from the same
    initial states (thesis Figs. 4.6-4.9: ``rollouts_<policy>_<dynamics>.png``).
+6. **Training and fit figures** (thesis Figs. 4.1-4.5): ``dynamics_loss.png`` (the dynamics'
+   ELBO loss, symlog), ``dynamics_fit.png`` (point-wise fit of the state deltas on a training
+   episode, and the predicted deltas integrated from its initial state), ``dynamics_replay.png``
+   (the actions of SAC's first evaluation episode replayed open loop in the model),
+   ``dagger_stats.png`` (DAgger per round: returns, loss, action RMSE) and ``policy_fit.png``
+   (the SNGP policy's predictive action ±2σ at SAC's states, and its own roll-out beside
+   SAC's from the same initial state).
 
 ``metrics.json`` holds the summary table (``table``: mean/std return and the number upright per
 combination), ``quality`` (SNGP policy over SAC mean return in the environment; the issue's
@@ -153,6 +160,102 @@ def _collect(env, sac_stochastic, config, key):
     keep = (np.cumsum(traj.dones, axis=1) - traj.dones) == 0
     xs, us, xn = traj.states[:, :-1][keep], traj.actions[keep], traj.states[:, 1:][keep]
     return xs, us, xn, traj
+
+
+def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
+    """The thesis's chapter-4 training and fit figures, by file name: the dynamics' loss
+    (Fig. 4.1), its point-wise fit on a data episode (4.2), the SAC actions replayed open loop
+    in the model (4.3), DAgger's statistics (4.4) and the SNGP policy's point-wise fit on a
+    SAC episode with its own roll-out beside it (4.5)."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.figures import Column, dagger_figure, fit_figure, loss_figure, state_names
+    from jmbrl.agents.sngp_policy import predict_action
+    from jmbrl.models.dynamics import predict, replay_actions
+
+    dt, names = float(env.dt), state_names(env.state_size)
+    figs = {
+        "dynamics_loss.png": loss_figure(
+            dyn_fit.train_loss, dyn_fit.eval_loss, "SNGP dynamics: ELBO loss"
+        )
+    }
+    # 4.2: data episode 0 up to its first done
+    dones = np.asarray(data_traj.dones[0])
+    steps = int(np.argmax(dones)) + 1 if dones.any() else dones.size
+    xs, us = np.asarray(data_traj.states[0]), np.asarray(data_traj.actions[0, :steps])
+    mean, cov = jax.jit(jax.vmap(lambda x, u: predict(dm, x, u)))(xs[:steps], us)
+    delta_pred = np.asarray(mean) - xs[:steps]
+    std = np.sqrt(np.asarray(jnp.diagonal(cov, axis1=-2, axis2=-1)))
+    t = np.arange(1, steps + 1) * dt
+    figs["dynamics_fit.png"] = fit_figure(
+        [
+            Column("state deltas", names, t, xs[1 : steps + 1] - xs[:steps], delta_pred, std),
+            Column(
+                "the predicted deltas integrated from the initial state",
+                names,
+                t,
+                xs[1 : steps + 1],
+                xs[0] + np.cumsum(delta_pred, axis=0),
+            ),
+        ],
+        "SNGP dynamics: point-wise fit on a training episode",
+    )
+    # 4.3 and 4.5: the first evaluation episode of SAC in the environment
+    sac_traj, sngp_traj = evs["sac/env"].trajectory, evs["sngp/env"].trajectory
+    xs, us = np.asarray(sac_traj.states[0]), np.asarray(sac_traj.actions[0])
+    t = np.arange(1, us.shape[0] + 1) * dt
+    means, stds = jax.tree.map(
+        np.asarray, jax.jit(lambda x0, u: replay_actions(dm, x0, u))(xs[0], us)
+    )
+    figs["dynamics_replay.png"] = fit_figure(
+        [
+            Column(
+                "open loop, mean (band: each step's ±2σ)",
+                names,
+                t,
+                xs[1:],
+                means,
+                stds,
+                "environment",
+                "SNGP dynamics",
+            )
+        ],
+        "SAC's actions replayed open loop in the SNGP dynamics",
+    )
+    figs["dagger_stats.png"] = dagger_figure(history, title="SNGP policy by DAgger from SAC")
+    mean, cov = jax.jit(jax.vmap(lambda x: predict_action(pm, x)))(xs[:-1])
+    std = np.sqrt(np.asarray(jnp.diagonal(cov, axis1=-2, axis2=-1)))
+    t0 = t - dt
+    figs["policy_fit.png"] = fit_figure(
+        [
+            Column(
+                "point-wise: action at SAC's states",
+                ["u (V)"],
+                t0,
+                us,
+                np.asarray(mean),
+                std,
+                "SAC",
+                "SNGP policy",
+            ),
+            Column(
+                "the SNGP policy's roll-out from the same initial state",
+                [*names, "u (V)"],
+                t0,
+                np.concatenate([xs[:-1], us], axis=-1),
+                np.concatenate(
+                    [np.asarray(sngp_traj.states[0, :-1]), np.asarray(sngp_traj.actions[0])],
+                    axis=-1,
+                ),
+                None,
+                "SAC",
+                "SNGP policy",
+            ),
+        ],
+        "SNGP policy (DAgger) against the SAC expert",
+    )
+    return figs
 
 
 def _summary_markdown(table: dict, quality: float, env_id: str, episodes: int) -> str:
@@ -298,12 +401,13 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         "sngp": model_step(dm, config.model_rollout),
     }
     policies = {"sac": (sac_state, "SAC"), "sngp": (as_policy(pm), "SNGP (DAgger)")}
-    table, figures = {}, {}
+    table, figures, evs = {}, {}, {}
     for pol_name, (policy, pol_label) in policies.items():
         for dyn_name, step in steps.items():
             ev = jax.tree.map(np.asarray, evaluate(env, policy, x0, key_roll, horizon, step))
             check_finite(f"{pol_name} roll-out states in {dyn_name}", ev.trajectory.states)
             table[f"{pol_name}/{dyn_name}"] = ev.summary()
+            evs[f"{pol_name}/{dyn_name}"] = ev
             dyn_label = "environment" if dyn_name == "env" else "SNGP dynamics"
             figures[f"rollouts_{pol_name}_{dyn_name}.png"] = plot_rollouts(
                 env,
@@ -311,6 +415,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
                 f"{pol_label} policy, {dyn_label}, {config.env}: mean return "
                 f"{ev.returns.mean():.1f}",
             )
+    figures.update(_fit_figures(env, dm, dyn_fit, data_traj, evs, pm, out.history))
     for name, fig in figures.items():
         ctx.save_figure(fig, name)
     quality = table["sngp/env"]["mean_return"] / table["sac/env"]["mean_return"]

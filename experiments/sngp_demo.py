@@ -25,7 +25,8 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, option, register, symlog_axis
+from experiments.core import ConfigError, RunContext, check_finite, option, register
+from experiments.figures import Column, fit_figure, loss_figure, state_names
 
 __all__ = ["SNGP1DConfig", "SNGPDynamicsConfig"]
 
@@ -38,21 +39,6 @@ def _make_model(kind: str, out_dim: int, hidden: tuple[int, ...], num_features: 
     if kind == "neural-linear":
         return NeuralLinear(out_dim=out_dim, hidden=hidden)
     return MLPRegressor(out_dim=out_dim, hidden=hidden)
-
-
-def _loss_figure(result):
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    epochs = np.arange(1, result.epochs + 1)
-    ax.plot(epochs, result.train_loss, label="train")
-    ax.plot(epochs, result.eval_loss, label="evaluation")
-    symlog_axis(ax)
-    ax.set(xlabel="epoch", ylabel="loss per point (symlog)", title="training loss")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
 
 
 # ------------------------------------------------------------------------------------ 1-D
@@ -141,7 +127,7 @@ def run_1d(config: SNGP1DConfig, ctx: RunContext) -> dict:
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     ctx.save_figure(fig, "sngp_1d.png")
-    ctx.save_figure(_loss_figure(result), "loss_curves.png")
+    ctx.save_figure(loss_figure(result.train_loss, result.eval_loss), "loss_curves.png")
     return metrics
 
 
@@ -285,20 +271,6 @@ def _collect(config, env, env_id: str, key, num: int, horizon: int):
     return jax.tree.map(np.asarray, traj), label
 
 
-def _model_rollout(dm, x0, actions):
-    """Open-loop mean roll-out of the model from ``x0 [n]`` with ``actions [T, m]``."""
-    import jax
-
-    from jmbrl.models.dynamics import predict
-
-    def step(x, u):
-        mean, cov = predict(dm, x, u)
-        return mean, (mean, jax.numpy.sqrt(jax.numpy.diagonal(cov)))
-
-    _, (means, stds) = jax.lax.scan(step, x0, actions)
-    return means, stds
-
-
 @register(
     "sngp-dynamics",
     SNGPDynamicsConfig,
@@ -307,11 +279,16 @@ def _model_rollout(dm, x0, actions):
 def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     import jax
     import jax.numpy as jnp
-    import matplotlib.pyplot as plt
 
     from jmbrl.envs import make
     from jmbrl.loop.mbrl import state_error
-    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
+    from jmbrl.models.dynamics import (
+        DynamicsSpec,
+        fit_dynamics,
+        predict,
+        replay_actions,
+        save_dynamics,
+    )
 
     config = config.resolved()
     from jmbrl.models.train import TrainConfig
@@ -360,16 +337,12 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
     eval_rmse = np.sqrt(np.mean(err1**2, axis=(0, 1)))
     coverage = float(np.mean(np.abs(err1) <= 2 * std1))
     # open-loop model roll-outs from the same initial states and actions
-    roll = jax.jit(jax.vmap(lambda x0, us: _model_rollout(dm, x0, us)))
+    roll = jax.jit(jax.vmap(lambda x0, us: replay_actions(dm, x0, us)))
     means_ol, stds_ol = roll(jnp.asarray(evals.states[:, 0]), eu)
     means_ol, stds_ol = np.asarray(means_ol), np.asarray(stds_ol)
     err_ol = state_error(means_ol, evals.states[:, 1:], spec.angle_dims)
     rollout_rmse = np.sqrt(np.mean(err_ol**2, axis=(0, 1)))
-    names = (
-        ["theta", "theta_dot"]
-        if config.env == "Pendulum-v0"
-        else ["theta", "alpha", "theta_dot", "alpha_dot"]
-    )
+    names = ["theta", "theta_dot"] if n == 2 else ["theta", "alpha", "theta_dot", "alpha_dot"]
     metrics = {
         "env": config.env,
         "train_loss": result.train_loss,
@@ -389,42 +362,24 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
         f"open-loop RMSE {np.round(rollout_rmse, 3).tolist()}"
     )
 
-    ctx.save_figure(_loss_figure(result), "loss_curves.png")
-    t = np.arange(horizon) * env.dt
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.2 * n), sharex=True, squeeze=False)
-    for d in range(n):
-        ax = axes[d, 0]
-        ax.plot(t, evals.states[0, 1:, d], "k", lw=1, label="environment")
-        ax.plot(t, mean1[0, :, d], lw=1, label="one-step prediction")
-        ax.fill_between(
-            t,
-            mean1[0, :, d] - 2 * std1[0, :, d],
-            mean1[0, :, d] + 2 * std1[0, :, d],
-            alpha=0.3,
-            label=r"$\pm 2\sigma$",
-        )
-        ax.set(ylabel=names[d])
-    axes[0, 0].legend(fontsize=8, loc="upper right")
-    axes[-1, 0].set(xlabel="time [s]")
-    fig.suptitle("one-step fit on an evaluation episode")
-    fig.tight_layout()
+    ctx.save_figure(loss_figure(result.train_loss, result.eval_loss), "loss_curves.png")
+    t = np.arange(1, horizon + 1) * env.dt
+    names = state_names(n)
+    fit = Column(
+        "one-step prediction", names, t, evals.states[0, 1:], mean1[0], std1[0], "environment"
+    )
+    fig = fit_figure([fit], "one-step fit on an evaluation episode")
     ctx.save_figure(fig, "one_step_fit.png")
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.2 * n), sharex=True, squeeze=False)
-    for d in range(n):
-        ax = axes[d, 0]
-        ax.plot(t, evals.states[0, 1:, d], "k", lw=1, label="environment")
-        ax.plot(t, means_ol[0, :, d], lw=1, label="model (open loop, mean)")
-        ax.fill_between(
-            t,
-            means_ol[0, :, d] - 2 * stds_ol[0, :, d],
-            means_ol[0, :, d] + 2 * stds_ol[0, :, d],
-            alpha=0.3,
-            label=r"$\pm 2\sigma$ of each step",
-        )
-        ax.set(ylabel=names[d])
-    axes[0, 0].legend(fontsize=8, loc="upper right")
-    axes[-1, 0].set(xlabel="time [s]")
-    fig.suptitle("open-loop roll-out from the same actions")
-    fig.tight_layout()
+    replay = Column(
+        "open loop, mean (band: each step's ±2σ)",
+        names,
+        t,
+        evals.states[0, 1:],
+        means_ol[0],
+        stds_ol[0],
+        "environment",
+        "model",
+    )
+    fig = fit_figure([replay], "open-loop roll-out from the same actions")
     ctx.save_figure(fig, "open_loop_rollout.png")
     return metrics

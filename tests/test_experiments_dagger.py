@@ -32,10 +32,12 @@ def test_dagger_pendulum_writes_policy_plots_and_metrics(dagger_run):
     thesis pendulum equations in NumPy, reproduces the reported policy cost; the buffer grows
     by one round of roll-outs per round."""
     out = dagger_run
-    for name in ("dagger_rounds.png", "dagger_rollouts.png"):
+    for name in ("dagger_rounds.png", "dagger_rollouts.png", "policy_fit.png", "far_states.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     metrics = json.loads((out / "metrics.json").read_text())
     assert [r["buffer_size"] for r in metrics["rounds"]] == [400, 800]
+    assert all(r["train_rmse"] >= 0 for r in metrics["rounds"])
+    assert np.shape(metrics["far_controller_env_cost"]) == (2, 2)
     assert len(metrics["policy_env_cost"]) == 2 == len(metrics["i2c_env_cost"])
     pm, info = load_sngp_policy(out / "policy")
     assert info["env_id"] == "Pendulum-v0" and pm.angle_dims == (0,)
@@ -98,7 +100,7 @@ def test_mm_pendulum_holds_out_controllers_and_writes_its_files(tmp_path):
     args = ["mm-pendulum", "--initial_states", "3", "--epochs", "2", "--hidden", "8"]
     args += ["--num_features", "16", "--quiet", "--out", str(out)]
     assert main(args) == 0
-    for name in ("mm_loss.png", "mm_rollouts.png"):
+    for name in ("mm_loss.png", "mm_rollouts.png", "policy_fit.png", "far_states.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["epochs"] == 2 == len(metrics["train_loss"]) == len(metrics["eval_loss"])
@@ -107,3 +109,4 @@ def test_mm_pendulum_holds_out_controllers_and_writes_its_files(tmp_path):
     pm, info = load_sngp_policy(out / "policy")
     assert pm.model.out_dim == 1 and info["trained_by"] == "mm-pendulum"
     assert len(metrics["policy_env_cost"]) == 3
+    assert np.shape(metrics["far_controller_env_cost"]) == (2, 3)

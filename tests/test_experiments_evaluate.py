@@ -179,6 +179,8 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
     assert (out / "summary.md").read_text().count("|") > 20
     for name in ("sac_env", "sac_sngp", "sngp_env", "sngp_sngp"):
         assert (out / f"rollouts_{name}.png").exists()
+    for name in ("dynamics_loss", "dynamics_fit", "dynamics_replay", "dagger_stats", "policy_fit"):
+        assert (out / f"{name}.png").read_bytes()[:4] == b"\x89PNG", name
     ev = tmp_path / "ev"
     args = ["evaluate", "--policy", "sngp", str(out / "policy"), "--dynamics", "sngp"]
     args += [str(out / "dynamics"), "--episodes", "2", "--seed", "4"]
@@ -187,6 +189,11 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
         _metrics(ev)["returns"], got["table"]["sngp/sngp"]["returns"], rtol=1e-4, atol=1e-4
     )
     np.testing.assert_allclose(_metrics(ev)["initial_states"], got["initial_states"])
+    # under a model, evaluate also runs the policy in the environment (thesis Fig. 5.6)
+    np.testing.assert_allclose(
+        _metrics(ev)["env_returns"], got["table"]["sngp/env"]["returns"], rtol=1e-4, atol=1e-4
+    )
+    assert (ev / "env_vs_model.png").read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.compiled

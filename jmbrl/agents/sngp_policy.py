@@ -115,7 +115,10 @@ def sngp_learner(
     identities with ``whiten=False``) and continues training from the previous variables for
     ``train_config.max_epochs`` epochs with :func:`jmbrl.models.train.fit` (the ELBO for
     SNGP). Whitening matters: the Qube's velocities are ~10x its sin/cos features, and an
-    unwhitened fit learns the small features slowly.
+    unwhitened fit learns the small features slowly. Its info (a DAgger round's history entry)
+    holds ``epochs``, the final ``train_loss`` (and ``eval_loss`` when the config holds data
+    out) and ``train_rmse``, the RMSE of the fitted policy's clipped mean against the labels
+    over the whole buffer.
 
     Args:
         model: e.g. ``SNGP(out_dim=m, hidden=(128, 128))``.
@@ -151,10 +154,18 @@ def sngp_learner(
             params.variables,
             log=None,
         )
-        info = {"epochs": int(result.epochs), "train_loss": float(result.train_loss[-1])}
+        fitted = PolicyParams(result.variables, w_in, w_out)
+        pm = PolicyModel(model, fitted, angle_dims, spec.low, spec.high)
+        # what the policy does (the clipped mean) against the labels, over the whole buffer
+        pred = jax.vmap(lambda x: predict_action(pm, x)[0])(jnp.asarray(states))
+        info = {
+            "epochs": int(result.epochs),
+            "train_loss": float(result.train_loss[-1]),
+            "train_rmse": float(jnp.sqrt(jnp.mean((pred - actions) ** 2))),
+        }
         if result.eval_loss.size:
             info["eval_loss"] = float(result.eval_loss[-1])
-        return PolicyParams(result.variables, w_in, w_out), info
+        return fitted, info
 
     def policy(params: PolicyParams):
         return as_policy(PolicyModel(model, params, angle_dims, spec.low, spec.high))

@@ -13,6 +13,7 @@ Usage::
     spec = DynamicsSpec(angle_dims=(0,), action_bound=2.0)
     dm, result = fit_dynamics(SNGP(out_dim=2), spec, xs, us, xs_next, TrainConfig(), key)
     mean, cov = predict(dm, x, u)          # [n], [n, n]; jit/vmap it
+    means, stds = replay_actions(dm, x0, us)   # open loop: [T, n], [T, n]
     f = as_stochastic_dynamics(dm)         # f(x, u) -> Gaussian, for I2C's Problem.dynamics
     save_dynamics("runs/x/dynamics", dm, env_id="Qube-100-v0")
     dm, info = load_dynamics("runs/x/dynamics")
@@ -46,6 +47,7 @@ __all__ = [
     "load_dynamics",
     "predict",
     "predict_gaussian",
+    "replay_actions",
     "save_dynamics",
 ]
 
@@ -114,6 +116,22 @@ def predict(dm: DynamicsModel, x: jax.Array, u: jax.Array) -> tuple[jax.Array, j
     mean = x + dm.target_whitening.invert_mean(mean_w)
     cov = dm.target_whitening.invert_cov(cov_w)
     return mean, cov
+
+
+def replay_actions(
+    dm: DynamicsModel, x0: jax.Array, actions: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Open-loop roll-out of the predictive mean from ``x0 [n]`` under ``actions [T, m]``
+    (thesis Fig. 4.3: an expert's actions replayed in the model): ``(means [T, n], stds [T,
+    n])``, ``means[t]`` the mean after ``actions[t]`` and ``stds[t]`` the one-step predictive
+    std at that step (not the uncertainty propagated along the roll-out)."""
+
+    def step(x, u):
+        mean, cov = predict(dm, x, u)
+        return mean, (mean, jnp.sqrt(jnp.diagonal(cov)))
+
+    _, (means, stds) = jax.lax.scan(step, jnp.asarray(x0), jnp.asarray(actions))
+    return means, stds
 
 
 def as_stochastic_dynamics(dm: DynamicsModel):

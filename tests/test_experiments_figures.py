@@ -1,0 +1,102 @@
+"""The pieces behind the thesis's training and fit figures (``experiments/figures.py`` and the
+far-state comparison of ``experiments/pendulum_common.py``).
+
+References: the thesis pendulum stepped by a NumPy loop for the far-state roll-outs of a
+policy and of TVLGC controllers (``u = clip(K_t x + k_t, -2, 2)``); matplotlib's own data of
+the drawn lines for the figures."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+import pytest
+
+from experiments.figures import Column, dagger_figure, fit_figure, loss_figure, state_names
+from experiments.pendulum_common import far_initial_states, far_rollouts, pendulum_problem
+from jmbrl.control import TVLGC
+
+matplotlib.use("Agg")
+
+
+def _numpy_pendulum(x, act, horizon):
+    """Cost and states of the thesis pendulum under ``act(t, x) -> u`` (clipped to +-2)."""
+    x, cost, states = np.asarray(x, float), 0.0, [np.asarray(x, float)]
+    for t in range(horizon):
+        u = float(np.clip(act(t, x), -2.0, 2.0))
+        cost += (np.cos(x[0]) - 1) ** 2 + 0.01 * x[1] ** 2 + 0.01 * u**2
+        thd = x[1] + 0.05 * (1.5 * 9.80665 * np.sin(x[0]) - 0.01 * x[1] + 3.0 * u)
+        x = np.array([x[0] + 0.05 * thd, thd])
+        states.append(x)
+    return cost, np.stack(states)
+
+
+def test_far_rollouts_of_a_policy_and_tvlgc_controllers_match_a_numpy_loop():
+    p, problem = pendulum_problem()
+    rng = np.random.default_rng(0)
+    T, N = 20, 2  # a short horizon: eager in the fast suite
+    K = rng.normal(scale=0.5, size=(N, T, 1, 2))
+    k = rng.normal(scale=1.0, size=(N, T, 1))
+    bound = jnp.full((N, T, 1), 2.0)
+    controllers = TVLGC(jnp.asarray(K), jnp.asarray(k), jnp.ones((N, T, 1, 1)), -bound, bound)
+
+    def policy(key, x, t):
+        return jnp.clip(-1.5 * jnp.sin(x[:1]) - 0.2 * x[1:], -2.0, 2.0)
+
+    far = far_initial_states()
+    pol_cost, pol_states, ctrl_cost, ctrl_states = far_rollouts(
+        p, problem, policy, controllers, far, horizon=T
+    )
+    assert ctrl_cost.shape == (2, N) and ctrl_states.shape == (2, N, T + 1, 2)
+    for j, x0 in enumerate(np.asarray(far)):
+        cost, states = _numpy_pendulum(x0, lambda t, x: -1.5 * np.sin(x[0]) - 0.2 * x[1], T)
+        np.testing.assert_allclose(pol_cost[j], cost, rtol=1e-4)
+        np.testing.assert_allclose(pol_states[j], states, rtol=1e-4, atol=1e-4)
+        for i in range(N):
+            cost, states = _numpy_pendulum(x0, lambda t, x, i=i: K[i, t, 0] @ x + k[i, t, 0], T)
+            np.testing.assert_allclose(ctrl_cost[j, i], cost, rtol=1e-4)
+            np.testing.assert_allclose(ctrl_states[j, i], states, rtol=1e-4, atol=1e-4)
+
+
+def test_fit_figure_draws_each_dimension_and_refuses_mismatched_shapes():
+    t = np.arange(5) * 0.1
+    ref, pred, std = np.ones((5, 2)), np.zeros((5, 2)), np.full((5, 2), 0.5)
+    fig = fit_figure(
+        [
+            Column("a", ["x", "y"], t, ref, pred, std),
+            Column("b", ["u"], t, ref[:, :1], pred[:, :1]),
+        ],
+        "title",
+    )
+    axes = np.asarray(fig.axes).reshape(2, 2)
+    for d in range(2):  # reference then prediction, in each dimension's panel
+        lines = axes[d, 0].get_lines()
+        np.testing.assert_array_equal(lines[0].get_ydata(), ref[:, d])
+        np.testing.assert_array_equal(lines[1].get_ydata(), pred[:, d])
+    assert not axes[1, 1].axison  # the one-dimension column leaves its second panel empty
+    with pytest.raises(ValueError, match="column 'bad'.*must both be"):
+        fit_figure([Column("bad", ["x", "y"], t, ref, pred[:, :1])], "title")
+
+
+def test_loss_and_dagger_figures_plot_the_history_they_are_given():
+    fig = loss_figure([3.0, 1.0, -2.0], [4.0, 2.0, -1.0])
+    lines = fig.axes[0].get_lines()
+    np.testing.assert_array_equal(lines[0].get_ydata(), [3.0, 1.0, -2.0])
+    np.testing.assert_array_equal(lines[1].get_ydata(), [4.0, 2.0, -1.0])
+    assert fig.axes[0].get_yscale() == "symlog"
+    history = [
+        {
+            "round": r,
+            "executed_return": -10.0 * r,
+            "learner_return": -5.0 * r,
+            "train_loss": 1.0 / (r + 1),
+            "train_rmse": 0.1 * r,
+        }
+        for r in range(3)
+    ]
+    fig = dagger_figure(history, as_cost=True)
+    assert len(fig.axes) == 3
+    np.testing.assert_array_equal(fig.axes[0].get_lines()[0].get_ydata(), [0.0, 10.0, 20.0])
+    np.testing.assert_array_equal(fig.axes[2].get_lines()[0].get_ydata(), [0.0, 0.1, 0.2])
+    assert len(dagger_figure(history[:1]).axes[0].get_lines()[0].get_xdata()) == 1
+    assert state_names(4)[1].startswith("alpha") and state_names(2) == ["theta", "theta_dot"]
