@@ -25,15 +25,28 @@ import jmbrl.envs  # noqa: F401  (registers the gymnasium ids)
 from experiments import REGISTRY
 from experiments.core import Experiment
 from experiments.run import Interrupted, main
+from jmbrl.agents.sngp_policy import PolicyModel, predict_action
 from jmbrl.control.i2c import Problem
+from jmbrl.envs.rollout import rollout_model, zero_policy
 from jmbrl.inference import Gaussian
 from jmbrl.inference.nudge import nudge, nudge_quadratic
 from jmbrl.inference.propagate import expectation, propagate
 from jmbrl.inference.rules import GaussHermite, Linearization, cubature
 from jmbrl.models import SNGP
+from jmbrl.models.dynamics import DynamicsModel, predict
+from jmbrl.models.sngp import predictive_distribution
 from jmbrl.models.train import TrainConfig, fit
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _i2c_solve():
+    """I2C's solve on the thesis pendulum (built, not run: the checks come first)."""
+    from experiments.pendulum_common import pendulum_problem
+    from jmbrl.control import I2CConfig, make_i2c
+
+    return make_i2c(pendulum_problem()[1], I2CConfig())
+
 
 # ------------------------------------------------------------------------------------- CLI
 CLI_CASES = [
@@ -218,6 +231,50 @@ LIBRARY_CASES = {
         ),
         ValueError,
         "nudge_quadratic: alpha must be finite and >= 0",
+    ),
+    "NaN initial state in I2C's solve": (
+        lambda: _i2c_solve()(jnp.array([[jnp.pi, jnp.nan]])),
+        ValueError,
+        "I2C solve: x0_mean contains NaN or inf",
+    ),
+    "integer initial states in I2C's solve": (
+        lambda: _i2c_solve()(jnp.array([[3, 0]])),
+        ValueError,
+        "I2C solve: x0_mean must be floating point, got int32",
+    ),
+    "I2C initial covariances of the wrong shape": (
+        lambda: _i2c_solve()(jnp.zeros((3, 2)), jnp.zeros((3, 2))),
+        ValueError,
+        "I2C solve: x0_cov must have shape [3, 2, 2], got (3, 2)",
+    ),
+    "inf initial state in a model roll-out": (
+        lambda: rollout_model(
+            lambda k, x, u: x, zero_policy(), jnp.array([jnp.inf, 0.0]), jax.random.key(0), 3
+        ),
+        ValueError,
+        "rollout_model: x0 contains NaN or inf",
+    ),
+    "a batch of states in one dynamics prediction": (
+        lambda: predict(
+            DynamicsModel(None, None, None, None, None), jnp.zeros((4, 2)), jnp.zeros(1)
+        ),
+        ValueError,
+        "dynamics predict: x must have 1 dimension(s), got shape (4, 2)",
+    ),
+    "a batch of states in one policy action": (
+        lambda: predict_action(PolicyModel(None, None, (0,), -2.0, 2.0), jnp.zeros((4, 2))),
+        ValueError,
+        "SNGP policy predict_action: x must have 1 dimension(s), got shape (4, 2)",
+    ),
+    "one point for the SNGP predictive distribution": (
+        lambda: predictive_distribution(None, None, jnp.zeros(3)),
+        ValueError,
+        "predictive_distribution: x must have 2 dimension(s), got shape (3,)",
+    ),
+    "integer inputs to fit": (
+        lambda: fit(None, np.zeros((5, 1), dtype=np.int64), np.zeros((5, 1)), TrainConfig()),
+        ValueError,
+        "fit: inputs x must be floating point, got int64",
     ),
     "linearisation of a non-PD covariance": (
         lambda: propagate(lambda x: 2.0 * x, Gaussian(jnp.zeros(2), -jnp.eye(2)), Linearization()),

@@ -32,6 +32,7 @@ from jmbrl.models.transforms import (
     fit_whitening,
     identity_whitening,
 )
+from jmbrl.utils.checks import check_array
 
 __all__ = [
     "POLICY_KIND",
@@ -70,6 +71,7 @@ class PolicyModel(NamedTuple):
 def predict_action(pm: PolicyModel, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The model's action Gaussian at ``x [n]``: ``(mean [m] clipped, cov [m, m])``."""
     p = pm.params
+    x = check_array(x, "x", who="SNGP policy predict_action", rank=1)
     z = p.input_whitening.apply(encode_angles(x, pm.angle_dims))
     mean_w, cov_w = pm.model.apply(p.variables, z[None])
     mean = p.output_whitening.invert_mean(mean_w[0])

@@ -84,6 +84,7 @@ from jmbrl.inference.linalg import (
 )
 from jmbrl.inference.nudge import nudge_bl
 from jmbrl.inference.propagate import map_bl, map_points_bl, propagate_bl, sigma_points_bl
+from jmbrl.utils.checks import check_array
 
 __all__ = [
     "I2CConfig",
@@ -487,15 +488,12 @@ def make_i2c(problem: Problem, config: I2CConfig | None = None):
         return problem.cost(z[:n], z[n:])
 
     def solve(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CResult:
-        x0_mean = jnp.asarray(x0_mean)
-        if x0_mean.ndim != 2 or x0_mean.shape[1] != n:
-            raise ValueError(f"x0_mean must have shape [N, {n}], got {x0_mean.shape}")
+        # shapes and dtype by chex (static, so also under jit); NaN/inf where concrete
+        x0_mean = check_array(jnp.asarray(x0_mean), "x0_mean", who="I2C solve", shape=(None, n))
         N, dtype = x0_mean.shape[0], x0_mean.dtype
         if x0_cov is None:
             x0_cov = jnp.broadcast_to(config.init_state_cov * jnp.eye(n, dtype=dtype), (N, n, n))
-        x0_cov = jnp.asarray(x0_cov, dtype)
-        if x0_cov.shape != (N, n, n):
-            raise ValueError(f"x0_cov must have shape {(N, n, n)}, got {x0_cov.shape}")
+        x0_cov = check_array(jnp.asarray(x0_cov, dtype), "x0_cov", who="I2C solve", shape=(N, n, n))
         s0 = Gaussian(x0_mean, x0_cov)
         low, high = _bounds(problem, dtype)
         if controller is None:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from jmbrl.envs.base import Env, State
+from jmbrl.utils.checks import check_array
 
 __all__ = [
     "Trajectory",
@@ -117,6 +118,8 @@ def rollout(
     key_reset, key_policy = jax.random.split(key)
     if state is None:
         state = env.reset(key_reset)
+    else:
+        check_array(state.pipeline_state, "state.pipeline_state", who="rollout", rank=1)
 
     def _step(carry: State, t):
         # The step's key is derived inside the loop, so XLA drops it entirely for policies
@@ -207,7 +210,7 @@ def rollout_model(
         :func:`episode_returns`.
     """
     horizon = _check_horizon(horizon)
-    x0 = jnp.asarray(x0)
+    x0 = check_array(jnp.asarray(x0), "x0", who="rollout_model", rank={1, 2})
     key_model, key_policy = jax.random.split(key)
 
     def _step(x, t):

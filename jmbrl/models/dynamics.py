@@ -37,6 +37,7 @@ from jmbrl.models.transforms import (
     fit_whitening,
     validate_regression_data,
 )
+from jmbrl.utils.checks import check_array
 
 __all__ = [
     "DynamicsModel",
@@ -110,7 +111,10 @@ def fit_dynamics(
 
 
 def predict(dm: DynamicsModel, x: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Next-state predictive ``(mean [n], cov [n, n])`` for one ``x [n]``, ``u [m]``."""
+    """Next-state predictive ``(mean [n], cov [n, n])`` for one ``x [n]``, ``u [m]``
+    (``vmap`` it for a batch)."""
+    x = check_array(x, "x", who="dynamics predict", rank=1)
+    u = check_array(u, "u", who="dynamics predict", rank=1)
     z = dm.input_whitening.apply(encode_inputs(dm.spec, x, u))
     mean_w, cov_w = dm.model.apply(dm.variables, z)
     mean = x + dm.target_whitening.invert_mean(mean_w)

@@ -156,7 +156,9 @@ def predictive_distribution(model: nn.Module, variables, x: jax.Array):
         dist.log_prob(y), dist.sample(seed=key), dist.stddev()
     """
     from jmbrl.inference.gaussian import Gaussian, to_distrax
+    from jmbrl.utils.checks import check_array
 
+    x = check_array(x, "x", who="predictive_distribution", rank=2)
     mean, cov = model.apply(variables, x)
     return to_distrax(Gaussian(mean, cov))
 

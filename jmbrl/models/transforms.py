@@ -129,11 +129,12 @@ def validate_regression_data(x, y) -> tuple[np.ndarray, np.ndarray]:
         ValueError: empty data, wrong ranks, mismatched lengths, or NaN/inf values (the
             message names which array and how many entries).
     """
+    from jmbrl.utils.checks import check_array
+
+    # ranks and dtypes by chex; finiteness below by numpy, which can say which rows are bad
+    for name, arr in (("inputs x", x), ("targets y", y)):
+        check_array(np.asarray(arr), name, who="fit", rank=2, finite=False)
     x, y = np.asarray(x), np.asarray(y)
-    if x.ndim != 2 or y.ndim != 2:
-        raise ValueError(
-            f"expected inputs [n, d_in] and targets [n, d_y], got {x.shape} and {y.shape}"
-        )
     if x.shape[0] != y.shape[0]:
         raise ValueError(f"inputs have {x.shape[0]} rows but targets have {y.shape[0]}")
     if x.shape[0] == 0:

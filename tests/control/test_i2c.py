@@ -310,7 +310,7 @@ def test_bad_inputs():
     """Reference: the documented errors (shapes, config values, exact nudge without W)."""
     problem, config, x0 = _tiny()
     solve = make_i2c(problem, config)
-    with pytest.raises(ValueError, match=r"x0_mean must have shape \[N, 2\]"):
+    with pytest.raises(ValueError, match=r"I2C solve: x0_mean must have shape \[\*, 2\]"):
         solve(x0[0])
     with pytest.raises(ValueError, match="x0_cov must have shape"):
         solve(x0, jnp.eye(2))

@@ -356,7 +356,7 @@ def test_stopping_rule_stops_exactly_when_both_losses_are_below(mlp_fit):
         ),
         (np.array([[0.0], [np.nan], [1.0]]), np.zeros((3, 1)), r"inputs contain 1 NaN/inf"),
         (np.zeros((5, 1)), np.zeros((4, 1)), "inputs have 5 rows but targets have 4"),
-        (np.zeros((5, 1)), np.zeros(5), r"expected inputs \[n, d_in\] and targets \[n, d_y\]"),
+        (np.zeros((5, 1)), np.zeros(5), "fit: targets y must have 2 dimension"),
         (np.zeros((0, 1)), np.zeros((0, 1)), "the data set is empty"),
     ],
     ids=["nan-target", "inf-target", "nan-input", "lengths", "rank", "empty"],
