@@ -79,6 +79,7 @@ __all__ = [
     "SPEC_FILE",
     "SACConfig",
     "ScaledActionWrapper",
+    "action_distribution",
     "action_scale",
     "init_params",
     "load_policy",
@@ -251,6 +252,37 @@ def policy_factory(
         return policy
 
     return make
+
+
+def action_distribution(spec: dict[str, Any], params: Params, obs: jax.Array):
+    """The policy's action distribution at ``obs [o]`` (or ``[..., o]``) in physical units,
+    as a distrax distribution to sample, score and take KLs with::
+
+        make, params, spec = load_policy("runs/pendulum-sac/<ts>/policy")
+        dist = action_distribution(spec, params, obs)
+        u = dist.sample(seed=key); dist.log_prob(u); dist.kl_divergence(other)
+
+    It is ``scale * tanh(z)`` with ``z ~ N(loc, diag(std^2))`` and brax's ``loc, std`` of
+    the actor (``std = softplus(.) + 0.001``): ``distrax.Transformed`` of a
+    ``MultivariateNormalDiag`` by ``ScalarAffine(0, scale) . Tanh`` (event shape ``[m]``).
+    Training keeps brax's own distribution, which scores the pre-tanh value and so avoids
+    the tanh's saturation; here ``log_prob`` of an action at the bound is ``-inf``.
+
+    Args:
+        spec: the checkpoint's spec (:func:`load_policy`), or a dict with ``config``
+            (:class:`SACConfig`), ``observation_size``, ``action_size``, ``action_scale``.
+        params: ``(normalizer_params, policy_params)``.
+    """
+    import distrax  # lazy: a few seconds of tensorflow-probability's substrate
+
+    config, scale = spec["config"], float(spec["action_scale"])
+    networks = make_networks(config, int(spec["observation_size"]), int(spec["action_size"]))
+    logits = networks.policy_network.apply(*params, jnp.asarray(obs))
+    base = networks.parametric_action_distribution.create_dist(logits)  # brax's loc and std
+    bijector = distrax.Chain(
+        [distrax.Block(distrax.ScalarAffine(0.0, scale), 1), distrax.Block(distrax.Tanh(), 1)]
+    )
+    return distrax.Transformed(distrax.MultivariateNormalDiag(base.loc, base.scale), bijector)
 
 
 def make_policy(

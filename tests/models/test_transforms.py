@@ -199,7 +199,7 @@ def _bad_cases():
         ("ninf-input", x_ninf, y, r"inputs contain 1 NaN/inf value\(s\) \(first rows: \[9\]\)"),
         ("lengths", x, y[:7], "inputs have 10 rows but targets have 7"),
         ("rank-y", x, y[:, 0], re.escape("targets y must have 2 dimension(s), got shape (10,)")),
-        ("rank-x", x[:, :, None], y, re.escape("inputs x must have 2 dimension(s), got shape (10, 2, 1)")),
+        ("rank-x", x[:, :, None], y, re.escape("x must have 2 dimension(s), got shape (10, 2, 1)")),
         ("empty", np.zeros((0, 2)), np.zeros((0, 1)), "the data set is empty"),
     ]
 
