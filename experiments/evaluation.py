@@ -80,7 +80,15 @@ def load_policy_spec(kind: str, path: str, env_id: str = ""):
     try:
         return load_stored_policy(kind, path, env_id)
     except (FileNotFoundError, ValueError) as err:
-        raise ConfigError(str(err)) from None
+        # the library names its argument env_id; on the command line that is --env
+        message = str(err)
+        for library, cli in (
+            ("leave env_id empty", "drop --env"),
+            ("env_id=", "--env "),
+            ("pass env_id", "pass --env"),
+        ):
+            message = message.replace(library, cli)
+        raise ConfigError(message) from None
 
 
 def _env_for(env_id: str, reward: str | None):

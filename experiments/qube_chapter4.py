@@ -2,7 +2,8 @@
 policy by DAgger, and the four closed-loop combinations).
 
 1. **SAC expert** on the Qube (``qube-sac`` with ``--steps``, written to ``sac/``), or a
-   stored one with ``--sac PATH``.
+   stored one with ``--sac PATH``; likewise ``--dynamics PATH`` reuses a stored dynamics
+   model in place of step 3 (to vary the policy's settings without refitting it).
 2. **Dynamics data**: ``data_rollouts`` roll-outs in the true environment where each step is,
    with probability ``p_sac`` (really 0.5 by default; the original's ``randn > 0.5`` gave
    0.31), the *stochastic* SAC action, else Gaussian white noise of std ``noise_std`` clipped
@@ -62,6 +63,7 @@ class QubeChapter4Config:
     target_entropy: float = option(
         float("nan"), "SAC entropy target (nan: brax's -0.5)", allow_nan=True
     )
+    dynamics: str = option("", "a stored dynamics directory (empty: train one)")
     data_rollouts: int = option(100, "dynamics training roll-outs (thesis: 100)")
     p_sac: float = option(0.5, "per-step probability of the stochastic SAC action")
     noise_std: float = option(1.5, "std of the white-noise action (V), clipped to the bound")
@@ -117,6 +119,24 @@ def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
     metrics = run_qube(sac_config, sub)
     sub.write_json("metrics.json", metrics)
     return sub.out_dir / "policy", metrics
+
+
+def _stored_dynamics(config: QubeChapter4Config, env):
+    """The ``--dynamics`` checkpoint, checked against the environment (exit 2 if not)."""
+    from jmbrl.loop import check_model_fits_env
+    from jmbrl.models.dynamics import load_dynamics
+
+    try:
+        dm, info = load_dynamics(config.dynamics)
+        check_model_fits_env(dm, env, f"dynamics checkpoint {config.dynamics}")
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+    if info.get("env_id") not in (None, config.env):
+        raise ConfigError(
+            f"dynamics checkpoint {config.dynamics} was trained on {info['env_id']}, "
+            f"not {config.env}"
+        )
+    return dm
 
 
 def _collect(env, sac_stochastic, config, key):
@@ -175,11 +195,11 @@ def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
     from jmbrl.models.dynamics import predict, replay_actions
 
     dt, names = float(env.dt), state_names(env.state_size)
-    figs = {
-        "dynamics_loss.png": loss_figure(
+    figs = {}
+    if dyn_fit is not None:  # None: a stored model (--dynamics)
+        figs["dynamics_loss.png"] = loss_figure(
             dyn_fit.train_loss, dyn_fit.eval_loss, "SNGP dynamics: ELBO loss"
         )
-    }
     # 4.2: data episode 0 up to its first done
     dones = np.asarray(data_traj.dones[0])
     steps = int(np.argmax(dones)) + 1 if dones.any() else dones.size
@@ -328,21 +348,32 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
 
     # 3. SNGP dynamics ------------------------------------------------------------------------
     t0 = time.perf_counter()
-    dyn_model = SNGP(
-        out_dim=4,
-        hidden=(config.dyn_hidden,) * config.dyn_layers,
-        num_features=config.dyn_num_features,
-    )
-    dyn_train = TrainConfig(
-        learning_rate=config.dyn_learning_rate,
-        batch_size=config.dyn_batch_size,
-        max_epochs=config.dyn_epochs,
-        log_every=max(1, config.dyn_epochs // 5),
-        lr_schedule=config.dyn_lr_schedule,
-    )
-    dm, dyn_fit = fit_dynamics(
-        dyn_model, DynamicsSpec(env.angle_dims, bound), xs, us, xn, dyn_train, key_dyn, log=ctx.log
-    )
+    if config.dynamics:  # a stored model (the data above still draws the fit figure)
+        dm, dyn_fit = _stored_dynamics(config, env), None
+        ctx.log(f"SNGP dynamics: {config.dynamics}")
+    else:
+        dyn_model = SNGP(
+            out_dim=4,
+            hidden=(config.dyn_hidden,) * config.dyn_layers,
+            num_features=config.dyn_num_features,
+        )
+        dyn_train = TrainConfig(
+            learning_rate=config.dyn_learning_rate,
+            batch_size=config.dyn_batch_size,
+            max_epochs=config.dyn_epochs,
+            log_every=max(1, config.dyn_epochs // 5),
+            lr_schedule=config.dyn_lr_schedule,
+        )
+        dm, dyn_fit = fit_dynamics(
+            dyn_model,
+            DynamicsSpec(env.angle_dims, bound),
+            xs,
+            us,
+            xn,
+            dyn_train,
+            key_dyn,
+            log=ctx.log,
+        )
     save_dynamics(ctx.out_dir / "dynamics", dm, env_id=config.env, reward=config.reward)
     one_step = jax.jit(jax.vmap(lambda x, u: predict(dm, x, u)[0]))
     err = np.asarray(one_step(xs, us)) - xn
@@ -442,11 +473,19 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         "dynamics": {
             "transitions": int(xs.shape[0]),
             "p_sac": config.p_sac,
-            "epochs": dyn_fit.epochs,
-            "final_train_loss": float(dyn_fit.train_loss[-1]),
-            "final_eval_loss": float(dyn_fit.eval_loss[-1]) if dyn_fit.eval_loss.size else None,
             "one_step_rmse": one_step_rmse,
-            "train_s": dyn_fit.train_s,
+            **(
+                {"stored": config.dynamics}
+                if dyn_fit is None
+                else {
+                    "epochs": dyn_fit.epochs,
+                    "final_train_loss": float(dyn_fit.train_loss[-1]),
+                    "final_eval_loss": float(dyn_fit.eval_loss[-1])
+                    if dyn_fit.eval_loss.size
+                    else None,
+                    "train_s": dyn_fit.train_s,
+                }
+            ),
         },
         "dagger": out.history,
         "dagger_round_s": timings["dagger_s"] / max(rounds, 1),

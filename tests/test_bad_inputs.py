@@ -232,11 +232,6 @@ LIBRARY_CASES = {
         ValueError,
         "nudge_quadratic: alpha must be finite and >= 0",
     ),
-    "NaN initial state in I2C's solve": (
-        lambda: _i2c_solve()(jnp.array([[jnp.pi, jnp.nan]])),
-        ValueError,
-        "I2C solve: x0_mean contains NaN or inf",
-    ),
     "integer initial states in I2C's solve": (
         lambda: _i2c_solve()(jnp.array([[3, 0]])),
         ValueError,

@@ -194,6 +194,19 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
         _metrics(ev)["env_returns"], got["table"]["sngp/env"]["returns"], rtol=1e-4, atol=1e-4
     )
     assert (ev / "env_vs_model.png").read_bytes()[:4] == b"\x89PNG"
+    # --dynamics reuses the stored model: the same x0 and model give SAC the same returns
+    again = tmp_path / "ch4-stored"
+    args = ["qube-chapter4", "--sac", str(sac_dir), "--dynamics", str(out / "dynamics")]
+    args += ["--data_rollouts", "2", "--rounds", "1", "--episodes_per_round", "1"]
+    args += ["--epochs_per_round", "1", "--pol_hidden", "16", "--pol_layers", "1"]
+    args += ["--pol_num_features", "32", "--eval_episodes", "2", "--seed", "4", "--quiet"]
+    assert main([*args, "--out", str(again)]) == 0
+    stored = _metrics(again)
+    assert stored["dynamics"]["stored"] == str(out / "dynamics")
+    np.testing.assert_allclose(
+        stored["table"]["sac/sngp"]["returns"], got["table"]["sac/sngp"]["returns"], rtol=1e-6
+    )
+    assert not (again / "dynamics_loss.png").exists() and (again / "dynamics_fit.png").exists()
 
 
 @pytest.mark.compiled

@@ -102,37 +102,51 @@ Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 Params = tuple[Any, Any]
 
 
-def _field(default, help_text: str):
-    return dataclasses.field(default=default, metadata={"help": help_text})
-
-
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """Settings of :func:`train_sac` (defaults: the thesis's Qube-500 agent, §4.1.3)."""
+    """Settings of :func:`train_sac` (defaults: the thesis's Qube-500 agent, §4.1.3).
 
-    num_timesteps: int = _field(480_000, "environment steps (thesis: 240 epochs x 2000)")
-    episode_length: int = _field(0, "episode length / horizon in steps (0: the env's horizon)")
-    hidden_layer_sizes: tuple[int, ...] = _field((64, 64), "hidden units of actor and critics")
-    learning_rate: float = _field(3e-4, "Adam learning rate of actor and critics")
-    tau: float = _field(0.005, "soft target update coefficient")
-    discounting: float = _field(0.99, "discount factor gamma")
-    batch_size: int = _field(256, "minibatch size of each gradient step")
-    min_replay_size: int = _field(3000, "replay pre-fill before training (initial policy)")
-    max_replay_size: int = _field(500_000, "replay buffer capacity")
-    num_envs: int = _field(1, "parallel environments (env steps per training step)")
-    grad_updates_per_step: int = _field(1, "gradient steps per training step")
-    reward_scaling: float = _field(1.0, "reward multiplier in the critic target")
-    normalize_observations: bool = _field(False, "running mean/std observation normaliser")
-    num_evals: int = _field(20, "evaluations during training (the learning curve points)")
-    num_eval_envs: int = _field(10, "episodes per evaluation")
-    deterministic_eval: bool = _field(True, "evaluate the deterministic policy")
-    seed: int = _field(0, "PRNG seed")
-    alpha_learning_rate: float = _field(
-        BRAX_ALPHA_LR, "Adam step size of log(alpha) (brax: 3e-4; thesis Qube-500: 5e-5)"
-    )
-    target_entropy: float = _field(
-        math.nan, "entropy target of alpha (nan: brax's -0.5 * action size; SB3: -action size)"
-    )
+    Attributes:
+        num_timesteps: environment steps (thesis: 240 epochs x 2000).
+        episode_length: episode length / horizon in steps (0: the env's horizon).
+        hidden_layer_sizes: hidden units of actor and critics.
+        learning_rate: Adam learning rate of actor and critics.
+        tau: soft target update coefficient.
+        discounting: discount factor gamma.
+        batch_size: minibatch size of each gradient step.
+        min_replay_size: replay pre-fill before training (initial policy).
+        max_replay_size: replay buffer capacity.
+        num_envs: parallel environments (env steps per training step).
+        grad_updates_per_step: gradient steps per training step.
+        reward_scaling: reward multiplier in the critic target.
+        normalize_observations: running mean/std observation normaliser.
+        num_evals: evaluations during training (the learning curve points).
+        num_eval_envs: episodes per evaluation.
+        deterministic_eval: evaluate the deterministic policy.
+        seed: PRNG seed.
+        alpha_learning_rate: Adam step size of log(alpha) (brax: 3e-4; thesis Qube-500: 5e-5).
+        target_entropy: entropy target of alpha (nan: brax's -0.5 * action size; SB3: -action size).
+    """
+
+    num_timesteps: int = 480_000
+    episode_length: int = 0
+    hidden_layer_sizes: tuple[int, ...] = (64, 64)
+    learning_rate: float = 3e-4
+    tau: float = 0.005
+    discounting: float = 0.99
+    batch_size: int = 256
+    min_replay_size: int = 3000
+    max_replay_size: int = 500_000
+    num_envs: int = 1
+    grad_updates_per_step: int = 1
+    reward_scaling: float = 1.0
+    normalize_observations: bool = False
+    num_evals: int = 20
+    num_eval_envs: int = 10
+    deterministic_eval: bool = True
+    seed: int = 0
+    alpha_learning_rate: float = BRAX_ALPHA_LR
+    target_entropy: float = math.nan
 
     def validate(self) -> None:
         for key in (

@@ -1,7 +1,8 @@
 """Control: I2C trajectory optimisation, time-varying linear Gaussian controllers, temperature
 strategies, and the LQR / iLQR baselines.
 
-* :mod:`jmbrl.control.i2c` — :class:`Problem`, :class:`I2CConfig`, :func:`make_i2c`.
+* :mod:`jmbrl.control.i2c` — :class:`Problem`, :class:`I2CConfig`, :func:`make_i2c` (one
+  ``solve``) and :func:`make_i2c_solver` (``init``/``update``/``result`` to step it).
 * :mod:`jmbrl.control.controllers` — :class:`TVLGC`.
 * :mod:`jmbrl.control.temperature` — ``Constant``, ``Polyak``, ``MaximumLikelihood``,
   ``KLConstrained``, ``QuadraticModel``, ``Annealing``.
@@ -16,9 +17,12 @@ from jmbrl.control.i2c import (
     I2CMetrics,
     I2CPasses,
     I2CResult,
+    I2CSolver,
+    I2CState,
     Problem,
     initial_controller,
     make_i2c,
+    make_i2c_solver,
     make_passes,
 )
 from jmbrl.control.lqr import (
@@ -40,6 +44,8 @@ __all__ = [
     "I2CMetrics",
     "I2CPasses",
     "I2CResult",
+    "I2CSolver",
+    "I2CState",
     "Problem",
     "constant_controller",
     "ilqr",
@@ -48,6 +54,7 @@ __all__ = [
     "lqr_cost",
     "lqr_expected_cost",
     "make_i2c",
+    "make_i2c_solver",
     "make_passes",
     "temperature",
 ]

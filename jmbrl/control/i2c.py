@@ -40,8 +40,10 @@ evaluation pass and ``posterior_cost = sum_t c(mu^post_z,t)``.
 posterior cost stayed below ``threshold`` for the last ``window`` iterations (two-sided; the
 original's test was one-sided and joint over the batch). Stopped states keep their controller;
 the others go on until ``max_iterations``. The whole optimisation, all initial states, is one
-``lax.while_loop`` (one compiled program under ``jax.jit``); per-iteration metrics come back as
-``[max_iterations, N]`` arrays, NaN after a state's last iteration.
+``lax.while_loop`` (one compiled program under ``jax.jit``) over a typed :class:`I2CState`,
+whose ``init``/``update``/``result`` (:func:`make_i2c_solver`) also step it by hand;
+per-iteration metrics come back as ``[max_iterations, N]`` arrays, NaN after a state's last
+iteration.
 
 Batching: the inputs and results carry the ``N`` initial states on their leading axis; inside,
 every array keeps the ``N`` axis *last* (the batch-last kernels of :mod:`jmbrl.inference`, see
@@ -91,9 +93,12 @@ __all__ = [
     "I2CMetrics",
     "I2CPasses",
     "I2CResult",
+    "I2CSolver",
+    "I2CState",
     "Problem",
     "initial_controller",
     "make_i2c",
+    "make_i2c_solver",
     "make_passes",
 ]
 
@@ -463,8 +468,76 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
     return forward, smooth, update_controller, evaluate
 
 
+class I2CState(NamedTuple):
+    """The state of an I2C optimisation between iterations (:class:`I2CSolver`).
+
+    Arrays keep the batch of ``N`` initial states on their *last* axis (the layout the
+    batch-last passes run in); :meth:`I2CSolver.result` gives them back batch-first.
+
+    Attributes:
+        iteration: ``[]`` int, iterations run so far (by any state).
+        active: ``[N]`` bool, the state still iterates (not stopped).
+        converged: ``[N]`` bool, stopped by the threshold.
+        iterations: ``[N]`` int, iterations each state ran.
+        alpha: ``[N]`` the temperature of the next iteration.
+        s0: the initial-state Gaussians (``mean [n, N]``, ``cov [n, n, N]``).
+        optimised: the controller the next forward filter runs (the open-loop one unless
+            ``closed_loop``).
+        controller: the closed-loop :class:`TVLGC` (``K [T, m, n, N]``).
+        open_loop: the same trajectories as open-loop controllers.
+        posterior: the smoothed joint state-action Gaussians (``mean [T, n+m, N]``); before
+            the first iteration, the initial controller's evaluation pass.
+        policy: the evaluation pass of ``controller`` (same shapes).
+        policy_cost: ``[N]`` the evaluation pass's cost of means.
+        posterior_cost: ``[N]`` the posterior's cost of means.
+        below: ``[N]`` int, consecutive iterations with both cost changes below ``threshold``.
+        ok: ``[N]`` bool, every factorisation and nudge so far succeeded.
+        metrics: :class:`I2CMetrics` ``[max_iterations, N]``, NaN where not run (iterations
+            past ``max_iterations``, possible when stepping by hand, are not recorded).
+    """
+
+    iteration: jax.Array
+    active: jax.Array
+    converged: jax.Array
+    iterations: jax.Array
+    alpha: jax.Array
+    s0: Gaussian
+    optimised: TVLGC
+    controller: TVLGC
+    open_loop: TVLGC
+    posterior: Gaussian
+    policy: Gaussian
+    policy_cost: jax.Array
+    posterior_cost: jax.Array
+    below: jax.Array
+    ok: jax.Array
+    metrics: I2CMetrics
+
+
+class I2CSolver(NamedTuple):
+    """I2C as pure functions (:func:`make_i2c_solver`), the optax pattern: ``init`` a state,
+    ``update`` it one iteration at a time, read it with ``result``; ``solve`` is all three
+    with the stopping rule in one ``lax.while_loop``.
+
+    Attributes:
+        init: ``(x0_mean [N, n], x0_cov=None [N, n, n], controller=None) -> I2CState``; the
+            controller is an optional warm start (a :class:`TVLGC` with a leading ``N`` axis,
+            or one shared by all states).
+        update: ``I2CState -> I2CState``, one iteration of the states still active (stopped
+            states keep theirs).
+        result: ``I2CState -> I2CResult`` (batch axis first).
+        solve: ``(x0_mean, x0_cov=None, controller=None) -> I2CResult``, iterating while a
+            state is active and fewer than ``max_iterations`` iterations ran.
+    """
+
+    init: Callable
+    update: Callable
+    result: Callable
+    solve: Callable
+
+
 def make_i2c(problem: Problem, config: I2CConfig | None = None):
-    """Build the pure ``solve`` function of I2C for ``problem``.
+    """Build the pure ``solve`` function of I2C for ``problem`` (:func:`make_i2c_solver`'s).
 
     Returns:
         ``solve(x0_mean [N, n], x0_cov=None [N, n, n], controller=None) -> I2CResult``.
@@ -478,22 +551,50 @@ def make_i2c(problem: Problem, config: I2CConfig | None = None):
         result = jax.jit(make_i2c(problem, I2CConfig()))(x0)      # x0 [N, 2]
         u = result.controller.act(t, x)                           # per state: index [i]
     """
+    return make_i2c_solver(problem, config).solve
+
+
+def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSolver:
+    """I2C for ``problem`` as an :class:`I2CSolver` of pure ``init``/``update``/``result``/
+    ``solve`` functions, to step the optimisation and look at it between iterations::
+
+        solver = make_i2c_solver(problem, I2CConfig())
+        state = jax.jit(solver.init)(x0)                 # x0 [N, n]
+        update = jax.jit(solver.update)
+        for _ in range(5):
+            state = update(state)
+            print(solver.result(state).metrics.policy_cost[state.iteration - 1])
+        posterior = solver.result(state).posterior      # mean [N, T, n+m]
+    """
     config = I2CConfig() if config is None else config
     n, m = problem.state_dim, problem.action_dim
-    T = config.horizon
+    T, limit = config.horizon, config.max_iterations
     strategy = config.temperature
     forward, smooth, update_controller, evaluate = _make_batched_passes(problem, config)
+    # the temperature strategies are written for one state: vmap over the last axis
+    stats_axes = TemperatureStats(-1, None, 0, 0, 0, 0)
+    v_initial = jax.vmap(strategy.initial, in_axes=(stats_axes,))
+    v_strategy = jax.vmap(strategy.update, in_axes=(0, stats_axes))
+    v_open_loop = jax.vmap(TVLGC.open_loop, in_axes=-1, out_axes=-1)
 
     def cost_z(z):
         return problem.cost(z[:n], z[n:])
 
-    def solve(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CResult:
-        # shapes and dtype by chex (static, so also under jit); NaN/inf where concrete
-        x0_mean = check_array(jnp.asarray(x0_mean), "x0_mean", who="I2C solve", shape=(None, n))
+    def cost_of_means(mean):  # [T, n+m, N] -> [T, N]
+        return jax.vmap(lambda z: map_bl(cost_z, z))(mean)
+
+    def init(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CState:
+        # shapes and dtype by chex (static, so also under jit). Not finiteness: a non-finite
+        # initial state is flagged for that state alone (ok = False), the batch goes on
+        x0_mean = check_array(
+            jnp.asarray(x0_mean), "x0_mean", who="I2C solve", shape=(None, n), finite=False
+        )
         N, dtype = x0_mean.shape[0], x0_mean.dtype
         if x0_cov is None:
             x0_cov = jnp.broadcast_to(config.init_state_cov * jnp.eye(n, dtype=dtype), (N, n, n))
-        x0_cov = check_array(jnp.asarray(x0_cov, dtype), "x0_cov", who="I2C solve", shape=(N, n, n))
+        x0_cov = check_array(
+            jnp.asarray(x0_cov, dtype), "x0_cov", who="I2C solve", shape=(N, n, n), finite=False
+        )
         s0 = Gaussian(x0_mean, x0_cov)
         low, high = _bounds(problem, dtype)
         if controller is None:
@@ -511,122 +612,112 @@ def make_i2c(problem: Problem, config: I2CConfig | None = None):
                 f"controller must have K [N, T, m, n] = {(N, T, m, n)} and k {(N, T, m)}, "
                 f"got {controller.K.shape} and {controller.k.shape}"
             )
-
-        # Inside the loop every array keeps the batch axis N last (see _make_batched_passes);
-        # the result is moved back to the API layout (N first) at the end.
-        last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), (s0, controller))
-        s0, controller = last
-        # the temperature strategies are written for one state: vmap over the last axis
-        stats_axes = TemperatureStats(-1, None, 0, 0, 0, 0)
-        v_initial = jax.vmap(strategy.initial, in_axes=(stats_axes,))
-        v_strategy = jax.vmap(strategy.update, in_axes=(0, stats_axes))
-        v_open_loop = jax.vmap(TVLGC.open_loop, in_axes=-1, out_axes=-1)
-
-        def cost_of_means(mean):  # [T, n+m, N] -> [T, N]
-            return jax.vmap(lambda z: map_bl(cost_z, z))(mean)
-
+        # Inside, every array keeps the batch axis N last (see _make_batched_passes);
+        # result() moves it back to the API layout (N first).
+        s0, controller = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), (s0, controller))
         # Temperature from the initial controller's own trajectory (no wasted iteration 0).
         joints0, pc0, nc0, w0, ok0 = evaluate(controller, s0)
         stats0 = TemperatureStats(nc0, w0, pc0, pc0, pc0, jnp.zeros((N,), jnp.int32))
-        alpha0 = v_initial(stats0).astype(dtype)
-        opt0 = controller
-        if not config.closed_loop:
-            opt0 = v_open_loop(controller, joints0.mean[:, :n])
-
-        K = config.max_iterations
-        nan = jnp.full((K, N), jnp.nan, dtype)
-        hist0 = I2CMetrics(nan, nan, nan, nan, nan, nan)
-        carry0 = dict(
-            i=jnp.zeros((), jnp.int32),
+        opened0 = v_open_loop(controller, joints0.mean[:, :n])
+        nan = jnp.full((limit, N), jnp.nan, dtype)
+        return I2CState(
+            iteration=jnp.zeros((), jnp.int32),
             active=jnp.ones((N,), bool),
             converged=jnp.zeros((N,), bool),
             iterations=jnp.zeros((N,), jnp.int32),
-            alpha=alpha0,
-            opt=opt0,
-            closed=controller,
-            open=v_open_loop(controller, joints0.mean[:, :n]),
-            post=joints0,
+            alpha=v_initial(stats0).astype(dtype),
+            s0=s0,
+            optimised=controller if config.closed_loop else opened0,
+            controller=controller,
+            open_loop=opened0,
+            posterior=joints0,
             policy=joints0,
             policy_cost=pc0,
             posterior_cost=pc0,
             below=jnp.zeros((N,), jnp.int32),
             ok=ok0,
-            hist=hist0,
+            metrics=I2CMetrics(nan, nan, nan, nan, nan, nan),
         )
 
-        def cond(c):
-            return (c["i"] < K) & jnp.any(c["active"])
+    def update(state: I2CState) -> I2CState:
+        active, dtype = state.active, state.alpha.dtype
+        N = active.shape[0]
+        low, high = _bounds(problem, dtype)
+        filt = forward(state.optimised, state.s0, state.alpha, low, high)
+        post = smooth(filt)
+        closed, opened = update_controller(post, low, high)
+        joints, pcost, ncosts, weights, ok_eval = evaluate(closed, state.s0)
+        post_cost = cost_of_means(post.mean).sum(0)
+        iteration = jnp.full((N,), state.iteration)
+        stats = TemperatureStats(ncosts, weights, pcost, post_cost, state.policy_cost, iteration)
+        alpha_next = v_strategy(state.alpha, stats).astype(dtype)
+        optimised = closed if config.closed_loop else opened
+        ok = jnp.all(filt.ok, axis=0) & ok_eval
 
-        def body(c):
-            act = c["active"]
-            filt = forward(c["opt"], s0, c["alpha"], low, high)
-            post = smooth(filt)
-            closed, opened = update_controller(post, low, high)
-            joints, pcost, ncosts, weights, ok_eval = evaluate(closed, s0)
-            post_cost = cost_of_means(post.mean).sum(0)
-            iteration = jnp.full((N,), c["i"])
-            stats = TemperatureStats(ncosts, weights, pcost, post_cost, c["policy_cost"], iteration)
-            alpha_next = v_strategy(c["alpha"], stats).astype(dtype)
-            opt = closed if config.closed_loop else opened
-            ok = jnp.all(filt.ok, axis=0) & ok_eval
+        def keep(new, old):  # active [N] broadcasts against the last axis
+            return jnp.where(active, new, old)
 
-            def keep(new, old):  # act [N] broadcasts against the last axis
-                return jnp.where(act, new, old)
+        small = (jnp.abs(pcost - state.policy_cost) < config.threshold) & (
+            jnp.abs(post_cost - state.posterior_cost) < config.threshold
+        )
+        below = jnp.where(small, state.below + 1, 0)
+        stop = below >= config.window
+        mean_action = matvec_bl(
+            jnp.moveaxis(closed.K, 0, 2), jnp.moveaxis(joints.mean[:, :n], 0, 1)
+        ) + jnp.moveaxis(closed.k, 0, 1)  # [m, T, N]
+        row = I2CMetrics(
+            post_cost,
+            pcost,
+            jnp.sum(ncosts * weights[:, None], axis=(0, 1)),
+            state.alpha,
+            jnp.min(filt.ess, axis=0),
+            jnp.max(jnp.abs(mean_action), axis=(0, 1)),
+        )
+        metrics = jax.tree.map(
+            lambda h, r: h.at[state.iteration].set(jnp.where(active, r.astype(dtype), jnp.nan)),
+            state.metrics,
+            row,
+        )
+        return I2CState(
+            iteration=state.iteration + 1,
+            active=active & ~stop,
+            converged=state.converged | (active & stop),
+            iterations=state.iterations + active.astype(jnp.int32),
+            alpha=keep(alpha_next, state.alpha),
+            s0=state.s0,
+            optimised=jax.tree.map(keep, optimised, state.optimised),
+            controller=jax.tree.map(keep, closed, state.controller),
+            open_loop=jax.tree.map(keep, opened, state.open_loop),
+            posterior=jax.tree.map(keep, post, state.posterior),
+            policy=jax.tree.map(keep, joints, state.policy),
+            policy_cost=keep(pcost, state.policy_cost),
+            posterior_cost=keep(post_cost, state.posterior_cost),
+            below=keep(below, state.below),
+            ok=keep(ok & state.ok, state.ok),
+            metrics=metrics,
+        )
 
-            small = (jnp.abs(pcost - c["policy_cost"]) < config.threshold) & (
-                jnp.abs(post_cost - c["posterior_cost"]) < config.threshold
-            )
-            below = jnp.where(small, c["below"] + 1, 0)
-            stop = below >= config.window
-            mean_action = matvec_bl(
-                jnp.moveaxis(closed.K, 0, 2), jnp.moveaxis(joints.mean[:, :n], 0, 1)
-            ) + jnp.moveaxis(closed.k, 0, 1)  # [m, T, N]
-            row = I2CMetrics(
-                post_cost,
-                pcost,
-                jnp.sum(ncosts * weights[:, None], axis=(0, 1)),
-                c["alpha"],
-                jnp.min(filt.ess, axis=0),
-                jnp.max(jnp.abs(mean_action), axis=(0, 1)),
-            )
-            hist = jax.tree.map(
-                lambda h, r: h.at[c["i"]].set(jnp.where(act, r.astype(dtype), jnp.nan)),
-                c["hist"],
-                row,
-            )
-            return dict(
-                i=c["i"] + 1,
-                active=act & ~stop,
-                converged=c["converged"] | (act & stop),
-                iterations=c["iterations"] + act.astype(jnp.int32),
-                alpha=keep(alpha_next, c["alpha"]),
-                opt=jax.tree.map(keep, opt, c["opt"]),
-                closed=jax.tree.map(keep, closed, c["closed"]),
-                open=jax.tree.map(keep, opened, c["open"]),
-                post=jax.tree.map(keep, post, c["post"]),
-                policy=jax.tree.map(keep, joints, c["policy"]),
-                policy_cost=keep(pcost, c["policy_cost"]),
-                posterior_cost=keep(post_cost, c["posterior_cost"]),
-                below=keep(below, c["below"]),
-                ok=keep(ok & c["ok"], c["ok"]),
-                hist=hist,
-            )
-
-        c = jax.lax.while_loop(cond, body, carry0)
-
-        def first(tree):  # batch axis back to the front
+    def result(state: I2CState) -> I2CResult:
+        def batch_first(tree):
             return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
 
         return I2CResult(
-            controller=first(c["closed"]),
-            open_loop=first(c["open"]),
-            posterior=first(c["post"]),
-            policy=first(c["policy"]),
-            metrics=c["hist"],
-            iterations=c["iterations"],
-            converged=c["converged"],
-            alpha=c["alpha"],
-            ok=c["ok"],
+            controller=batch_first(state.controller),
+            open_loop=batch_first(state.open_loop),
+            posterior=batch_first(state.posterior),
+            policy=batch_first(state.policy),
+            metrics=state.metrics,
+            iterations=state.iterations,
+            converged=state.converged,
+            alpha=state.alpha,
+            ok=state.ok,
         )
 
-    return solve
+    def solve(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CResult:
+        def running(state: I2CState):
+            return (state.iteration < limit) & jnp.any(state.active)
+
+        state = jax.lax.while_loop(running, update, init(x0_mean, x0_cov, controller))
+        return result(state)
+
+    return I2CSolver(init, update, result, solve)

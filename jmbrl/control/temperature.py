@@ -81,8 +81,9 @@ def _expected(stats: TemperatureStats) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class _Bounded:
-    min_alpha: float = 1e-6
-    max_alpha: float = 1e6
+    # keyword-only: as plain fields they came first, so Constant(5.0) set min_alpha, not value
+    min_alpha: float = dataclasses.field(default=1e-6, kw_only=True)
+    max_alpha: float = dataclasses.field(default=1e6, kw_only=True)
 
     def _clip(self, alpha):
         return jnp.clip(alpha, self.min_alpha, self.max_alpha)
@@ -163,7 +164,9 @@ class QuadraticModel(_Bounded):
     """``alpha' = alpha (C_prev - C_post) / (2 (C_prev - C_policy))``, factor in [0.1, 10]."""
 
     def initial(self, stats):
-        return MaximumLikelihood(self.min_alpha, self.max_alpha).update(None, stats)
+        return MaximumLikelihood(min_alpha=self.min_alpha, max_alpha=self.max_alpha).update(
+            None, stats
+        )
 
     def update(self, alpha, stats):
         num = stats.prev_policy_cost - stats.posterior_cost

@@ -124,8 +124,8 @@ def _check_env_id(path: Path, recorded: str | None, env_id: str) -> None:
     """A ValueError when the caller's ``env_id`` is not the one the checkpoint records."""
     if env_id and recorded and env_id != recorded:
         raise ValueError(
-            f"the policy at {path} was trained on {recorded}, not {env_id} (drop --env, or "
-            f"pass --env {recorded})"
+            f"the policy at {path} was trained on {recorded}, not {env_id} (leave env_id "
+            f"empty for the recorded one, or pass env_id={recorded!r})"
         )
 
 
@@ -165,7 +165,7 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
         env_id = recorded or env_id
         reward = spec.get("extra", {}).get("reward")
         if not env_id:
-            raise ValueError(f"SAC checkpoint {path} records no env_id; pass --env")
+            raise ValueError(f"SAC checkpoint {path} records no env_id; pass env_id")
         from jmbrl.loop import from_observation
 
         env = env_for(env_id, reward)

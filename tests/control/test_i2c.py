@@ -22,7 +22,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmbrl.control import TVLGC, I2CConfig, Problem, make_i2c, make_passes, temperature
+from jmbrl.control import (
+    TVLGC,
+    I2CConfig,
+    Problem,
+    make_i2c,
+    make_i2c_solver,
+    make_passes,
+    temperature,
+)
 from jmbrl.envs import pendulum
 from jmbrl.envs.rollout import rollout_dynamics
 from jmbrl.inference import GaussHermite, Gaussian, Linearization, cubature
@@ -348,3 +356,54 @@ def test_a_bad_initial_state_is_flagged_alone(bad):
             np.testing.assert_array_equal(
                 np.take(np.asarray(got), others, axis), np.take(np.asarray(want), others, axis)
             )
+
+
+@pytest.mark.x64
+def test_one_update_of_the_stepped_solver_is_kalman_and_rts():
+    """Reference: the NumPy Kalman filter + RTS smoother. ``init`` on an open-loop controller
+    with a constant temperature leaves it as the one the first ``update`` runs, so the
+    posterior ``result`` shows after one ``update`` is the exact smoother's."""
+    T, alpha, jitter = 6, 0.7, 1e-7
+    rng = np.random.default_rng(1)
+    k, U = rng.normal(size=(T, 1)), np.full((T, 1, 1), 0.3)
+    m0, S0 = np.array([1.0, -0.5]), np.array([[0.2, 0.05], [0.05, 0.1]])
+    target = np.array([0.3, -0.2, 0.1])
+    config = I2CConfig(
+        horizon=T,
+        cost_rule=None,
+        dynamics_jitter=jitter,
+        temperature=temperature.Constant(alpha),  # positional: the value (a regression)
+        max_iterations=3,
+    )
+    solver = make_i2c_solver(linear_problem(target), config)
+    state = solver.init(m0[None], S0[None], TVLGC(np.zeros((T, 1, 2)), k, U))
+    assert int(state.iteration) == 0 and state.posterior.mean.shape == (T, 3, 1)  # batch last
+    state = solver.update(state)
+    post = solver.result(state).posterior
+    _, _, want = np_filter_smoother(np.zeros((T, 1, 2)), k, U, m0, S0, alpha, target, jitter)
+    assert int(state.iteration) == 1 and post.mean.shape == (1, T, 3)  # batch first
+    for t in range(T):
+        np.testing.assert_allclose(post.mean[0, t], want[t][0], rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(post.cov[0, t], want[t][1], rtol=1e-8, atol=1e-9)
+
+
+@pytest.mark.x64  # eager steps against the compiled while_loop: round-off, not the check
+def test_stepping_by_hand_is_solve():
+    """Reference: ``solve`` (its while_loop) against ``init``, three ``update`` s and
+    ``result`` - the same arrays; an update past ``max_iterations`` still runs and leaves the
+    recorded metrics as they were."""
+    problem, config, x0 = _tiny()
+    config = dataclasses.replace(config, max_iterations=3)
+    solver = make_i2c_solver(problem, config)
+    want = solver.solve(x0)
+    state = solver.init(x0)
+    for _ in range(3):
+        state = solver.update(state)
+    got = solver.result(state)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-9)
+    extra = solver.result(solver.update(state))
+    assert np.all(np.asarray(extra.iterations) == 4)
+    np.testing.assert_array_equal(
+        np.asarray(extra.metrics.policy_cost), np.asarray(want.metrics.policy_cost)
+    )

@@ -335,6 +335,10 @@ def test_constant():
     np.testing.assert_allclose(Constant(value=1e9).update(1.0, stats), 1e6)
     np.testing.assert_allclose(Constant(value=0.0).initial(stats), 1e-6)
     np.testing.assert_allclose(Constant(value=5.0, max_alpha=3.0).initial(stats), 3.0)
+    # positionally the first argument is the strategy's own setting, never a bound (it was
+    # min_alpha: Constant(0.5) gave 1.0, clipped up from nothing)
+    np.testing.assert_allclose(Constant(0.5).initial(stats), 0.5)
+    np.testing.assert_allclose(Annealing(0.1, 2.0, 4).start, 0.1)
 
 
 @pytest.mark.x64
