@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 # pytest-xdist workers; CI and the dev machines have 2 cores
 WORKERS ?= 2
 
-.PHONY: run test test-jit lab bench lint format setup clean
+.PHONY: run test test-jit lab bench multihost-demo lint format setup clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -45,6 +45,11 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.bench_sac --quick --out runs/bench/sac.json
 	$(PY) -m benchmarks.bench_policies --out runs/bench/policies.json
 	$(PY) -m benchmarks.bench_mbrl --qube --out runs/bench/mbrl.json
+
+## make multihost-demo: I2C, roll-outs and SNGP training as one program over 2 processes on this
+## machine (jax.distributed), checked against one process; writes runs/multihost/<ts>/
+multihost-demo: $(STAMP)
+	$(PY) -m experiments.run multihost-demo --out runs/multihost/$$(date +%Y%m%d-%H%M%S) $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check jmbrl experiments tests benchmarks

@@ -11,6 +11,7 @@ from experiments import (  # noqa: F401  (importing registers them)
     mbrl_pendulum,
     mbrl_qube,
     mm_pendulum,
+    multihost,
     qube_chapter4,
     sac_experiments,
     sngp_demo,

@@ -1,0 +1,218 @@
+"""GPU figures: I2C per iteration, SNGP epochs and pendulum roll-outs at accelerator sizes.
+
+Meant for a GPU (one short run: a few minutes on one H100-class card)::
+
+    .venv/bin/python -m benchmarks.bench_gpu [--out FILE.json]
+    .venv/bin/python -m benchmarks.bench_gpu --quick      # small sizes: any backend, CPU too
+
+(a CUDA build of jaxlib is needed for the GPU: ``pip install -U "jax[cuda12]"``). Measured,
+float32, with the batch axis of every case sharded over the local devices
+(:func:`jmbrl.utils.distributed.global_mesh`; on one device the sharding changes nothing):
+
+* **I2C** on the thesis pendulum (T = 200, cubature dynamics, Gauss-Hermite 3 nudge, the
+  constant temperature 5, ``threshold = 0`` so that every state runs ``--iterations``
+  iterations) at N = 1 000, 10 000 and 100 000 initial states: compile time, run time and
+  time per iteration (the run also holds the initial controller's evaluation pass).
+* **SNGP epoch** (:func:`jmbrl.utils.distributed.make_sharded_epoch_fn`: one shuffle and a
+  ``lax.scan`` of Adam steps on the per-point ELBO) of the thesis's pendulum dynamics model
+  (4 inputs, 2 outputs, 5 x 128 residual layers, 256 random Fourier features, minibatch
+  2000) at 10^5 and 10^6 samples: seconds per epoch and samples per second.
+* **Pendulum roll-outs** (``Pendulum-v0``, 200 steps, the energy swing-up policy, the
+  returns only, so no trajectory is written) at batch 10^6: env steps per second.
+
+Each case is compiled apart (``.lower().compile()``), run once to warm up and then timed
+(median of ``--reps``, ``jax.block_until_ready``); the device's peak memory is recorded
+where the backend reports it. A case that fails (e.g. out of memory on a smaller card) is
+recorded with its error and the others still run. ``--quick`` uses N = 16 and 64, 1 000 and
+4 000 samples, batch 4 096 and 2 iterations (a check that the script works, not figures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.bench_envs import machine_info
+from jmbrl.utils import distributed as dist
+from jmbrl.utils.io import atomic_write_json
+
+FULL = {"i2c": (1_000, 10_000, 100_000), "sngp": (100_000, 1_000_000), "rollouts": (1_000_000,)}
+QUICK = {"i2c": (16, 64), "sngp": (1_000, 4_000), "rollouts": (4_096,)}
+HORIZON = 200
+
+
+def _compile_and_time(fn, args: tuple, reps: int) -> dict:
+    """Compile ``fn`` for ``args``, warm up, time ``reps`` calls: seconds."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    return {"compile_s": compile_s, "run_s": statistics.median(times), "best_run_s": min(times)}
+
+
+def _peak_bytes() -> int | None:
+    """The first local device's peak memory so far (None where the backend keeps none)."""
+    stats = jax.local_devices()[0].memory_stats()
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+def bench_i2c(n: int, iterations: int, reps: int, mesh) -> dict:
+    """I2C on ``n`` thesis initial states, sharded over ``mesh``."""
+    from experiments.pendulum_common import initial_states, pendulum_problem
+    from jmbrl.control import I2CConfig, make_i2c, temperature
+
+    p, problem = pendulum_problem()
+    config = I2CConfig(
+        horizon=HORIZON,
+        temperature=temperature.Constant(value=5.0),
+        threshold=0.0,
+        max_iterations=iterations,
+    )
+    x0 = jax.device_put(initial_states(p, jax.random.key(0), n), dist.batch_sharding(mesh))
+    solve = make_i2c(problem, config)
+
+    def run(x0):  # the costs only: the result's trajectories stay on the device
+        result = solve(x0)
+        return result.metrics.policy_cost[-1], result.iterations
+
+    t = _compile_and_time(run, (x0,), reps)
+    return {"n": n, "iterations": iterations, **t, "per_iteration_s": t["run_s"] / iterations}
+
+
+def bench_sngp(samples: int, reps: int, mesh, batch: int = 2000) -> dict:
+    """One epoch of the thesis's pendulum dynamics SNGP on ``samples`` rows, sharded."""
+    import optax
+
+    from jmbrl.models import SNGP
+
+    batch = min(batch, samples)
+    model = SNGP(out_dim=2, hidden=(128,) * 5, num_features=256)
+    rows = dist.batch_sharding(mesh)
+    x = jax.device_put(jax.random.normal(jax.random.key(0), (samples, 4)), rows)
+    noise = 0.01 * jax.random.normal(jax.random.key(1), (samples, 2))
+    y = jax.device_put(jnp.sin(x[:, :2]) + noise, rows)
+    variables = jax.device_put(model.init(jax.random.key(2), x[:1]), dist.replicated(mesh))
+    params, stats, consts = dist.split_variables(variables)
+    opt = optax.adam(1e-3)
+    epoch = dist.make_sharded_epoch_fn(model, opt, samples, batch, samples // batch, mesh)
+    args = (params, stats, opt.init(params), consts, x, y, jax.random.key(3))
+    t = _compile_and_time(epoch, args, reps)
+    return {"samples": samples, "batch": batch, **t, "samples_per_s": samples / t["run_s"]}
+
+
+def bench_rollouts(batch: int, reps: int, mesh) -> dict:
+    """``batch`` swing-up roll-outs of the thesis pendulum, 200 steps, returns only."""
+    from jmbrl.envs import make, pendulum, rollout
+
+    env = make("Pendulum-v0")
+
+    def policy(key, obs, t):
+        return pendulum.swing_up_policy(env.params, obs)
+
+    def returns(keys):  # [B] keys -> [B] returns
+        return jax.vmap(lambda k: rollout(env, policy, k, HORIZON).rewards.sum())(keys)
+
+    keys = jax.device_put(jax.random.split(jax.random.key(0), batch), dist.batch_sharding(mesh))
+    t = _compile_and_time(returns, (keys,), reps)
+    return {"batch": batch, "steps": HORIZON, **t, "steps_per_s": batch * HORIZON / t["run_s"]}
+
+
+def _guarded(fn, *args) -> dict:
+    """``fn(*args)``, or the error it raised (an out-of-memory case must not end the run)."""
+    try:
+        row = fn(*args)
+    except Exception as err:  # e.g. RESOURCE_EXHAUSTED on a smaller GPU
+        return {"error": f"{type(err).__name__}: {str(err)[:500]}"}
+    row["peak_bytes"] = _peak_bytes()
+    return row
+
+
+def _reps(size: int, quick: bool) -> int:
+    return 2 if quick or size >= 100_000 else 5
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes (CPU check)")
+    parser.add_argument("--iterations", type=int, default=0, help="I2C iterations (0: 10, quick 2)")
+    parser.add_argument(
+        "--cases", default="i2c,sngp,rollouts", help="comma list of i2c, sngp, rollouts"
+    )
+    parser.add_argument("--out", help="write the results as JSON here")
+    args = parser.parse_args(argv)
+    sizes = QUICK if args.quick else FULL
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    unknown = sorted(set(cases) - set(FULL))
+    if unknown:
+        parser.error(f"unknown cases {unknown}; choose from {sorted(FULL)}")
+    iterations = args.iterations or (2 if args.quick else 10)
+    mesh = dist.global_mesh()
+    info = machine_info()
+    device = jax.local_devices()[0]
+    info.update(device_kind=device.device_kind, device_count=jax.device_count(), quick=args.quick)
+    print(
+        f"bench_gpu: jax {jax.__version__}, {jax.device_count()} x {device.device_kind} "
+        f"({jax.default_backend()}), float32" + (", --quick sizes" if args.quick else "")
+    )
+    if jax.default_backend() == "cpu" and not args.quick:
+        print("  (no accelerator: the full sizes are meant for a GPU and take long here)")
+    results: dict = {"machine": info, "i2c": [], "sngp": [], "rollouts": []}
+    if "i2c" in cases:
+        for n in sizes["i2c"]:
+            r = _guarded(bench_i2c, n, iterations, _reps(n, args.quick), mesh)
+            results["i2c"].append({"n": n, **r})
+            if "error" in r:
+                print(f"  I2C N = {n:>7,}: {r['error']}", flush=True)
+                continue
+            print(
+                f"  I2C N = {n:>7,}: compile {r['compile_s']:6.2f} s, {iterations} iterations "
+                f"{r['run_s']:.3f} s = {r['per_iteration_s'] * 1e3:8.2f} ms/iteration",
+                flush=True,
+            )
+    if "sngp" in cases:
+        for n in sizes["sngp"]:
+            r = _guarded(bench_sngp, n, _reps(n, args.quick), mesh)
+            results["sngp"].append({"samples": n, **r})
+            if "error" in r:
+                print(f"  SNGP epoch, {n:>9,} samples: {r['error']}", flush=True)
+                continue
+            print(
+                f"  SNGP epoch, {n:>9,} samples (batch {r['batch']}): compile "
+                f"{r['compile_s']:6.2f} s, epoch {r['run_s']:.3f} s, "
+                f"{r['samples_per_s'] / 1e6:7.2f}M samples/s",
+                flush=True,
+            )
+    if "rollouts" in cases:
+        for b in sizes["rollouts"]:
+            r = _guarded(bench_rollouts, b, _reps(b, args.quick), mesh)
+            results["rollouts"].append({"batch": b, **r})
+            if "error" in r:
+                print(f"  pendulum roll-outs, batch {b:>9,}: {r['error']}", flush=True)
+                continue
+            print(
+                f"  pendulum roll-outs, batch {b:>9,} x {HORIZON} steps: compile "
+                f"{r['compile_s']:6.2f} s, {r['run_s']:.3f} s = "
+                f"{r['steps_per_s'] / 1e9:7.3f}G steps/s",
+                flush=True,
+            )
+    info["loadavg_end"] = machine_info()["loadavg_start"]
+    if args.out:
+        atomic_write_json(args.out, results)
+        print(f"wrote {args.out}")
+    failed = [
+        r for rows in results.values() if isinstance(rows, list) for r in rows if "error" in r
+    ]
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
