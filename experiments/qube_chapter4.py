@@ -79,7 +79,9 @@ class QubeChapter4Config:
     rounds: int = option(10, "DAgger rounds")
     episodes_per_round: int = option(5, "roll-outs per DAgger round")
     epochs_per_round: int = option(40, "policy training epochs per round")
-    buffer_size: int = option(10_000, "DAgger buffer capacity (thesis: 1e4)")
+    buffer_size: int = option(
+        10_000, "DAgger buffer capacity (thesis: 1e4; Qube-500 needs 1e5, see the README)"
+    )
     beta0: float = option(1.0, "probability of executing the expert in round 0")
     beta_decay: float = option(0.5, "beta multiplier per round")
     keep_best: bool = option(True, "return the round whose learner alone did best")
