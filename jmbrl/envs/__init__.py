@@ -13,7 +13,6 @@ from jmbrl.envs.qube import QubeEnv, QubeParams
 from jmbrl.envs.registry import ENV_IDS, make
 from jmbrl.envs.rollout import (
     Trajectory,
-    constant_policy,
     episode_returns,
     rollout,
     rollout_dynamics,
@@ -32,7 +31,6 @@ __all__ = [
     "QubeParams",
     "State",
     "Trajectory",
-    "constant_policy",
     "make",
     "pendulum",
     "qube",

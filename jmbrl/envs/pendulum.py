@@ -126,7 +126,8 @@ def _thesis_cost(params: PendulumParams, cos_theta, theta_dot, u: jax.Array) -> 
 
 
 def cost(params: PendulumParams, x: jax.Array, u: jax.Array) -> jax.Array:
-    """Per-step cost on the pre-step state. ``x [2], u [1] -> []``.
+    """Per-step cost on the pre-step state. ``x [2], u [1] -> []``; the env's reward is
+    ``-cost`` (the Qube's ``cost`` is not its negative reward).
 
     thesis: ``w0 (cos theta - 1)^2 + w1 theta_dot^2 + w2 u^2`` with the raw u (0 upright,
     4 hanging at rest). gym: ``w0 wrap(theta)^2 + w1 theta_dot^2 + w2 clip(u)^2``.

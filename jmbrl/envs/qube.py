@@ -130,8 +130,9 @@ class QubeParams:
         return self.fs // self.fs_ctrl
 
     @property
-    def dt(self) -> float:
-        """Simulation substep (s)."""
+    def dt_sim(self) -> float:
+        """Simulation substep (s). (Named apart from the control period ``dt_ctrl``, which is
+        what ``QubeEnv.dt`` and the pendulum's ``dt`` mean.)"""
         return 1.0 / self.fs
 
     @property
@@ -194,7 +195,7 @@ def ode(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
 def sim_step(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """One semi-implicit Euler substep of length ``1 / fs`` with voltage ``u [1]`` (no limiter)."""
-    dt = params.dt
+    dt = params.dt_sim
     velocities = x[2:4] + dt * accelerations(params, x, u)
     positions = x[0:2] + dt * velocities
     return jnp.concatenate([positions, velocities])
@@ -244,6 +245,10 @@ def _al_mod(alpha: jax.Array) -> jax.Array:
 
 def cost(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """The original quadratic cost on the pre-step state and raw action, ``[]``.
+
+    Not the negative reward (as the pendulum's ``cost`` is): the original reward is
+    ``exp(-cost) dt_ctrl`` and the modified reward is shaped otherwise; this is the smooth cost
+    I2C and the model-based loop plan with.
 
     ``al_mod^2 + 5e-3 alpha_dot^2 + 1e-1 theta^2 + 2e-2 theta_dot^2 + 3e-3 u^2``.
     """

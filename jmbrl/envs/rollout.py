@@ -31,7 +31,6 @@ from jmbrl.utils.checks import check_array
 __all__ = [
     "Trajectory",
     "after_done",
-    "constant_policy",
     "episode_returns",
     "rollout",
     "rollout_dynamics",
@@ -67,17 +66,6 @@ def zero_policy(action_size: int = 1) -> Policy:
     def policy(key, obs, t):
         del key, t
         return jnp.zeros((action_size,), dtype=obs.dtype)
-
-    return policy
-
-
-def constant_policy(action: jax.Array) -> Policy:
-    """A policy that always returns ``action``."""
-    action = jnp.asarray(action)
-
-    def policy(key, obs, t):
-        del key, t
-        return action.astype(obs.dtype)
 
     return policy
 

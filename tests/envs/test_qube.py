@@ -801,7 +801,7 @@ def test_timing_variants(env_id, fs, fs_ctrl, horizon):
     p = qube.params_for(env_id)
     assert (p.fs, p.fs_ctrl, p.horizon) == (fs, fs_ctrl, horizon)
     assert p.n_sim_per_ctrl == fs // fs_ctrl
-    assert p.dt == pytest.approx(1.0 / fs) and p.dt_ctrl == pytest.approx(1.0 / fs_ctrl)
+    assert p.dt_sim == pytest.approx(1.0 / fs) and p.dt_ctrl == pytest.approx(1.0 / fs_ctrl)
     env = qube.QubeEnv(p)
     assert env.dt == pytest.approx(1.0 / fs_ctrl) and env.horizon == horizon
     r = env.step(env_state_at(env, [0.0, np.pi, 0.0, 0.0]), jnp.array([0.0])).reward
