@@ -305,149 +305,44 @@ def _summary_markdown(table: dict, quality: float, env_id: str, episodes: int) -
 def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
     import jax
 
-    from jmbrl.agents.dagger import DAggerConfig, dagger
-    from jmbrl.agents.sac import load_policy
-    from jmbrl.agents.sngp_policy import as_policy, policy_model, save_sngp_policy, sngp_learner
+    from jmbrl.agents.sngp_policy import save_sngp_policy
     from jmbrl.envs import make
-    from jmbrl.loop import evaluate, evaluation_keys, from_observation, initial_states, model_step
-    from jmbrl.loop.plots import plot_rollouts
-    from jmbrl.models import SNGP
-    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
-    from jmbrl.models.train import TrainConfig
+    from jmbrl.loop import from_observation
+    from jmbrl.utils.io import atomic_write_bytes
 
     env = make(config.env, reward=config.reward)
-    bound = env.action_bound
-    horizon = int(env.horizon)
     key_data, key_dyn, key_dagger = jax.random.split(jax.random.key(config.seed + 1), 3)
     timings: dict[str, float] = {}
 
-    # 1. the SAC expert --------------------------------------------------------------------
-    t0 = time.perf_counter()
-    sac_dir, sac_metrics = _sac_expert(config, ctx)
-    try:
-        make_sac, sac_params, sac_spec = load_policy(sac_dir, env=env)
-    except (FileNotFoundError, ValueError) as err:
-        raise ConfigError(str(err)) from None
-    if sac_spec.get("env_id") not in (None, config.env):
-        raise ConfigError(
-            f"SAC checkpoint {sac_dir} was trained on {sac_spec['env_id']}, not {config.env}"
-        )
+    t0 = time.perf_counter()  # 1. the SAC expert
+    sac_dir, sac_metrics, make_sac, sac_params = _load_expert(config, ctx, env)
     sac_state = from_observation(env, make_sac(sac_params, deterministic=True))
-
     timings["sac_s"] = time.perf_counter() - t0
     ctx.log(f"SAC expert: {sac_dir}")
 
-    # 2. dynamics data ----------------------------------------------------------------------
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # 2. dynamics data
     xs, us, xn, data_traj = _collect(
         env, make_sac(sac_params, deterministic=False), config, key_data
     )
     timings["data_s"] = time.perf_counter() - t0
     ctx.log(
-        f"dynamics data: {config.data_rollouts} roll-outs x {horizon} steps, p_sac "
+        f"dynamics data: {config.data_rollouts} roll-outs x {int(env.horizon)} steps, p_sac "
         f"{config.p_sac}: {xs.shape[0]} transitions before done"
     )
 
-    # 3. SNGP dynamics ------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    if config.dynamics:  # a stored model (the data above still draws the fit figure)
-        dm, dyn_fit = _stored_dynamics(config, env), None
-        ctx.log(f"SNGP dynamics: {config.dynamics}")
-    else:
-        dyn_model = SNGP(
-            out_dim=4,
-            hidden=(config.dyn_hidden,) * config.dyn_layers,
-            num_features=config.dyn_num_features,
-        )
-        dyn_train = TrainConfig(
-            learning_rate=config.dyn_learning_rate,
-            batch_size=config.dyn_batch_size,
-            max_epochs=config.dyn_epochs,
-            log_every=max(1, config.dyn_epochs // 5),
-            lr_schedule=config.dyn_lr_schedule,
-        )
-        dm, dyn_fit = fit_dynamics(
-            dyn_model,
-            DynamicsSpec(env.angle_dims, bound),
-            xs,
-            us,
-            xn,
-            dyn_train,
-            key_dyn,
-            log=ctx.log,
-        )
-    save_dynamics(ctx.out_dir / "dynamics", dm, env_id=config.env, reward=config.reward)
-    one_step = jax.jit(jax.vmap(lambda x, u: predict(dm, x, u)[0]))
-    err = np.asarray(one_step(xs, us)) - xn
+    t0 = time.perf_counter()  # 3. SNGP dynamics
+    dm, dyn_fit, one_step_rmse = _dynamics(config, ctx, env, (xs, us, xn), key_dyn)
     timings["dynamics_s"] = time.perf_counter() - t0
-    one_step_rmse = np.sqrt(np.mean(err**2, axis=0))
-    ctx.log(f"  one-step RMSE on the training data {np.round(one_step_rmse, 4).tolist()}")
 
-    # 4. DAgger from SAC ----------------------------------------------------------------------
-    t0 = time.perf_counter()
-    pol_model = SNGP(
-        out_dim=1,
-        hidden=(config.pol_hidden,) * config.pol_layers,
-        num_features=config.pol_num_features,
-    )
-    pol_train = TrainConfig(
-        learning_rate=config.pol_learning_rate,
-        batch_size=config.pol_batch_size,
-        max_epochs=config.epochs_per_round,
-        log_every=0,
-    )
-    learner = sngp_learner(
-        pol_model, env.state_size, pol_train, angle_dims=env.angle_dims, action_bound=bound
-    )
-    dcfg = DAggerConfig(
-        rounds=config.rounds,
-        episodes_per_round=config.episodes_per_round,
-        horizon=horizon,
-        buffer_size=config.buffer_size,
-        beta0=config.beta0,
-        beta_decay=config.beta_decay,
-        keep_best=config.keep_best,
-    )
-    out = dagger(
-        sac_state,
-        learner,
-        step=lambda x, u: env.dynamics_and_command(env.params, x, u)[0],
-        reward=lambda x, u: env.reward(env.params, x, u),
-        initial_states=lambda k, n: jax.vmap(lambda kk: env.sample_initial_state(env.params, kk))(
-            jax.random.split(k, n)
-        ),
-        config=dcfg,
-        key=key_dagger,
-        log=ctx.log,
-    )
+    t0 = time.perf_counter()  # 4. the SNGP policy by DAgger from SAC
+    out, pm = _dagger_from(config, ctx, env, sac_state, key_dagger)
     timings["dagger_s"] = time.perf_counter() - t0
-    pm = policy_model(learner, out.params)
     save_sngp_policy(
         ctx.out_dir / "policy", pm, env_id=config.env, reward=config.reward, trained_by=ctx.name
     )
 
-    # 5. the four combinations ------------------------------------------------------------------
-    key_x0, key_roll = evaluation_keys(config.seed)  # as `evaluate --seed` (same x0)
-    x0 = initial_states(env, key_x0, config.eval_episodes)
-    steps = {
-        "env": lambda k, x, u: env.dynamics_and_command(env.params, x, u)[0],
-        "sngp": model_step(dm, config.model_rollout),
-    }
-    policies = {"sac": (sac_state, "SAC"), "sngp": (as_policy(pm), "SNGP (DAgger)")}
-    table, figures, evs = {}, {}, {}
-    for pol_name, (policy, pol_label) in policies.items():
-        for dyn_name, step in steps.items():
-            ev = jax.tree.map(np.asarray, evaluate(env, policy, x0, key_roll, horizon, step))
-            check_finite(f"{pol_name} roll-out states in {dyn_name}", ev.trajectory.states)
-            table[f"{pol_name}/{dyn_name}"] = ev.summary()
-            evs[f"{pol_name}/{dyn_name}"] = ev
-            dyn_label = "environment" if dyn_name == "env" else "SNGP dynamics"
-            figures[f"rollouts_{pol_name}_{dyn_name}.png"] = plot_rollouts(
-                env,
-                ev.trajectory,
-                f"{pol_label} policy, {dyn_label}, {config.env}: mean return "
-                f"{ev.returns.mean():.1f}",
-            )
+    # 5. the four combinations, 6. the training and fit figures
+    table, evs, figures, x0 = _four_combinations(config, env, sac_state, pm, dm)
     figures.update(_fit_figures(env, dm, dyn_fit, data_traj, evs, pm, out.history))
     for name, fig in figures.items():
         ctx.save_figure(fig, name)
@@ -459,10 +354,7 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
         )
     ctx.log(f"  SNGP policy / SAC in the environment: {quality:.3f} (target >= 0.95)")
     markdown = _summary_markdown(table, quality, config.env, config.eval_episodes)
-    from jmbrl.utils.io import atomic_write_bytes
-
     atomic_write_bytes(ctx.out_dir / "summary.md", markdown.encode())
-    rounds = len(out.history)
     return {
         "env_id": config.env,
         "table": table,
@@ -476,23 +368,165 @@ def run(config: QubeChapter4Config, ctx: RunContext) -> dict:
             "transitions": int(xs.shape[0]),
             "p_sac": config.p_sac,
             "one_step_rmse": one_step_rmse,
-            **(
-                {"stored": config.dynamics}
-                if dyn_fit is None
-                else {
-                    "epochs": dyn_fit.epochs,
-                    "final_train_loss": float(dyn_fit.train_loss[-1]),
-                    "final_eval_loss": float(dyn_fit.eval_loss[-1])
-                    if dyn_fit.eval_loss.size
-                    else None,
-                    "train_s": dyn_fit.train_s,
-                }
-            ),
+            **_fit_summary(config, dyn_fit),
         },
         "dagger": out.history,
-        "dagger_round_s": timings["dagger_s"] / max(rounds, 1),
+        "dagger_round_s": timings["dagger_s"] / max(len(out.history), 1),
         "dagger_best_round": int(out.best_round),
         "timings": timings,
         "initial_states": x0,
         "data_returns_mean": float(data_traj.rewards.sum(axis=1).mean()),
     }
+
+
+def _load_expert(config: QubeChapter4Config, ctx: RunContext, env):
+    """Step 1: ``(sac_dir, sac_metrics or None, make_policy, params)``, checked against the
+    environment (exit 2 on a missing or foreign checkpoint)."""
+    from jmbrl.agents.sac import load_policy
+
+    sac_dir, sac_metrics = _sac_expert(config, ctx)
+    try:
+        make_sac, sac_params, sac_spec = load_policy(sac_dir, env=env)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+    if sac_spec.get("env_id") not in (None, config.env):
+        raise ConfigError(
+            f"SAC checkpoint {sac_dir} was trained on {sac_spec['env_id']}, not {config.env}"
+        )
+    return sac_dir, sac_metrics, make_sac, sac_params
+
+
+def _dynamics(config: QubeChapter4Config, ctx: RunContext, env, data, key):
+    """Step 3: the SNGP dynamics fitted on ``data = (xs, us, xs_next)`` (or ``--dynamics``),
+    saved in ``dynamics/``: ``(model, FitResult or None, one-step RMSE [n] on the data)``."""
+    import jax
+
+    from jmbrl.models import SNGP
+    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
+    from jmbrl.models.train import TrainConfig
+
+    xs, us, xn = data
+    if config.dynamics:  # a stored model (the data still draws the fit figure)
+        dm, dyn_fit = _stored_dynamics(config, env), None
+        ctx.log(f"SNGP dynamics: {config.dynamics}")
+    else:
+        dyn_model = SNGP(
+            out_dim=env.state_size,
+            hidden=(config.dyn_hidden,) * config.dyn_layers,
+            num_features=config.dyn_num_features,
+        )
+        dyn_train = TrainConfig(
+            learning_rate=config.dyn_learning_rate,
+            batch_size=config.dyn_batch_size,
+            max_epochs=config.dyn_epochs,
+            log_every=max(1, config.dyn_epochs // 5),
+            lr_schedule=config.dyn_lr_schedule,
+        )
+        spec = DynamicsSpec(env.angle_dims, env.action_bound)
+        dm, dyn_fit = fit_dynamics(dyn_model, spec, xs, us, xn, dyn_train, key, log=ctx.log)
+    save_dynamics(ctx.out_dir / "dynamics", dm, env_id=config.env, reward=config.reward)
+    err = np.asarray(jax.jit(jax.vmap(lambda x, u: predict(dm, x, u)[0]))(xs, us)) - xn
+    one_step_rmse = np.sqrt(np.mean(err**2, axis=0))
+    ctx.log(f"  one-step RMSE on the training data {np.round(one_step_rmse, 4).tolist()}")
+    return dm, dyn_fit, one_step_rmse
+
+
+def _fit_summary(config: QubeChapter4Config, dyn_fit) -> dict:
+    if dyn_fit is None:
+        return {"stored": config.dynamics}
+    return {
+        "epochs": dyn_fit.epochs,
+        "final_train_loss": float(dyn_fit.train_loss[-1]),
+        "final_eval_loss": float(dyn_fit.eval_loss[-1]) if dyn_fit.eval_loss.size else None,
+        "train_s": dyn_fit.train_s,
+    }
+
+
+def _dagger_from(config: QubeChapter4Config, ctx: RunContext, env, sac_state, key):
+    """Step 4: DAgger of an SNGP policy from the SAC expert in the true environment:
+    ``(DAggerResult, PolicyModel)``."""
+    import jax
+
+    from jmbrl.agents.dagger import DAggerConfig, dagger
+    from jmbrl.agents.sngp_policy import policy_model, sngp_learner
+    from jmbrl.models import SNGP
+    from jmbrl.models.train import TrainConfig
+
+    pol_model = SNGP(
+        out_dim=env.action_size,
+        hidden=(config.pol_hidden,) * config.pol_layers,
+        num_features=config.pol_num_features,
+    )
+    pol_train = TrainConfig(
+        learning_rate=config.pol_learning_rate,
+        batch_size=config.pol_batch_size,
+        max_epochs=config.epochs_per_round,
+        log_every=0,
+    )
+    learner = sngp_learner(
+        pol_model,
+        env.state_size,
+        pol_train,
+        angle_dims=env.angle_dims,
+        action_bound=env.action_bound,
+    )
+    dcfg = DAggerConfig(
+        rounds=config.rounds,
+        episodes_per_round=config.episodes_per_round,
+        horizon=int(env.horizon),
+        buffer_size=config.buffer_size,
+        beta0=config.beta0,
+        beta_decay=config.beta_decay,
+        keep_best=config.keep_best,
+    )
+
+    def initial_states(k, n):
+        return jax.vmap(lambda kk: env.sample_initial_state(env.params, kk))(jax.random.split(k, n))
+
+    out = dagger(
+        sac_state,
+        learner,
+        step=lambda x, u: env.dynamics_and_command(env.params, x, u)[0],
+        reward=lambda x, u: env.reward(env.params, x, u),
+        initial_states=initial_states,
+        config=dcfg,
+        key=key,
+        log=ctx.log,
+    )
+    return out, policy_model(learner, out.params)
+
+
+def _four_combinations(config: QubeChapter4Config, env, sac_state, pm, dm):
+    """Step 5: SAC and the SNGP policy, each in the environment and in the SNGP dynamics,
+    from the same initial states (those of ``evaluate --seed``): ``(table, evaluations,
+    figures, x0)`` keyed ``"<policy>/<dynamics>"``."""
+    import jax
+
+    from jmbrl.agents.sngp_policy import as_policy
+    from jmbrl.loop import evaluate, evaluation_keys, initial_states, model_step
+    from jmbrl.loop.plots import plot_rollouts
+
+    key_x0, key_roll = evaluation_keys(config.seed)
+    x0 = initial_states(env, key_x0, config.eval_episodes)
+    steps = {
+        "env": lambda k, x, u: env.dynamics_and_command(env.params, x, u)[0],
+        "sngp": model_step(dm, config.model_rollout),
+    }
+    policies = {"sac": (sac_state, "SAC"), "sngp": (as_policy(pm), "SNGP (DAgger)")}
+    table, evs, figures = {}, {}, {}
+    for pol_name, (policy, pol_label) in policies.items():
+        for dyn_name, step in steps.items():
+            ev = jax.tree.map(
+                np.asarray, evaluate(env, policy, x0, key_roll, int(env.horizon), step)
+            )
+            check_finite(f"{pol_name} roll-out states in {dyn_name}", ev.trajectory.states)
+            table[f"{pol_name}/{dyn_name}"] = ev.summary()
+            evs[f"{pol_name}/{dyn_name}"] = ev
+            dyn_label = "environment" if dyn_name == "env" else "SNGP dynamics"
+            figures[f"rollouts_{pol_name}_{dyn_name}.png"] = plot_rollouts(
+                env,
+                ev.trajectory,
+                f"{pol_label} policy, {dyn_label}, {config.env}: mean return "
+                f"{ev.returns.mean():.1f}",
+            )
+    return table, evs, figures, x0
