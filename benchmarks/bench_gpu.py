@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.bench_envs import machine_info
+from jmbrl.models.train import split_variables
 from jmbrl.utils import distributed as dist
 from jmbrl.utils.io import atomic_write_json
 
@@ -101,7 +102,7 @@ def bench_sngp(samples: int, reps: int, mesh, batch: int = 2000) -> dict:
     noise = 0.01 * jax.random.normal(jax.random.key(1), (samples, 2))
     y = jax.device_put(jnp.sin(x[:, :2]) + noise, rows)
     variables = jax.device_put(model.init(jax.random.key(2), x[:1]), dist.replicated(mesh))
-    params, stats, consts = dist.split_variables(variables)
+    params, stats, consts = split_variables(variables)
     opt = optax.adam(1e-3)
     epoch = dist.make_sharded_epoch_fn(model, opt, samples, batch, samples // batch, mesh)
     args = (params, stats, opt.init(params), consts, x, y, jax.random.key(3))

@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import optax
 
 from jmbrl.models import SNGP
-from jmbrl.models.train import _split_variables, make_epoch_fn
+from jmbrl.models.train import make_epoch_fn, model_loss, split_variables
 from jmbrl.utils.io import atomic_write_json
 
 # PyTorch's figures on an earlier machine of this kind (a 2-core Xeon), shown beside the
@@ -87,10 +87,10 @@ def bench_training(
     y = jnp.sin(x[:, :d_out]) + 0.01 * jax.random.normal(jax.random.key(1), (n, d_out))
     model = SNGP(out_dim=d_out, hidden=(128,) * layers, num_features=256)
     variables = model.init(key, x[:1])
-    params, stats, consts = _split_variables(variables)
+    params, stats, consts = split_variables(variables)
     opt = optax.adam(1e-3)
     opt_state = opt.init(params)
-    epoch = make_epoch_fn(model, opt, n, batch, n // batch)
+    epoch = make_epoch_fn(model_loss(model, n), opt, batch, n // batch)
     compile_s, median, times = _time(
         epoch, params, stats, opt_state, consts, x, y, jax.random.key(2), reps=reps
     )
@@ -167,10 +167,10 @@ def ab_against_torch(torch_python: str, rounds: int, reps: int) -> dict:
         n, batch = 10_000, 2000
         x = jax.random.normal(jax.random.key(2), (n, 4))
         y = jnp.sin(x[:, :2]) + 0.01 * jax.random.normal(jax.random.key(3), (n, 2))
-        params, stats, consts = _split_variables(variables)
+        params, stats, consts = split_variables(variables)
         opt = optax.adam(5e-4)
         epoch_args = (params, stats, opt.init(params), consts, x, y, jax.random.key(4))
-        epoch = jax.jit(make_epoch_fn(model, opt, n, batch, n // batch))
+        epoch = jax.jit(make_epoch_fn(model_loss(model, n), opt, batch, n // batch))
         epoch = epoch.lower(*epoch_args).compile()
         jax.block_until_ready(epoch(*epoch_args))
         jm[f"jmbrl {layers} residual layers"] = {

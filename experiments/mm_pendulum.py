@@ -80,10 +80,9 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         distilled_policy,
         fit_moment_matching,
     )
-    from jmbrl.agents.sngp_policy import PolicyModel, PolicyParams, save_sngp_policy
+    from jmbrl.agents.sngp_policy import as_policy, save_sngp_policy
     from jmbrl.control import I2CConfig, make_i2c, temperature
     from jmbrl.models import SNGP
-    from jmbrl.models.transforms import identity_whitening
 
     p, problem = pendulum_problem()
     bound = float(p.max_torque)
@@ -112,7 +111,9 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         log_every=max(config.epochs // 10, 1),
     )
     fitted = fit_moment_matching(model, data, fit_config, key_fit, log=ctx.log)
-    policy = distilled_policy(model, encode_angle, -bound, bound)(fitted.variables)
+    # the data's inputs are encode_angle(states): the policy records that encoding, angle 0
+    pm = distilled_policy(model, fitted.variables, 2, (0,), -bound, bound)
+    policy = as_policy(pm)
     cost, states, actions = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)))(x0)
     far = far_initial_states()
     far_out = far_rollouts(p, problem, policy, result.controller, far)
@@ -122,14 +123,6 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
     ctx.log(
         f"  policy: mean env cost {float(cost.mean()):.1f} (I2C {float(i2c_cost.mean()):.1f}); "
         f"from far states {np.round(np.asarray(far_cost), 1).tolist()}"
-    )
-    # the fit is on unwhitened encoded states and actions: identity whitenings
-    pm = PolicyModel(
-        model,
-        PolicyParams(fitted.variables, identity_whitening(3), identity_whitening(1)),
-        (0,),
-        -bound,
-        bound,
     )
     save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="mm-pendulum")
     fig = loss_figure(

@@ -8,10 +8,13 @@
   :class:`DAggerState` with :func:`save_dagger_state` / :func:`load_dagger_state` (resume),
   the log-space mixture of I2C controllers (:func:`mixture_from_i2c`,
   :func:`mixture_action`, :func:`mixture_policy`).
-* :mod:`jmbrl.agents.sngp_policy` — SNGP policies: :func:`sngp_learner` (DAgger's learner,
-  with whitening), :func:`save_sngp_policy` / :func:`load_sngp_policy`, :func:`as_policy`.
+* :mod:`jmbrl.agents.sngp_policy` — SNGP policies, one representation
+  (:class:`~jmbrl.agents.sngp_policy.PolicyModel`) for both distillations:
+  :func:`sngp_learner` (DAgger's learner, with whitening), :func:`save_sngp_policy` /
+  :func:`load_sngp_policy`, :func:`as_policy`.
 * :mod:`jmbrl.agents.distill` — moment-matching distillation (:func:`distillation_data`,
-  :func:`fit_moment_matching`, :func:`distilled_policy`).
+  :func:`fit_moment_matching` on :func:`jmbrl.models.train.train_loop`, and
+  :func:`distilled_policy`, the fit as a ``PolicyModel``).
 """
 
 from jmbrl.agents.sac import (

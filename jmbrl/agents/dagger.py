@@ -41,8 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jmbrl.control.controllers import TVLGC
-from jmbrl.inference.gaussian import Gaussian
-from jmbrl.inference.linalg import cholesky
+from jmbrl.inference.gaussian import Gaussian, log_prob, sample
 
 __all__ = [
     "DAggerConfig",
@@ -105,21 +104,13 @@ def mixture_from_i2c(
     )
 
 
-def _log_density(x, mean, cov):
-    n = x.shape[-1]
-    chol = cholesky(cov).factor
-    r = jax.scipy.linalg.solve_triangular(chol, x - mean, lower=True)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(chol))))
-    return -0.5 * (r @ r + logdet + n * jnp.log(2.0 * jnp.pi))
-
-
 def mixture_log_weights(mix: Mixture, t, x: jax.Array) -> jax.Array:
     """Normalised log weights ``[K]`` of the components at time ``t`` and state ``x [n]``."""
     horizon = mix.state_mean.shape[1]
     t = jnp.clip(t, 0, horizon - 1)
     n = x.shape[-1]
     cov = mix.state_cov[:, t] + mix.bandwidth**2 * jnp.eye(n, dtype=x.dtype)
-    logp = jax.vmap(_log_density, in_axes=(None, 0, 0))(x, mix.state_mean[:, t], cov)
+    logp = jax.vmap(lambda m, c: log_prob(Gaussian(m, c), x))(mix.state_mean[:, t], cov)
     logits = logp + mix.log_prior
     return logits - jax.nn.logsumexp(logits)
 
@@ -137,15 +128,14 @@ def mixture_action(mix: Mixture, t, x: jax.Array, moment_matched: bool = True) -
 
 
 def mixture_policy(mix: Mixture, deterministic: bool = True):
-    """``policy(key, x, t) -> u [m]`` of the mixture (the mean, or a draw)."""
+    """``policy(key, x [n], t) -> u [m]`` of the mixture: the mean of :func:`mixture_action`,
+    or (``deterministic=False``) a draw from it (:func:`jmbrl.inference.sample`; the pooled
+    covariance of positive definite controller covariances is positive definite, so the draw
+    is the exact Cholesky factor's, as :meth:`TVLGC.act <jmbrl.control.TVLGC.act>`'s)."""
 
     def policy(key, x, t):
         g = mixture_action(mix, t, x)
-        if deterministic:
-            return g.mean
-        vals, vecs = jnp.linalg.eigh(g.cov)
-        eps = jax.random.normal(key, g.mean.shape, g.mean.dtype)
-        return g.mean + (vecs * jnp.sqrt(jnp.maximum(vals, 0.0))) @ eps
+        return g.mean if deterministic else sample(key, g)
 
     return policy
 

@@ -20,40 +20,41 @@ step are close to each other). The original put every row in both sets (its §7 
 
 **Training.** The loss is the thesis's M-projection (eq. 3.23): the mean over the batch of
 ``KL[N(target) || predictive]`` (:func:`jmbrl.models.blr.moment_matching_loss`, through
-``SNGP.mm_loss``). One epoch is one jitted function (shuffle, ``lax.scan`` over minibatches,
-optax Adam); training stops when both the training and evaluation loss are below
-``stop_loss`` (thesis: ``1e-3``) or after ``max_epochs``.
+``SNGP.mm_loss``), trained by :func:`jmbrl.models.train.train_loop`, the loop of
+:func:`jmbrl.models.train.fit` (one jitted epoch: a shuffle and a ``lax.scan`` over the
+minibatches with the optax Adam step); training stops when both the training and evaluation
+loss are below ``stop_loss`` (thesis: ``1e-3``) or after ``max_epochs``.
+
+**Policy.** :func:`distilled_policy` is the fitted model as an
+:class:`~jmbrl.agents.sngp_policy.PolicyModel`, the SNGP policy that DAgger trains and the
+checkpoints record, with identity whitenings (the fit is on the unwhitened inputs and actions).
 
 Usage::
 
-    data = distillation_data(i2c_result, encode=encode)
+    data = distillation_data(i2c_result, encode=lambda s: encode_angles(s, (0,)))
     model = SNGP(out_dim=m, hidden=(128, 128), num_features=256)
     fitted = fit_moment_matching(model, data, DistillConfig(), jax.random.key(0))
-    act = distilled_policy(model, encode, low=-2.0, high=2.0)(fitted.variables)
-    u = act(key, obs, t)
+    pm = distilled_policy(model, fitted.variables, n, angle_dims=(0,), low=-2.0, high=2.0)
+    u = as_policy(pm)(key, x, t)       # x [n] -> u [m]; jmbrl.agents.sngp_policy.as_policy
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
+from jmbrl.agents.sngp_policy import PolicyModel, PolicyParams
 from jmbrl.inference.gaussian import Gaussian
 from jmbrl.inference.propagate import sigma_points as place_sigma_points
 from jmbrl.inference.rules import cubature
-from jmbrl.models.train import (
-    _split_variables,
-    check_target_width,
-    check_training_settings,
-    make_optimizer,
-    run_epochs,
-)
+from jmbrl.models.train import check_target_width, check_training_settings, train_loop
+from jmbrl.models.transforms import identity_whitening
 
 __all__ = [
     "DistillConfig",
@@ -62,7 +63,6 @@ __all__ = [
     "distillation_data",
     "distilled_policy",
     "fit_moment_matching",
-    "make_mm_epoch_fn",
     "mm_loss",
     "split_rows",
     "validate_distillation_data",
@@ -303,56 +303,16 @@ def split_rows(
 
 
 def mm_loss(model, variables, x, target_mean, target_cov, train: bool = False, mutable=()):
-    """The moment-matching loss ``mean KL[N(target) || model's predictive]`` of a batch,
-    through ``model.mm_loss`` (thesis eq. 3.23). With ``mutable`` (e.g.
-    ``["spectral_stats"]`` in train mode) returns ``(loss, updates)`` like ``model.apply``."""
+    """The moment-matching loss ``mean KL[N(target) || model's predictive]`` of a batch
+    ``x [b, d]``, ``target_mean [b, m]``, ``target_cov [b, m, m]``, through ``model.mm_loss``
+    (thesis eq. 3.23). With ``mutable`` (e.g. ``["spectral_stats"]`` in train mode) returns
+    ``(loss, updates)`` like ``model.apply``; ``functools.partial(mm_loss, model)`` is a loss
+    function of :mod:`jmbrl.models.train`."""
     if mutable:
         return model.apply(
             variables, x, target_mean, target_cov, train, method="mm_loss", mutable=list(mutable)
         )
     return model.apply(variables, x, target_mean, target_cov, train, method="mm_loss")
-
-
-def make_mm_epoch_fn(
-    model, optimizer: optax.GradientTransformation, batch_size: int, num_batches: int
-) -> Callable:
-    """``epoch(params, stats, opt_state, consts, x, mean, cov, key) -> (params, stats,
-    opt_state, loss)``: one shuffled pass of minibatch Adam steps on the moment-matching
-    loss (a ``lax.scan``). Pure; jit it.
-
-    :func:`jmbrl.models.train.make_epoch_fn` is hard-wired to ``method="loss"`` with
-    ``(x, y, num_data)`` batches; the moment-matching loss takes ``(x, mean, cov)``
-    (a ``[n, m, m]`` target), so this is the same epoch with that loss.
-    """
-
-    def loss_fn(params, stats, consts, xb, mb, cb):
-        variables = {"params": params, **stats, **consts}
-        if stats:
-            loss, updates = mm_loss(model, variables, xb, mb, cb, True, mutable=list(stats))
-            return loss, dict(updates)
-        return mm_loss(model, variables, xb, mb, cb, True), stats
-
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-
-    def epoch(params, stats, opt_state, consts, x, mean, cov, key):
-        perm = jax.random.permutation(key, x.shape[0])[: num_batches * batch_size]
-
-        def batches(a):
-            return a[perm].reshape(num_batches, batch_size, *a.shape[1:])
-
-        def _step(carry, batch):
-            params, stats, opt_state = carry
-            (loss, stats), grads = grad_fn(params, stats, consts, *batch)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            params = optax.apply_updates(params, updates)
-            return (params, stats, opt_state), loss
-
-        (params, stats, opt_state), losses = jax.lax.scan(
-            _step, (params, stats, opt_state), (batches(x), batches(mean), batches(cov))
-        )
-        return params, stats, opt_state, losses.mean()
-
-    return epoch
 
 
 def fit_moment_matching(
@@ -389,70 +349,51 @@ def fit_moment_matching(
     arrays = [jnp.asarray(a, dtype) for a in data[:3]]
     x_tr, m_tr, c_tr = (a[train_idx] for a in arrays)
     x_ev, m_ev, c_ev = (a[eval_idx] for a in arrays)
-    n_train, n_eval = x_tr.shape[0], x_ev.shape[0]
-    batch_size = max(1, min(config.batch_size, n_train))
-    num_batches = n_train // batch_size
-
     if variables is None:
         variables = model.init(key_init, x_tr[:1])
-    params, stats, consts = _split_variables(variables)
-    optimizer = make_optimizer(config.learning_rate, config.grad_clip)
-    state = {"params": params, "stats": stats, "opt": optimizer.init(params)}
-    epoch_fn = jax.jit(make_mm_epoch_fn(model, optimizer, batch_size, num_batches))
-
-    @jax.jit
-    def eval_fn(params, stats, consts):
-        return mm_loss(model, {"params": params, **stats, **consts}, x_ev, m_ev, c_ev, False)
-
-    def epoch_step(key):
-        state["params"], state["stats"], state["opt"], loss = epoch_fn(
-            state["params"], state["stats"], state["opt"], consts, x_tr, m_tr, c_tr, key
-        )
-        return loss
-
-    def eval_step():
-        return eval_fn(state["params"], state["stats"], consts)
-
-    train_hist, eval_hist, epochs, seconds = run_epochs(
-        epoch_step,
-        eval_step if n_eval else None,
-        config.max_epochs,
-        config.stop_loss,
+    fitted = train_loop(
+        functools.partial(mm_loss, model),
+        variables,
+        (x_tr, m_tr, c_tr),
+        (x_ev, m_ev, c_ev),
+        config,
         key_epochs,
-        config.log_every,
         log,
         name="mm epoch",
         hint="lower the learning rate, or floor tiny target covariances",
     )
-    return DistillResult(
-        {"params": state["params"], **state["stats"], **consts},
-        train_hist,
-        eval_hist,
-        epochs,
-        seconds,
-        train_idx,
-        eval_idx,
-    )
+    return DistillResult(**fitted._asdict(), train_index=train_idx, eval_index=eval_idx)
 
 
 def distilled_policy(
     model,
-    encode: Callable[[jax.Array], jax.Array] | None = None,
-    low=-math.inf,
-    high=math.inf,
-) -> Callable[[Any], Callable]:
-    """``policy(variables) -> act(key, obs, t) -> action [m]``: the predictive mean of
-    ``model`` at ``encode(obs)``, clipped to ``[low, high]`` (scalars or ``[m]``); the same
-    convention as :func:`jmbrl.agents.sngp_policy.sngp_learner`'s policy (``key`` and ``t`` are
-    unused: the policy is deterministic and stationary)."""
-    enc = (lambda obs: obs) if encode is None else encode
+    variables: Any,
+    state_dim: int,
+    angle_dims: Sequence[int] = (),
+    low: float = -math.inf,
+    high: float = math.inf,
+) -> PolicyModel:
+    """The distilled policy: ``model`` with its fitted ``variables`` as an SNGP
+    :class:`~jmbrl.agents.sngp_policy.PolicyModel` (act with
+    :func:`~jmbrl.agents.sngp_policy.as_policy`, save with
+    :func:`~jmbrl.agents.sngp_policy.save_sngp_policy`).
 
-    def policy(variables):
-        def act(key, obs, t):
-            del key, t
-            mean, _ = model.apply(variables, enc(obs)[None])
-            return jnp.clip(mean[0], low, high)
+    Args:
+        model: the module :func:`fit_moment_matching` trained.
+        variables: its fitted variables (:attr:`DistillResult.variables`).
+        state_dim: ``n``, the width of the states ``x [n]`` the policy acts on.
+        angle_dims: the state dimensions the data's inputs encode as sin/cos
+            (:func:`jmbrl.models.transforms.encode_angles`; ``()``: the inputs are the states).
+        low, high: the action bounds the predictive mean is clipped to.
 
-        return act
-
-    return policy
+    Returns:
+        A :class:`PolicyModel` with identity whitenings (``[n + len(angle_dims)]`` inputs,
+        ``[m]`` actions): the moment-matching fit is on the unwhitened data.
+    """
+    angle_dims = tuple(int(d) for d in angle_dims)
+    params = PolicyParams(
+        variables,
+        identity_whitening(int(state_dim) + len(angle_dims)),
+        identity_whitening(int(model.out_dim)),
+    )
+    return PolicyModel(model, params, angle_dims, float(low), float(high))

@@ -1,6 +1,11 @@
 """SNGP policies: a regression model of :mod:`jmbrl.models` acting on a state, with its input
 encoding and whitening, as a DAgger :class:`~jmbrl.agents.dagger.Learner` and a checkpoint.
 
+:class:`PolicyModel` is the one representation of an SNGP policy: DAgger's
+(:func:`policy_model` of an :func:`sngp_learner`), the moment-matching distillation's
+(:func:`jmbrl.agents.distill.distilled_policy`, identity whitenings) and a loaded checkpoint's
+all act through :func:`as_policy` and save with :func:`save_sngp_policy`.
+
 The policy of a state ``x [n]`` is::
 
     z = whiten_in(encode_angles(x, angle_dims))       # sin/cos of the angles, then whitened

@@ -1,9 +1,21 @@
-"""Minibatch training of the regression models with optax.
+"""Minibatch training of the regression models with optax, for any loss.
 
 One epoch is one jitted function: a shuffle and a ``lax.scan`` over the minibatches with the
 optimiser step inside, so Python only runs between epochs (for the log line and the stopping
 test). The data set is split once into a training and an evaluation part; training stops when
 both per-point losses are below ``stop_loss`` (the thesis's rule) or after ``max_epochs``.
+
+The loss is a parameter. A *loss function* is::
+
+    loss_fn(variables, *batch, train: bool, mutable: Sequence[str] = ()) -> loss []
+                                                    # or (loss, updates) when mutable
+
+with ``batch`` arrays that share a leading row axis (``model.apply``'s convention for
+``mutable``). :func:`model_loss` is the model's own (the per-point negative ELBO of
+:class:`~jmbrl.models.SNGP`, the Gaussian NLL of ``MLPRegressor``) on ``(x [n, d_in],
+y [n, d_y])``, which :func:`fit` trains; :func:`jmbrl.agents.distill.fit_moment_matching` trains
+the moment-matching loss on ``(x, mean [n, m], cov [n, m, m])`` with the same
+:func:`train_loop`, :func:`make_epoch_fn` and :func:`run_epochs`.
 
 Usage::
 
@@ -16,7 +28,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -27,7 +39,19 @@ import optax
 
 from jmbrl.models.transforms import validate_regression_data
 
-__all__ = ["FitResult", "TrainConfig", "check_training_settings", "fit", "make_epoch_fn"]
+__all__ = [
+    "FitResult",
+    "TrainConfig",
+    "check_target_width",
+    "check_training_settings",
+    "fit",
+    "make_epoch_fn",
+    "make_optimizer",
+    "model_loss",
+    "run_epochs",
+    "split_variables",
+    "train_loop",
+]
 
 
 def check_training_settings(config: NamedTuple, choices: dict[str, tuple] | None = None) -> None:
@@ -117,11 +141,15 @@ class FitResult(NamedTuple):
     train_s: float
 
 
-def _split_variables(variables):
+def split_variables(variables) -> tuple[Any, dict, dict]:
+    """``(params, stats, consts)`` of a model's variables: the trainable ``params``, the
+    collections a train-mode call updates (``spectral_stats``, the power-iteration state)
+    and the constants (e.g. ``rff``, the random Fourier features' frequencies).
+    ``{"params": params, **stats, **consts}`` puts them back together."""
     variables = dict(variables)
     params = variables.pop("params")
     stats = {k: variables.pop(k) for k in list(variables) if k == "spectral_stats"}
-    return params, stats, variables  # variables now holds constants (e.g. "rff")
+    return params, stats, variables
 
 
 def check_target_width(model: nn.Module, width: int, what: str = "the targets y") -> None:
@@ -136,44 +164,69 @@ def check_target_width(model: nn.Module, width: int, what: str = "the targets y"
         )
 
 
+def model_loss(model: nn.Module, num_data: int) -> Callable:
+    """The loss function (module docstring) of ``model.loss`` on a batch ``(x [b, d_in],
+    y [b, d_y])`` drawn from ``num_data`` training rows (the per-point ELBO divides its KL by
+    ``num_data``)."""
+
+    def loss_fn(variables, x, y, train: bool = True, mutable: Sequence[str] = ()):
+        if mutable:
+            return model.apply(
+                variables, x, y, num_data, method="loss", train=train, mutable=list(mutable)
+            )
+        return model.apply(variables, x, y, num_data, method="loss", train=train)
+
+    return loss_fn
+
+
 def make_epoch_fn(
-    model: nn.Module,
+    loss_fn: Callable,
     optimizer: optax.GradientTransformation,
-    num_data: int,
     batch_size: int,
     num_batches: int,
+    minibatch_sharding: jax.sharding.Sharding | None = None,
 ) -> Callable:
-    """``epoch(params, stats, opt_state, consts, x, y, key) -> (params, stats, opt_state, loss)``.
+    """``epoch(params, stats, opt_state, consts, *arrays, key) -> (params, stats, opt_state,
+    loss [])``: one shuffled pass of ``num_batches`` minibatch steps of ``optimizer`` on
+    ``loss_fn`` (module docstring) in train mode, the mean minibatch loss. Pure; jit it.
 
-    Pure; jit it. ``x [n, d_in]`` and ``y [n, d_y]`` are the training arrays.
+    ``arrays`` are the training arrays (e.g. ``x [n, d_in], y [n, d_y]``), with ``n >=
+    num_batches * batch_size``; the rest of each epoch's shuffle is dropped. ``stats`` (see
+    :func:`split_variables`) are carried through the steps as the train-mode calls update them.
+    ``minibatch_sharding`` (e.g. ``NamedSharding(mesh, P(None, "batch"))``) constrains each
+    array's minibatches ``[num_batches, batch_size, ...]``, so that under ``jit`` with
+    replicated parameters every device computes the loss of its rows of a minibatch and XLA
+    all-reduces the gradients (data parallelism, :mod:`jmbrl.utils.distributed`).
     """
 
-    def loss_fn(params, stats, consts, xb, yb):
+    def batch_loss(params, stats, consts, batch):
         variables = {"params": params, **stats, **consts}
-        mutable = list(stats)
-        if mutable:
-            loss, updates = model.apply(
-                variables, xb, yb, num_data, method="loss", train=True, mutable=mutable
-            )
+        if stats:
+            loss, updates = loss_fn(variables, *batch, train=True, mutable=list(stats))
             return loss, dict(updates)
-        return model.apply(variables, xb, yb, num_data, method="loss", train=True), stats
+        return loss_fn(variables, *batch, train=True), stats
 
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    grad_fn = jax.value_and_grad(batch_loss, has_aux=True)
 
-    def epoch(params, stats, opt_state, consts, x, y, key):
-        perm = jax.random.permutation(key, x.shape[0])[: num_batches * batch_size]
-        xb = x[perm].reshape(num_batches, batch_size, x.shape[-1])
-        yb = y[perm].reshape(num_batches, batch_size, y.shape[-1])
+    def epoch(params, stats, opt_state, consts, *args):
+        *arrays, key = args
+        perm = jax.random.permutation(key, arrays[0].shape[0])[: num_batches * batch_size]
+
+        def batches(a):
+            a = a[perm].reshape(num_batches, batch_size, *a.shape[1:])
+            if minibatch_sharding is None:
+                return a
+            return jax.lax.with_sharding_constraint(a, minibatch_sharding)
 
         def _step(carry, batch):
             params, stats, opt_state = carry
-            (loss, stats), grads = grad_fn(params, stats, consts, *batch)
+            (loss, stats), grads = grad_fn(params, stats, consts, batch)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
             return (params, stats, opt_state), loss
 
         (params, stats, opt_state), losses = jax.lax.scan(
-            _step, (params, stats, opt_state), (xb, yb)
+            _step, (params, stats, opt_state), tuple(batches(a) for a in arrays)
         )
         return params, stats, opt_state, losses.mean()
 
@@ -247,6 +300,75 @@ def run_epochs(
     return np.asarray(train_hist), np.asarray(eval_hist), epochs, time.perf_counter() - t0
 
 
+def train_loop(
+    loss_fn: Callable,
+    variables: Any,
+    train_data: Sequence[jax.Array],
+    eval_data: Sequence[jax.Array],
+    config: NamedTuple,
+    key: jax.Array,
+    log: Callable[[str], None] | None = print,
+    name: str = "epoch",
+    hint: str = "lower the learning rate or whiten the data",
+) -> FitResult:
+    """Train ``variables`` on ``loss_fn`` (module docstring): the loop of every fit.
+
+    Args:
+        loss_fn: the loss function of the batches of ``train_data``.
+        variables: the model's starting variables (:func:`split_variables`).
+        train_data: arrays ``[n_train, ...]`` (``n_train >= 1``), the batch of ``loss_fn``.
+        eval_data: the same arrays of the evaluation rows ``[n_eval, ...]``; ``n_eval = 0``:
+            the training loss stands in for the evaluation loss.
+        config: its ``learning_rate``, ``batch_size`` (capped at ``n_train``),
+            ``max_epochs``, ``stop_loss``, ``log_every``, ``grad_clip`` and, if it has one,
+            ``lr_schedule`` (else constant) are used (:class:`TrainConfig`).
+        key: PRNG key of the epochs' shuffles.
+        log, name, hint: progress lines and the divergence message (:func:`run_epochs`).
+
+    Returns:
+        :class:`FitResult` (``eval_loss`` repeats ``train_loss`` when ``n_eval = 0``).
+    """
+    n_train, n_eval = train_data[0].shape[0], eval_data[0].shape[0]
+    batch_size = max(1, min(config.batch_size, n_train))
+    num_batches = n_train // batch_size
+    params, stats, consts = split_variables(variables)
+    optimizer = make_optimizer(
+        config.learning_rate,
+        config.grad_clip,
+        getattr(config, "lr_schedule", "constant"),
+        config.max_epochs * num_batches,
+    )
+    state = {"params": params, "stats": stats, "opt": optimizer.init(params)}
+    epoch_fn = jax.jit(make_epoch_fn(loss_fn, optimizer, batch_size, num_batches))
+
+    @jax.jit
+    def eval_fn(params, stats, consts):
+        return loss_fn({"params": params, **stats, **consts}, *eval_data, train=False)
+
+    def epoch_step(key):
+        state["params"], state["stats"], state["opt"], loss = epoch_fn(
+            state["params"], state["stats"], state["opt"], consts, *train_data, key
+        )
+        return loss
+
+    def eval_step():
+        return eval_fn(state["params"], state["stats"], consts)
+
+    train_hist, eval_hist, epochs, seconds = run_epochs(
+        epoch_step,
+        eval_step if n_eval else None,
+        config.max_epochs,
+        config.stop_loss,
+        key,
+        config.log_every,
+        log,
+        name,
+        hint,
+    )
+    variables = {"params": state["params"], **state["stats"], **consts}
+    return FitResult(variables, train_hist, eval_hist, epochs, seconds)
+
+
 def fit(
     model: nn.Module,
     x,
@@ -256,7 +378,7 @@ def fit(
     variables: Any = None,
     log: Callable[[str], None] | None = print,
 ) -> FitResult:
-    """Train ``model`` on ``x [n, d_in] -> y [n, d_y]``.
+    """Train ``model`` on ``x [n, d_in] -> y [n, d_y]`` with its own loss (:func:`model_loss`).
 
     Args:
         model: an :class:`~jmbrl.models.SNGP` (or ablation) module.
@@ -285,50 +407,14 @@ def fit(
             f"no training data left: {n} samples with eval_fraction={config.eval_fraction} "
             f"put {n_eval} in the evaluation split; lower eval_fraction or add data"
         )
-    batch_size = max(1, min(config.batch_size, n_train))
-    num_batches = n_train // batch_size
-
     if variables is None:
         variables = model.init(key_init, x_train[:1])
-    params, stats, consts = _split_variables(variables)
-    optimizer = make_optimizer(
-        config.learning_rate,
-        config.grad_clip,
-        config.lr_schedule,
-        config.max_epochs * num_batches,
-    )
-    state = {"params": params, "stats": stats, "opt": optimizer.init(params)}
-    epoch_fn = jax.jit(make_epoch_fn(model, optimizer, n_train, batch_size, num_batches))
-
-    def eval_loss_fn(params, stats, consts):
-        return model.apply(
-            {"params": params, **stats, **consts},
-            x_eval,
-            y_eval,
-            n_train,
-            method="loss",
-            train=False,
-        )
-
-    eval_fn = jax.jit(eval_loss_fn)
-
-    def epoch_step(key):
-        state["params"], state["stats"], state["opt"], loss = epoch_fn(
-            state["params"], state["stats"], state["opt"], consts, x_train, y_train, key
-        )
-        return loss
-
-    def eval_step():
-        return eval_fn(state["params"], state["stats"], consts)
-
-    train_hist, eval_hist, epochs, seconds = run_epochs(
-        epoch_step,
-        eval_step if n_eval else None,
-        config.max_epochs,
-        config.stop_loss,
+    return train_loop(
+        model_loss(model, n_train),
+        variables,
+        (x_train, y_train),
+        (x_eval, y_eval),
+        config,
         key_epochs,
-        config.log_every,
         log,
     )
-    variables = {"params": state["params"], **state["stats"], **consts}
-    return FitResult(variables, train_hist, eval_hist, epochs, seconds)

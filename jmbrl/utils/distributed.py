@@ -54,7 +54,6 @@ __all__ = [
     "replicated",
     "shard_batch",
     "shutdown",
-    "split_variables",
 ]
 
 BATCH = "batch"
@@ -222,16 +221,6 @@ def gather(tree: Any) -> Any:
 
 
 # ------------------------------------------------------------------------ sharded training
-def split_variables(variables) -> tuple[Any, dict, dict]:
-    """``(params, stats, consts)``: trained parameters, the collections train-mode calls
-    update (``spectral_stats``) and the constants (``rff``), as the training loops split
-    them (``{"params": params, **stats, **consts}`` joins them again)."""
-    consts = dict(variables)
-    params = consts.pop("params")
-    stats = {k: consts.pop(k) for k in list(consts) if k == "spectral_stats"}
-    return params, stats, consts
-
-
 def make_sharded_epoch_fn(
     model,
     optimizer,
@@ -251,38 +240,17 @@ def make_sharded_epoch_fn(
     parameters are replicated XLA all-reduces the gradients (no collective is written
     here). ``batch_size`` must divide over the axis's devices.
     """
-    import optax
+    from jmbrl.models.train import make_epoch_fn, model_loss
 
     _check_divisible(batch_size, mesh, axis)
-    minibatches = NamedSharding(mesh, P(None, axis))  # [num_batches, batch_size, d]
-
-    def loss_fn(params, stats, consts, xb, yb):
-        variables = {"params": params, **stats, **consts}
-        if stats:
-            loss, updates = model.apply(
-                variables, xb, yb, num_data, method="loss", train=True, mutable=list(stats)
-            )
-            return loss, dict(updates)
-        return model.apply(variables, xb, yb, num_data, method="loss", train=True), stats
-
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-
-    def epoch(params, stats, opt_state, consts, x, y, key):
-        perm = jax.random.permutation(key, x.shape[0])[: num_batches * batch_size]
-
-        def batches(a):  # the shuffle gathers rows across devices; each batch is then split
-            a = a[perm].reshape(num_batches, batch_size, a.shape[-1])
-            return jax.lax.with_sharding_constraint(a, minibatches)
-
-        def step(carry, batch):
-            params, stats, opt_state = carry
-            (loss, stats), grads = grad_fn(params, stats, consts, *batch)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), stats, opt_state), loss
-
-        carry, losses = jax.lax.scan(step, (params, stats, opt_state), (batches(x), batches(y)))
-        return (*carry, losses.mean())
-
+    # fit's own epoch; only its minibatches [num_batches, batch_size, d] carry a sharding
+    epoch = make_epoch_fn(
+        model_loss(model, num_data),
+        optimizer,
+        batch_size,
+        num_batches,
+        minibatch_sharding=NamedSharding(mesh, P(None, axis)),
+    )
     return jax.jit(epoch, out_shardings=replicated(mesh))
 
 
@@ -370,6 +338,8 @@ def fit_sharded(
 
     x_eval, y_eval, x_train, y_train = split(key_split, x, y)
     variables = jax.jit(model.init, out_shardings=rep)(key_init, x_train[:1])
+    from jmbrl.models.train import split_variables
+
     params, stats, consts = split_variables(variables)
     optimizer = make_optimizer(
         config.learning_rate, config.grad_clip, config.lr_schedule, config.max_epochs * num_batches

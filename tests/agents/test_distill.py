@@ -25,6 +25,7 @@ from jmbrl.agents.distill import (
     split_rows,
     validate_distillation_data,
 )
+from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy, save_sngp_policy
 from jmbrl.control import TVLGC
 from jmbrl.inference import Gaussian
 from jmbrl.models import SNGP, blr
@@ -189,7 +190,7 @@ def test_distils_a_linear_controller_family():
         out.train_loss[-1],
         out.eval_loss[-1],
     )
-    act = distilled_policy(model)(out.variables)
+    act = as_policy(distilled_policy(model, out.variables, state_dim=n))
     s_eval = data.inputs[out.eval_index]
     pred = np.asarray(jax.vmap(act, in_axes=(None, 0, None))(jax.random.key(0), s_eval, 0))
     ref = s_eval @ K[0].T + k[0]
@@ -206,8 +207,29 @@ def test_policy_clips_to_bounds():
     obs = jnp.array([0.3, -1.0, 2.0])
     mean = np.asarray(model.apply(variables, obs[None])[0][0])
     low, high = mean.min() + 1e-3, mean.max() - 1e-3
-    act = distilled_policy(model, low=low, high=high)(variables)
+    act = as_policy(distilled_policy(model, variables, 3, low=low, high=high))
     np.testing.assert_allclose(act(jax.random.key(0), obs, 0), np.clip(mean, low, high))
+
+
+@pytest.mark.slow
+def test_distilled_policy_encodes_angles_and_survives_its_checkpoint(tmp_path):
+    """Reference: ``model.apply`` at ``(theta_dot, sin theta, cos theta)``, the encoding of
+    the data (``encode_angles(x, (0,))``), clipped; the :class:`PolicyModel` saved and
+    loaded again acts the same and records the encoding and the bounds."""
+    model = SNGP(out_dim=1, hidden=(4,), num_features=8)
+    variables = model.init(jax.random.key(1), jnp.zeros((1, 3)))
+    variables = jax.tree.map(lambda a: a + 0.3, variables)
+    x = jnp.array([0.4, -1.2])
+    enc = jnp.array([[-1.2, np.sin(0.4), np.cos(0.4)]])
+    mean = float(model.apply(variables, enc)[0][0, 0])
+    pm = distilled_policy(model, variables, 2, (0,), low=-abs(mean) / 2, high=abs(mean) / 2)
+    want = np.clip(mean, -abs(mean) / 2, abs(mean) / 2)
+    np.testing.assert_allclose(as_policy(pm)(None, x, 0), [want], rtol=1e-6)
+    save_sngp_policy(tmp_path / "policy", pm, env_id="Pendulum-v0")
+    loaded, info = load_sngp_policy(tmp_path / "policy")
+    assert loaded.angle_dims == (0,) and info["state_dim"] == 2
+    assert (loaded.low, loaded.high) == (pm.low, pm.high)
+    np.testing.assert_array_equal(as_policy(loaded)(None, x, 0), as_policy(pm)(None, x, 0))
 
 
 def test_bad_input_raises_clear_errors():

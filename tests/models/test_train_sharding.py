@@ -18,7 +18,7 @@ SCRIPT = textwrap.dedent(
     import json
     import jax, numpy as np, optax
     from jmbrl.models import SNGP
-    from jmbrl.models.train import TrainConfig, fit
+    from jmbrl.models.train import TrainConfig, fit, split_variables
     from jmbrl.utils import distributed as dist
 
     rng = np.random.default_rng(0)
@@ -31,7 +31,7 @@ SCRIPT = textwrap.dedent(
     xs, ys = dist.shard_batch((x, y), mesh)
     got = dist.fit_sharded(model, xs, ys, config, jax.random.key(0), mesh)
     # the epoch alone: each minibatch split over the devices, the gradients all-reduced by XLA
-    params, stats, consts = dist.split_variables(got.variables)
+    params, stats, consts = split_variables(got.variables)
     opt = optax.adam(1e-3)
     epoch = dist.make_sharded_epoch_fn(model, opt, 320, 40, 8, mesh)
     hlo = epoch.lower(params, stats, opt.init(params), consts, xs[:320], ys[:320],
