@@ -79,11 +79,9 @@ end is printed and stored.
 from __future__ import annotations
 
 import argparse
-import datetime
 import functools
 import gc
 import os
-import platform
 import statistics
 import sys
 import time
@@ -92,6 +90,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from benchmarks.common import (
+    elapsed_s,
+    fmt_rate,
+    loadavg,
+    log,
+    machine_info,
+    print_table,
+    write_json,
+)
 
 PENDULUM_TARGET_RATIO = 1000.0
 QUBE_TARGET_STEPS_PER_S = 1e7
@@ -194,115 +202,6 @@ def make_config(args: argparse.Namespace) -> Config:
         quick=bool(args.quick),
         **cfg,  # type: ignore[arg-type]
     )
-
-
-# --------------------------------------------------------------------------------------------
-# Output helpers
-# --------------------------------------------------------------------------------------------
-
-_T0 = time.perf_counter()
-
-
-def log(msg: str) -> None:
-    print(f"[{time.perf_counter() - _T0:7.1f}s] {msg}", flush=True)
-
-
-def fmt_rate(x: float | None) -> str:
-    if x is None or not np.isfinite(x):
-        return "-"
-    for scale, unit in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
-        if x >= scale:
-            return f"{x / scale:.3g}{unit}"
-    return f"{x:.3g}"
-
-
-def print_table(headers: list[str], rows: list[list[str]], align: str | None = None) -> None:
-    """Print a plain fixed-width table (``align``: one ``l``/``r`` per column)."""
-    align = align or "l" + "r" * (len(headers) - 1)
-    widths = [max(len(str(c)) for c in col) for col in zip(headers, *rows)]
-
-    def fmt(row):
-        cells = [
-            str(c).ljust(w) if a == "l" else str(c).rjust(w) for c, w, a in zip(row, widths, align)
-        ]
-        return "  ".join(cells).rstrip()
-
-    print(fmt(headers))
-    print("  ".join("-" * w for w in widths))
-    for row in rows:
-        print(fmt(row))
-    print(flush=True)
-
-
-# --------------------------------------------------------------------------------------------
-# Machine
-# --------------------------------------------------------------------------------------------
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _mem_total_gib() -> float | None:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemTotal:"):
-                    return round(int(line.split()[1]) / 2**20, 1)
-    except OSError:
-        pass
-    return None
-
-
-def _version(dist: str) -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _loadavg() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return None
-
-
-def machine_info() -> dict[str, Any]:
-    import jax
-
-    try:
-        affinity = len(os.sched_getaffinity(0))
-    except AttributeError:
-        affinity = None
-    return {
-        "date_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "cpu_model": _cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": affinity,
-        "mem_total_gib": _mem_total_gib(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "jaxlib": _version("jaxlib"),
-        "gymnasium": _version("gymnasium"),
-        "numpy": np.__version__,
-        "brax": _version("brax"),
-        "jax_backend": jax.default_backend(),
-        "jax_devices": [str(d) for d in jax.devices()],
-        "jax_enable_x64": bool(jax.config.jax_enable_x64),
-        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
-        "loadavg_start": _loadavg(),
-    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -715,19 +614,7 @@ def apply_process_settings(args: argparse.Namespace) -> dict[str, Any]:
     return settings
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    cfg = make_config(args)
-    settings = apply_process_settings(args)
-
-    import jax
-
-    if jax.config.jax_disable_jit:
-        log("JAX_DISABLE_JIT is set; re-enabling jit for the benchmark")
-        jax.config.update("jax_disable_jit", False)
-
-    info = machine_info()
-    info.update(settings)
+def print_machine(info: dict[str, Any], cfg: Config) -> None:
     print("== machine")
     for k, v in info.items():
         print(f"  {k:16s} {v}")
@@ -737,7 +624,9 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
 
-    # -- gymnasium (first, while nothing else of ours is resident) ---------------------------
+
+def run_gym(cfg: Config) -> list[dict[str, Any]]:
+    """The gymnasium measurements (run first, while nothing else of ours is resident)."""
     gym_results: list[dict[str, Any]] = []
     for presampled in (False, True):
         log(f"gymnasium Pendulum-v1 single env, presampled={presampled} ...")
@@ -746,9 +635,20 @@ def main(argv: list[str] | None = None) -> int:
         for presampled in (False, True):
             log(f"gymnasium SyncVectorEnv x{n}, presampled={presampled} ...")
             gym_results.append(bench_gym_vector(n, cfg.gym_seconds, presampled))
+    return gym_results
 
-    # -- jmbrl ---------------------------------------------------------------------------------
-    specs = [s for s in ENV_SPECS if s.name in cfg.envs]
+
+def run_gym_drift(cfg: Config) -> list[dict[str, Any]]:
+    """The single gymnasium env again at the end (drift from other load on the machine)."""
+    log("gymnasium Pendulum-v1 single env again (drift check) ...")
+    gym_end = [bench_gym_single(cfg.gym_seconds, p) for p in (False, True)]
+    for g in gym_end:
+        g["name"] += ", at end"
+    return gym_end
+
+
+def run_rollouts(specs: list[EnvSpec], cfg: Config) -> list[dict[str, Any]]:
+    """The jmbrl roll-outs: every env, path and batch size."""
     results: list[dict[str, Any]] = []
     for spec in specs:
         for path in ("env", "env batch-last", "dynamics"):
@@ -760,41 +660,48 @@ def main(argv: list[str] | None = None) -> int:
                     f"({len(r['times_s'])} reps): {fmt_rate(r['steps_per_s'])} steps/s"
                 )
                 results.append(r)
+    return results
 
+
+def run_variants(
+    specs: list[EnvSpec], cfg: Config
+) -> tuple[list[dict[str, Any]], dict[str, float]]:
+    """The variants at the target batch, and the local copies' max abs difference to
+    ``rollout`` per env (both empty without ``cfg.variants``)."""
     variants: list[dict[str, Any]] = []
     unroll_check: dict[str, float] = {}
-    if cfg.variants:
-        unrolls = (1, 2, 4, 8)
-        variant_paths = [f"env unroll={u}" for u in unrolls] + [
-            "env rewards-only",
-            "env random policy",
-            "env batch-major",
-            "dynamics trailing [n,B]",
-        ]
-        for spec in specs:
-            unroll_check[spec.name] = check_local_copies(spec, unrolls)
+    if not cfg.variants:
+        return variants, unroll_check
+    unrolls = (1, 2, 4, 8)
+    variant_paths = [f"env unroll={u}" for u in unrolls] + [
+        "env rewards-only",
+        "env random policy",
+        "env batch-major",
+        "dynamics trailing [n,B]",
+    ]
+    for spec in specs:
+        unroll_check[spec.name] = check_local_copies(spec, unrolls)
+        log(
+            f"{spec.name}: local roll-out copies vs rollout, max abs diff "
+            f"{unroll_check[spec.name]:.2e}"
+        )
+        for path in variant_paths:
+            log(f"{spec.name} variant '{path}' batch {TARGET_BATCH} ...")
+            r = bench_case(spec, path, TARGET_BATCH, cfg)
             log(
-                f"{spec.name}: local roll-out copies vs rollout, max abs diff "
-                f"{unroll_check[spec.name]:.2e}"
+                f"  compile {r['compile_s']:.2f} s, median {r['median_s'] * 1e3:.2f} ms: "
+                f"{fmt_rate(r['steps_per_s'])} steps/s"
             )
-            for path in variant_paths:
-                log(f"{spec.name} variant '{path}' batch {TARGET_BATCH} ...")
-                r = bench_case(spec, path, TARGET_BATCH, cfg)
-                log(
-                    f"  compile {r['compile_s']:.2f} s, median {r['median_s'] * 1e3:.2f} ms: "
-                    f"{fmt_rate(r['steps_per_s'])} steps/s"
-                )
-                variants.append(r)
+            variants.append(r)
+    return variants, unroll_check
 
-    log("gymnasium Pendulum-v1 single env again (drift check) ...")
-    gym_end = [bench_gym_single(cfg.gym_seconds, p) for p in (False, True)]
-    for g in gym_end:
-        g["name"] += ", at end"
-    gym_results.extend(gym_end)
-    info["loadavg_end"] = _loadavg()
-    info["total_wall_s"] = round(time.perf_counter() - _T0, 1)
 
-    # -- report -------------------------------------------------------------------------------
+def print_results(
+    gym_results: list[dict[str, Any]],
+    results: list[dict[str, Any]],
+    variants: list[dict[str, Any]],
+    unroll_check: dict[str, float],
+) -> None:
     print()
     print("== gymnasium Pendulum-v1 (one Python process, one core)")
     print_table(
@@ -817,72 +724,113 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name}: local copies (unroll) vs rollout, max abs diff {diff:.2e}")
         print()
 
-    targets: dict[str, Any] = {}
+
+def _find_env(results: list[dict[str, Any]], env_name: str) -> dict[str, Any] | None:
+    """The faster of the two env layouts at the target batch (same trajectory)."""
+    found = [
+        r
+        for r in results
+        if r["env"] == env_name
+        and r["path"] in ("env", "env batch-last")
+        and r["batch"] == TARGET_BATCH
+    ]
+    return max(found, key=lambda r: r["steps_per_s"]) if found else None
+
+
+def judge_pendulum(
+    results: list[dict[str, Any]], gym_results: list[dict[str, Any]]
+) -> dict[str, Any] | None:
+    """The pendulum target (env roll-outs vs gymnasium's faster single env); prints it."""
     single = [g for g in gym_results if g["kind"] == "single"]
     gym_best = max(g["steps_per_s"] for g in single) if single else None
     gym_sampled = [g["steps_per_s"] for g in single if not g["presampled_actions"]]
-
-    def find(env_name, path="env", batch=TARGET_BATCH):
-        for r in results:
-            if r["env"] == env_name and r["path"] == path and r["batch"] == batch:
-                return r
+    pend = _find_env(results, "pendulum")
+    if pend is None or not gym_best:
+        print(f"  pendulum target: not measured (needs batch {TARGET_BATCH} and pendulum)")
         return None
+    ratio = pend["steps_per_s"] / gym_best
+    ok = ratio >= PENDULUM_TARGET_RATIO
+    print(
+        f"  pendulum {pend['path']} @ batch {TARGET_BATCH}: {fmt_rate(pend['steps_per_s'])} "
+        "steps/s / "
+        f"gymnasium single env {fmt_rate(gym_best)} steps/s = {ratio:.0f}x "
+        f"(target >= {PENDULUM_TARGET_RATIO:.0f}x): {'PASS' if ok else 'FAIL'}"
+    )
+    if gym_sampled:
+        print(
+            f"    (vs the single env with action_space.sample() per step, "
+            f"{fmt_rate(max(gym_sampled))} steps/s: "
+            f"{pend['steps_per_s'] / max(gym_sampled):.0f}x)"
+        )
+    return {
+        "path": pend["path"],
+        "jmbrl_steps_per_s": pend["steps_per_s"],
+        "gym_single_steps_per_s": gym_best,
+        "ratio": ratio,
+        "ratio_vs_action_space_sample": pend["steps_per_s"] / max(gym_sampled)
+        if gym_sampled
+        else None,
+        "target": PENDULUM_TARGET_RATIO,
+        "pass": ok,
+    }
 
-    def find_env(env_name):
-        """The faster of the two env layouts at the target batch (same trajectory)."""
-        found = [r for r in (find(env_name), find(env_name, "env batch-last")) if r]
-        return max(found, key=lambda r: r["steps_per_s"]) if found else None
 
+def judge_qube(results: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The Qube target (env roll-outs' steps/s); prints it."""
+    qube = _find_env(results, "qube")
+    if qube is None:
+        print(f"  qube target: not measured (needs batch {TARGET_BATCH} and qube)")
+        return None
+    ok = qube["steps_per_s"] >= QUBE_TARGET_STEPS_PER_S
+    print(
+        f"  qube {qube['path']} @ batch {TARGET_BATCH}: {fmt_rate(qube['steps_per_s'])} "
+        "steps/s "
+        f"(target >= {fmt_rate(QUBE_TARGET_STEPS_PER_S)}): {'PASS' if ok else 'FAIL'}"
+    )
+    return {
+        "path": qube["path"],
+        "steps_per_s": qube["steps_per_s"],
+        "target": QUBE_TARGET_STEPS_PER_S,
+        "fraction_of_target": qube["steps_per_s"] / QUBE_TARGET_STEPS_PER_S,
+        "pass": ok,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    cfg = make_config(args)
+    settings = apply_process_settings(args)
+
+    import jax
+
+    if jax.config.jax_disable_jit:
+        log("JAX_DISABLE_JIT is set; re-enabling jit for the benchmark")
+        jax.config.update("jax_disable_jit", False)
+
+    info = machine_info()
+    info.update(settings)
+    print_machine(info, cfg)
+
+    gym_results = run_gym(cfg)
+    specs = [s for s in ENV_SPECS if s.name in cfg.envs]
+    results = run_rollouts(specs, cfg)
+    variants, unroll_check = run_variants(specs, cfg)
+    gym_results.extend(run_gym_drift(cfg))
+    info["loadavg_end"] = loadavg()
+    info["total_wall_s"] = round(elapsed_s(), 1)
+
+    print_results(gym_results, results, variants, unroll_check)
     print(
         f"== targets (process on {len(info['cpus_used'])} CPU(s) {info['cpus_used']}, "
         f"malloc {info['malloc']})"
     )
-    pend = find_env("pendulum")
-    if pend is not None and gym_best:
-        ratio = pend["steps_per_s"] / gym_best
-        ok = ratio >= PENDULUM_TARGET_RATIO
-        targets["pendulum_ratio"] = {
-            "path": pend["path"],
-            "jmbrl_steps_per_s": pend["steps_per_s"],
-            "gym_single_steps_per_s": gym_best,
-            "ratio": ratio,
-            "ratio_vs_action_space_sample": pend["steps_per_s"] / max(gym_sampled)
-            if gym_sampled
-            else None,
-            "target": PENDULUM_TARGET_RATIO,
-            "pass": ok,
-        }
-        print(
-            f"  pendulum {pend['path']} @ batch {TARGET_BATCH}: {fmt_rate(pend['steps_per_s'])} "
-            "steps/s / "
-            f"gymnasium single env {fmt_rate(gym_best)} steps/s = {ratio:.0f}x "
-            f"(target >= {PENDULUM_TARGET_RATIO:.0f}x): {'PASS' if ok else 'FAIL'}"
-        )
-        if gym_sampled:
-            print(
-                f"    (vs the single env with action_space.sample() per step, "
-                f"{fmt_rate(max(gym_sampled))} steps/s: "
-                f"{pend['steps_per_s'] / max(gym_sampled):.0f}x)"
-            )
-    else:
-        print(f"  pendulum target: not measured (needs batch {TARGET_BATCH} and pendulum)")
-    qube = find_env("qube")
+    targets: dict[str, Any] = {}
+    pendulum = judge_pendulum(results, gym_results)
+    if pendulum is not None:
+        targets["pendulum_ratio"] = pendulum
+    qube = judge_qube(results)
     if qube is not None:
-        ok = qube["steps_per_s"] >= QUBE_TARGET_STEPS_PER_S
-        targets["qube_steps_per_s"] = {
-            "path": qube["path"],
-            "steps_per_s": qube["steps_per_s"],
-            "target": QUBE_TARGET_STEPS_PER_S,
-            "fraction_of_target": qube["steps_per_s"] / QUBE_TARGET_STEPS_PER_S,
-            "pass": ok,
-        }
-        print(
-            f"  qube {qube['path']} @ batch {TARGET_BATCH}: {fmt_rate(qube['steps_per_s'])} "
-            "steps/s "
-            f"(target >= {fmt_rate(QUBE_TARGET_STEPS_PER_S)}): {'PASS' if ok else 'FAIL'}"
-        )
-    else:
-        print(f"  qube target: not measured (needs batch {TARGET_BATCH} and qube)")
+        targets["qube_steps_per_s"] = qube
     print(
         f"  load average start {info['loadavg_start']}, end {info['loadavg_end']} "
         f"(other processes on the machine inflate the times); total {info['total_wall_s']} s"
@@ -899,10 +847,7 @@ def main(argv: list[str] | None = None) -> int:
             "local_copies_max_abs_diff": unroll_check,
             "targets": targets,
         }
-        from jmbrl.utils.io import atomic_write_json
-
-        atomic_write_json(args.out, payload)
-        print(f"  wrote {args.out}")
+        write_json(args.out, payload, prefix="  ")
     return 0
 
 

@@ -30,16 +30,13 @@ recorded with its error and the others still run. ``--quick`` uses N = 16 and 64
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks.bench_envs import machine_info
+from benchmarks.common import compile_and_time, loadavg, machine_info, write_json
 from jmbrl.models.train import split_variables
 from jmbrl.utils import distributed as dist
-from jmbrl.utils.io import atomic_write_json
 
 FULL = {"i2c": (1_000, 10_000, 100_000), "sngp": (100_000, 1_000_000), "rollouts": (1_000_000,)}
 QUICK = {"i2c": (16, 64), "sngp": (1_000, 4_000), "rollouts": (4_096,)}
@@ -48,16 +45,8 @@ HORIZON = 200
 
 def _compile_and_time(fn, args: tuple, reps: int) -> dict:
     """Compile ``fn`` for ``args``, warm up, time ``reps`` calls: seconds."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
-    return {"compile_s": compile_s, "run_s": statistics.median(times), "best_run_s": min(times)}
+    t = compile_and_time(fn, *args, reps=reps)
+    return {"compile_s": t.compile_s, "run_s": t.median_s, "best_run_s": t.min_s}
 
 
 def _peak_bytes() -> int | None:
@@ -205,10 +194,9 @@ def main(argv=None) -> int:
                 f"{r['steps_per_s'] / 1e9:7.3f}G steps/s",
                 flush=True,
             )
-    info["loadavg_end"] = machine_info()["loadavg_start"]
+    info["loadavg_end"] = loadavg()
     if args.out:
-        atomic_write_json(args.out, results)
-        print(f"wrote {args.out}")
+        write_json(args.out, results)
     failed = [
         r for rows in results.values() if isinstance(rows, list) for r in rows if "error" in r
     ]

@@ -24,18 +24,15 @@ import argparse
 import functools
 import json
 import os
-import platform
-import statistics
 import subprocess
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
+from benchmarks.common import compile_and_time, loadavg, short_machine_info, write_json
 from jmbrl.control import I2CConfig, Problem, make_i2c, temperature
 from jmbrl.envs import pendulum
-from jmbrl.utils.io import atomic_write_json
 
 ORIGINAL_PER_ITER_S = {10: (0.33, 0.60), 1000: (2.0, 2.0)}
 TARGET_PER_ITER_S = {10: 0.010, 1000: 0.150}
@@ -60,24 +57,15 @@ def bench_i2c(n: int, iterations: int, reps: int) -> dict:
     config = I2CConfig(temperature=temperature.Polyak(), threshold=0.0, max_iterations=iterations)
     keys = jax.random.split(jax.random.key(0), n)
     x0 = jax.vmap(lambda k: pendulum.sample_initial_state(p, k))(keys)
-    t0 = time.perf_counter()
-    compiled = jax.jit(make_i2c(problem, config)).lower(x0).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(x0))  # warm-up
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(x0))
-        times.append(time.perf_counter() - t)
-    run_s = statistics.median(times)
+    t = compile_and_time(make_i2c(problem, config), x0, reps=reps)
     return {
         "n": n,
         "iterations": iterations,
-        "compile_s": compile_s,
-        "run_s": run_s,
-        "best_run_s": min(times),
-        "per_iteration_s": run_s / iterations,
-        "total_s": compile_s + run_s,
+        "compile_s": t.compile_s,
+        "run_s": t.median_s,
+        "best_run_s": t.min_s,
+        "per_iteration_s": t.median_s / iterations,
+        "total_s": t.compile_s + t.median_s,
     }
 
 
@@ -102,25 +90,16 @@ def bench_ilqr(n: int, reps: int, warm: bool) -> dict:
         u0 = jnp.clip(u0, -2.0, 2.0)
         return ilqr(problem.dynamics, problem.cost, x, u0, action_low=-2.0, action_high=2.0)
 
-    fn = jax.jit(jax.vmap(solve))
-    t0 = time.perf_counter()
-    compiled = fn.lower(x0).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(x0))
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(x0))
-        times.append(time.perf_counter() - t)
-    iters = int(jnp.max(out.iterations))
+    t = compile_and_time(jax.vmap(solve), x0, reps=reps, keep_output=True)
+    iters = int(jnp.max(t.output.iterations))
     return {
         "n": n,
         "start": "swing-up" if warm else "zeros",
-        "compile_s": compile_s,
-        "run_s": statistics.median(times),
+        "compile_s": t.compile_s,
+        "run_s": t.median_s,
         "iterations_max": iters,
-        "per_iteration_s": statistics.median(times) / max(iters, 1),
-        "mean_cost": float(jnp.mean(out.cost)),
+        "per_iteration_s": t.median_s / max(iters, 1),
+        "mean_cost": float(jnp.mean(t.output.cost)),
     }
 
 
@@ -147,13 +126,7 @@ def main(argv=None) -> int:
         return 0
     sizes = [1, 10] if args.quick else [int(s) for s in args.sizes.split(",")]
     reps = 2 if args.quick else 5
-    info = {
-        "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "cpu": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "load_average_start": os.getloadavg(),
-    }
+    info = short_machine_info("i2c")
     print(f"bench_i2c: jax {jax.__version__}, {os.cpu_count()} cores, float32, T = 200")
     rows, ilqr_rows = [], []
     for n in sizes:
@@ -188,10 +161,9 @@ def main(argv=None) -> int:
                 f"mean cost {r['mean_cost']:.1f}",
                 flush=True,
             )
-    info["load_average_end"] = os.getloadavg()
+    info["load_average_end"] = loadavg()
     if args.out:
-        atomic_write_json(args.out, {"machine": info, "i2c": rows, "ilqr": ilqr_rows})
-        print(f"wrote {args.out}")
+        write_json(args.out, {"machine": info, "i2c": rows, "ilqr": ilqr_rows})
     return 0
 
 

@@ -23,14 +23,13 @@ import os
 import jax
 import jax.numpy as jnp
 
-from benchmarks.bench_models import _time, machine_info
+from benchmarks.common import compile_and_time, loadavg, short_machine_info, write_json
 from jmbrl.control import I2CConfig, make_i2c, temperature
 from jmbrl.envs import make, pendulum
 from jmbrl.loop import mean_dynamics
 from jmbrl.models import SNGP
 from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, as_stochastic_dynamics, encode_inputs
 from jmbrl.models.transforms import fit_whitening
-from jmbrl.utils.io import atomic_write_json
 
 HORIZON = 240
 SIZES = {"thesis 5x128/256": ((128,) * 5, 256), "default 2x64/128": ((64,) * 2, 128)}
@@ -70,13 +69,13 @@ def bench(problem, n: int, iterations: int, reps: int) -> dict:
     )
     keys = jax.random.split(jax.random.key(0), n)
     x0 = jax.vmap(lambda k: pendulum.sample_initial_state(p, k))(keys)
-    compile_s, run_s, times = _time(make_i2c(problem, config), x0, reps=reps)
+    t = compile_and_time(make_i2c(problem, config), x0, reps=reps)
     return {
         "n": n,
         "iterations": iterations,
-        "compile_s": compile_s,
-        "per_iteration_s": run_s / iterations,
-        "best_per_iteration_s": min(times) / iterations,
+        "compile_s": t.compile_s,
+        "per_iteration_s": t.median_s / iterations,
+        "best_per_iteration_s": t.min_s / iterations,
     }
 
 
@@ -104,7 +103,7 @@ def main(argv=None) -> int:
                 dataclasses.replace(true_problem, dynamics=as_stochastic_dynamics(dm)),
             )
         )
-    info = machine_info()
+    info = short_machine_info("models")
     print(f"bench_i2c_model: jax {jax.__version__}, {os.cpu_count()} cores, T = {HORIZON}")
     rows = []
     for n in sizes:
@@ -117,10 +116,9 @@ def main(argv=None) -> int:
                 f"(best {r['best_per_iteration_s'] * 1e3:.2f})",
                 flush=True,
             )
-    info["load_average_end"] = os.getloadavg()
+    info["load_average_end"] = loadavg()
     if args.out:
-        atomic_write_json(args.out, {"machine": info, "rows": rows})
-        print(f"wrote {args.out}")
+        write_json(args.out, {"machine": info, "rows": rows})
     return 0
 
 

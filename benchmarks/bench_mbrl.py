@@ -132,7 +132,7 @@ def _table(name: str, rows: list[dict]) -> None:
 
 
 def main(argv=None) -> int:
-    from benchmarks.bench_models import machine_info
+    from benchmarks.common import short_machine_info, write_json
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0,1,2,3,4", help="pendulum seeds")
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s]
     print(f"bench_mbrl: {os.cpu_count()} cores, seeds {seeds}", flush=True)
-    results = {"machine": machine_info(), "pendulum": [], "qube": [], "sac": []}
+    results = {"machine": short_machine_info("models"), "pendulum": [], "qube": [], "sac": []}
     for seed in seeds:
         results["pendulum"].append(mbrl("mbrl-pendulum", seed, []))
         _table("mbrl-pendulum", results["pendulum"][-1:])
@@ -158,10 +158,7 @@ def main(argv=None) -> int:
             results["sac"].append({"env": "Qube-100-v0", **sac("qube", 0, every)})
         _table("SAC (first evaluation meeting the bar)", results["sac"])
     if args.out:
-        from jmbrl.utils.io import atomic_write_text
-
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.out, json.dumps(results, indent=1))
+        write_json(args.out, results)
     return 0
 
 

@@ -38,45 +38,23 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import optax
 
+from benchmarks.common import compile_and_time, loadavg, short_machine_info, timed_calls, write_json
 from jmbrl.models import SNGP
 from jmbrl.models.train import make_epoch_fn, model_loss, split_variables
-from jmbrl.utils.io import atomic_write_json
 
 # PyTorch's figures on an earlier machine of this kind (a 2-core Xeon), shown beside the
 # absolute figures only for orientation; the target is judged by the A/B (--torch-python)
 EARLIER_TORCH_EPOCH_S = (0.108, 0.157)
 EARLIER_TORCH_PREDICT_S = (0.037, 0.045)
 PREDICT_POINTS = 14_000  # 10 initial states x 7 cubature points x 200 steps
-
-
-def machine_info() -> dict:
-    """When and where a benchmark ran (for its JSON)."""
-    return {
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-        "load_average": os.getloadavg(),
-    }
-
-
-def _time(fn, *args, reps: int) -> tuple[float, float, list[float]]:
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))  # warm-up
-    times = _timed_reps(compiled, args, reps)
-    return compile_s, statistics.median(times), times
 
 
 def bench_training(
@@ -91,7 +69,7 @@ def bench_training(
     opt = optax.adam(1e-3)
     opt_state = opt.init(params)
     epoch = make_epoch_fn(model_loss(model, n), opt, batch, n // batch)
-    compile_s, median, times = _time(
+    t = compile_and_time(
         epoch, params, stats, opt_state, consts, x, y, jax.random.key(2), reps=reps
     )
     return {
@@ -99,10 +77,10 @@ def bench_training(
         "samples": n,
         "batch": batch,
         "layers": layers,
-        "compile_s": compile_s,
-        "epoch_s": median,
-        "best_epoch_s": min(times),
-        "samples_per_s": n / median,
+        "compile_s": t.compile_s,
+        "epoch_s": t.median_s,
+        "best_epoch_s": t.min_s,
+        "samples_per_s": n / t.median_s,
     }
 
 
@@ -119,12 +97,12 @@ def bench_i2c_pass(reps: int, states: int = 10, points: int = 7, steps: int = 20
 
         return jax.lax.scan(step, x0, jnp.arange(steps, dtype=x0.dtype))
 
-    compile_s, median, times = _time(one_pass, variables, x0, reps=reps)
+    t = compile_and_time(one_pass, variables, x0, reps=reps)
     return {
         "case": f"{states} states x {points} points x {steps} steps",
-        "compile_s": compile_s,
-        "pass_s": median,
-        "best_pass_s": min(times),
+        "compile_s": t.compile_s,
+        "pass_s": t.median_s,
+        "best_pass_s": t.min_s,
     }
 
 
@@ -133,22 +111,13 @@ def bench_prediction(reps: int, points: int = PREDICT_POINTS) -> dict:
     model = SNGP(out_dim=2, hidden=(128,) * 5, num_features=256)
     variables = model.init(jax.random.key(0), jnp.zeros((1, 4)))
     z = jax.random.normal(jax.random.key(1), (points, 4))
-    compile_s, median, times = _time(model.apply, variables, z, reps=reps)
+    t = compile_and_time(model.apply, variables, z, reps=reps)
     return {
         "case": f"{points} points, 5x128, 256 features",
-        "compile_s": compile_s,
-        "predict_s": median,
-        "best_predict_s": min(times),
+        "compile_s": t.compile_s,
+        "predict_s": t.median_s,
+        "best_predict_s": t.min_s,
     }
-
-
-def _timed_reps(compiled, args: tuple, reps: int) -> list[float]:
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
-    return times
 
 
 def ab_against_torch(torch_python: str, rounds: int, reps: int) -> dict:
@@ -183,8 +152,8 @@ def ab_against_torch(torch_python: str, rounds: int, reps: int) -> dict:
     torch_info = {}
     for r in range(rounds):
         for row in jm.values():
-            row["predict_times"] += _timed_reps(*row["predict"], reps)
-            row["epoch_times"] += _timed_reps(*row["epoch"], max(3, reps // 3))
+            row["predict_times"] += timed_calls(*row["predict"], reps)
+            row["epoch_times"] += timed_calls(*row["epoch"], max(3, reps // 3))
         cmd = [torch_python, str(script), "--reps", str(reps), "--layers", "5", "--threads", "2"]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         torch_info = json.loads(out.strip().splitlines()[-1])
@@ -224,7 +193,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=6, help="A/B rounds with --torch-python")
     args = parser.parse_args(argv)
     reps = 3 if args.quick else 10
-    info = machine_info()
+    info = short_machine_info("models")
     print(f"bench_models: jax {jax.__version__}, {os.cpu_count()} cores, float32")
     rows = [
         bench_training("pendulum dynamics 5x128", 4, 2, 5, reps),
@@ -267,10 +236,9 @@ def main(argv=None) -> int:
             ok = "PASS" if thesis[f"{what}_speedup"] > 1.0 else "FAIL"
             print(f"  target: jmbrl's thesis-size {what} faster than PyTorch's: {ok}")
         results["against_torch"] = ab
-    info["load_average_end"] = os.getloadavg()
+    info["load_average_end"] = loadavg()
     if args.out:
-        atomic_write_json(args.out, results)
-        print(f"wrote {args.out}")
+        write_json(args.out, results)
     return 0
 
 

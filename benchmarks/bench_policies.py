@@ -136,15 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=6, help="DAgger rounds")
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
-    from benchmarks.bench_envs import machine_info
+    from benchmarks.common import machine_info, write_json
 
     info = machine_info()
     sac = bench_sac(args.sac_steps)
     dag = bench_dagger(args.rounds)
     if args.out:
-        from jmbrl.utils.io import atomic_write_json
-
-        atomic_write_json(args.out, {"machine": info, "sac_qube": sac, "dagger": dag})
+        write_json(args.out, {"machine": info, "sac_qube": sac, "dagger": dag})
     return 0
 
 

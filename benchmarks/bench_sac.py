@@ -192,9 +192,9 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     if args.out:
-        from jmbrl.utils.io import atomic_write_json
+        from benchmarks.common import write_json
 
-        atomic_write_json(args.out, {"threshold": THRESHOLD, "results": results})
+        write_json(args.out, {"threshold": THRESHOLD, "results": results})
     return 0
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy import stats
 
 from jmbrl.agents.sac import SACConfig, action_distribution, init_params, make_networks, make_policy
@@ -30,6 +31,7 @@ def _loc_std(config, params, obs):
     return loc, np.logaddexp(0.0, raw) + 0.001  # brax: softplus + min_std
 
 
+@pytest.mark.slow  # distrax's import takes seconds
 def test_log_prob_and_kl_are_the_closed_forms():
     config, params, spec = _setup()
     obs_a, obs_b = jnp.array([0.3, -1.0, 2.0]), jnp.array([-0.5, 0.2, 0.1])
@@ -49,6 +51,7 @@ def test_log_prob_and_kl_are_the_closed_forms():
     np.testing.assert_allclose(dist_a.kl_divergence(dist_b), kl, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_samples_match_the_stochastic_policy_by_monte_carlo():
     config, params, spec = _setup()
     obs = jnp.array([0.3, -1.0, 2.0])

@@ -359,6 +359,7 @@ def test_a_bad_initial_state_is_flagged_alone(bad):
 
 
 @pytest.mark.x64
+@pytest.mark.slow  # eager I2C iterations take seconds
 def test_one_update_of_the_stepped_solver_is_kalman_and_rts():
     """Reference: the NumPy Kalman filter + RTS smoother. ``init`` on an open-loop controller
     with a constant temperature leaves it as the one the first ``update`` runs, so the
@@ -388,6 +389,7 @@ def test_one_update_of_the_stepped_solver_is_kalman_and_rts():
 
 
 @pytest.mark.x64  # eager steps against the compiled while_loop: round-off, not the check
+@pytest.mark.slow  # eager I2C iterations take seconds
 def test_stepping_by_hand_is_solve():
     """Reference: ``solve`` (its while_loop) against ``init``, three ``update`` s and
     ``result`` - the same arrays; an update past ``max_iterations`` still runs and leaves the
