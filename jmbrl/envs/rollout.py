@@ -107,7 +107,7 @@ def rollout(
     if state is None:
         state = env.reset(key_reset)
     else:
-        check_array(state.pipeline_state, "state.pipeline_state", who="rollout", rank=1)
+        check_array(state.pipeline_state, "state.pipeline_state", who="rollout", rank={1, 2})
 
     def _step(carry: State, t):
         # The step's key is derived inside the loop, so XLA drops it entirely for policies
