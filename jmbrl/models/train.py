@@ -26,6 +26,7 @@ Usage::
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -310,6 +311,7 @@ def train_loop(
     log: Callable[[str], None] | None = print,
     name: str = "epoch",
     hint: str = "lower the learning rate or whiten the data",
+    shardings: tuple[jax.sharding.Sharding, jax.sharding.Sharding] | None = None,
 ) -> FitResult:
     """Train ``variables`` on ``loss_fn`` (module docstring): the loop of every fit.
 
@@ -324,6 +326,10 @@ def train_loop(
             ``lr_schedule`` (else constant) are used (:class:`TrainConfig`).
         key: PRNG key of the epochs' shuffles.
         log, name, hint: progress lines and the divergence message (:func:`run_epochs`).
+        shardings: data parallel (:func:`jmbrl.utils.distributed.fit_sharded`):
+            ``(minibatch, replicated)``, each minibatch stack constrained to the first and
+            the state, losses and optimiser kept on the second (the compiler reduces the
+            gradients); ``None``: one device.
 
     Returns:
         :class:`FitResult` (``eval_loss`` repeats ``train_loss`` when ``n_eval = 0``).
@@ -338,12 +344,14 @@ def train_loop(
         getattr(config, "lr_schedule", "constant"),
         config.max_epochs * num_batches,
     )
-    state = {"params": params, "stats": stats, "opt": optimizer.init(params)}
-    epoch_fn = jax.jit(make_epoch_fn(loss_fn, optimizer, batch_size, num_batches))
+    minibatch, replicated = (None, None) if shardings is None else shardings
+    jit = functools.partial(jax.jit, out_shardings=replicated)
+    state = {"params": params, "stats": stats, "opt": jit(optimizer.init)(params)}
+    epoch_fn = jit(make_epoch_fn(loss_fn, optimizer, batch_size, num_batches, minibatch))
 
-    @jax.jit
-    def eval_fn(params, stats, consts):
-        return loss_fn({"params": params, **stats, **consts}, *eval_data, train=False)
+    @jit
+    def eval_fn(params, stats, consts, *arrays):  # arrays as arguments, not baked-in constants
+        return loss_fn({"params": params, **stats, **consts}, *arrays, train=False)
 
     def epoch_step(key):
         state["params"], state["stats"], state["opt"], loss = epoch_fn(
@@ -352,7 +360,7 @@ def train_loop(
         return loss
 
     def eval_step():
-        return eval_fn(state["params"], state["stats"], consts)
+        return eval_fn(state["params"], state["stats"], consts, *eval_data)
 
     train_hist, eval_hist, epochs, seconds = run_epochs(
         epoch_step,

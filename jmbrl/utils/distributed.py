@@ -30,7 +30,6 @@ helpers reduce to ``device_put``.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -296,13 +295,7 @@ def fit_sharded(
     Returns:
         :class:`jmbrl.models.train.FitResult`; its variables are replicated global arrays.
     """
-    from jmbrl.models.train import (
-        FitResult,
-        TrainConfig,
-        check_target_width,
-        make_optimizer,
-        run_epochs,
-    )
+    from jmbrl.models.train import TrainConfig, check_target_width, model_loss, train_loop
 
     config = TrainConfig() if config is None else config
     config.validate()
@@ -327,8 +320,7 @@ def fit_sharded(
     for count in (n_train, n_eval):
         if count:
             _check_divisible(count, mesh, axis)
-    batch_size = max(1, min(config.batch_size, n_train))
-    num_batches = n_train // batch_size
+    batch_size = max(1, min(config.batch_size, n_train))  # train_loop's
 
     @jax.jit
     def split(key, x, y):  # fit's split (one permutation of all rows), where the data are
@@ -338,44 +330,18 @@ def fit_sharded(
 
     x_eval, y_eval, x_train, y_train = split(key_split, x, y)
     variables = jax.jit(model.init, out_shardings=rep)(key_init, x_train[:1])
-    from jmbrl.models.train import split_variables
-
-    params, stats, consts = split_variables(variables)
-    optimizer = make_optimizer(
-        config.learning_rate, config.grad_clip, config.lr_schedule, config.max_epochs * num_batches
-    )
-    state = {
-        "params": params,
-        "stats": stats,
-        "opt": jax.jit(optimizer.init, out_shardings=rep)(params),
-    }
-    epoch_fn = make_sharded_epoch_fn(model, optimizer, n_train, batch_size, num_batches, mesh, axis)
-
-    @functools.partial(jax.jit, out_shardings=rep)
-    def eval_fn(params, stats, consts, x_eval, y_eval):
-        variables = {"params": params, **stats, **consts}
-        return model.apply(variables, x_eval, y_eval, n_train, method="loss", train=False)
-
-    def epoch_step(k):
-        state["params"], state["stats"], state["opt"], loss = epoch_fn(
-            state["params"], state["stats"], state["opt"], consts, x_train, y_train, k
-        )
-        return loss
-
-    def eval_step():
-        return eval_fn(state["params"], state["stats"], consts, x_eval, y_eval)
-
-    train_hist, eval_hist, epochs, seconds = run_epochs(
-        epoch_step,
-        eval_step if n_eval else None,
-        config.max_epochs,
-        config.stop_loss,
+    # fit's own loop; only the minibatches carry a sharding, the state stays replicated
+    _check_divisible(batch_size, mesh, axis)
+    return train_loop(
+        model_loss(model, n_train),
+        variables,
+        (x_train, y_train),
+        (x_eval, y_eval),
+        config,
         key_epochs,
-        config.log_every,
         log,
+        shardings=(NamedSharding(mesh, P(None, axis)), rep),
     )
-    variables = {"params": state["params"], **state["stats"], **consts}
-    return FitResult(variables, train_hist, eval_hist, epochs, seconds)
 
 
 def _as_global(a, sharding: NamedSharding, dtype) -> jax.Array:
