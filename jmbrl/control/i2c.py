@@ -46,7 +46,7 @@ per-iteration metrics come back as ``[max_iterations, N]`` arrays, NaN after a s
 iteration.
 
 Batching: the inputs and results carry the ``N`` initial states on their leading axis; inside,
-every array keeps the ``N`` axis *last* (the batch-last kernels of :mod:`jmbrl.inference`, see
+every array keeps the ``N`` axis *last* (:mod:`jmbrl.inference.batch_last`, see
 ``_make_batched_passes``: tiny per-state matrices vectorise over the states on CPU). The
 states are independent, so ``N`` may be sharded across devices with ``jax.sharding`` (the
 loop's only cross-state operation is ``any(active)``).
@@ -74,18 +74,7 @@ from jmbrl.inference import (
     nudge_quadratic,
     unit_nodes,
 )
-from jmbrl.inference.gaussian import linear_conditional_bl
-from jmbrl.inference.linalg import (
-    cholesky_bl,
-    eye_bl,
-    matmul_bl,
-    matvec_bl,
-    psd_solve_bl,
-    symmetrize_bl,
-    transpose_bl,
-)
-from jmbrl.inference.nudge import nudge_bl
-from jmbrl.inference.propagate import map_bl, map_points_bl, propagate_bl, sigma_points_bl
+from jmbrl.inference import batch_last as bl
 from jmbrl.utils.checks import check_array
 
 __all__ = [
@@ -363,20 +352,20 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
 
     def joint_of(ctrl_t, s: Gaussian) -> Gaussian:
         K, k, U = ctrl_t.K, ctrl_t.k, ctrl_t.cov
-        mu_u = matvec_bl(K, s.mean) + k
-        s_su = matmul_bl(s.cov, transpose_bl(K))
-        s_uu = symmetrize_bl(matmul_bl(K, s_su) + U)
+        mu_u = bl.matvec(K, s.mean) + k
+        s_su = bl.matmul(s.cov, bl.transpose(K))
+        s_uu = bl.symmetrize(bl.matmul(K, s_su) + U)
         mean = jnp.concatenate([s.mean, mu_u])
         cov = jnp.concatenate(
             [
                 jnp.concatenate([s.cov, s_su], axis=1),
-                jnp.concatenate([transpose_bl(s_su), s_uu], axis=1),
+                jnp.concatenate([bl.transpose(s_su), s_uu], axis=1),
             ]
         )
         return Gaussian(mean, cov)
 
     def predicted(out: Gaussian) -> Gaussian:
-        eye = eye_bl(n, out.mean.ndim - 1, out.mean.dtype)
+        eye = bl.eye(n, out.mean.ndim - 1, out.mean.dtype)
         return Gaussian(out.mean, out.cov + config.dynamics_jitter * eye)
 
     def forward(ctrl: TVLGC, s0: Gaussian, alpha, low, high) -> _Filtered:
@@ -396,9 +385,9 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
                 res = exact(flat, alpha.reshape(-1), W, target)
                 res = jax.tree.map(lambda a: a.reshape(a.shape[:-1] + alpha.shape), res)
             else:
-                res = nudge_bl(nudged_cost, z, alpha, config.cost_rule)
+                res = bl.nudge(nudged_cost, z, alpha, config.cost_rule)
             zf = res.posterior
-            pr = propagate_bl(dyn_z, zf, config.dynamics_rule)
+            pr = bl.propagate(dyn_z, zf, config.dynamics_rule)
             pred = predicted(pr.output)
             ok = res.ok & pr.ok
             return pred, _Filtered(z, zf, pred, pr.cross_cov, res.ess, ok)
@@ -412,10 +401,10 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
 
         def step(s_post, inp):
             zf, pred, cross = inp
-            gain = transpose_bl(psd_solve_bl(pred.cov, transpose_bl(cross)))  # C S'^-1
-            mean = zf.mean + matvec_bl(gain, s_post.mean - pred.mean)
-            dcov = matmul_bl(matmul_bl(gain, s_post.cov - pred.cov), transpose_bl(gain))
-            cov = symmetrize_bl(zf.cov + dcov)
+            gain = bl.transpose(bl.psd_solve(pred.cov, bl.transpose(cross)))  # C S'^-1
+            mean = zf.mean + bl.matvec(gain, s_post.mean - pred.mean)
+            dcov = bl.matmul(bl.matmul(gain, s_post.cov - pred.cov), bl.transpose(gain))
+            cov = bl.symmetrize(zf.cov + dcov)
             return Gaussian(mean[:n], cov[:n, :n]), Gaussian(mean, cov)
 
         _, post = jax.lax.scan(step, last, (filt.nudged, filt.predicted, filt.cross), reverse=True)
@@ -425,7 +414,7 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
         """Closed- and open-loop controllers from the joint posteriors ``[T, n+m, *B]``."""
         # matrix axes first for the batch-last kernels: [n+m, T, *B], [n+m, n+m, T, *B]
         z = Gaussian(jnp.moveaxis(post.mean, 0, 1), jnp.moveaxis(post.cov, 0, 2))
-        lin = linear_conditional_bl(z, tuple(range(n)))
+        lin = bl.linear_conditional(z, tuple(range(n)))
         mu_s, mu_u = z.mean[:n], z.mean[n:]
         unit = (1,) * (mu_u.ndim - 1)
         low_b = jnp.broadcast_to(low.reshape(-1, *unit), mu_u.shape)
@@ -433,7 +422,7 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
         mu_u = jnp.clip(mu_u, low_b, high_b)
         marginal = z.cov[n:, n:]
         cov = marginal if config.action_cov == "marginal" else lin.cov
-        closed = TVLGC(lin.gain, mu_u - matvec_bl(lin.gain, mu_s), cov, low_b, high_b)
+        closed = TVLGC(lin.gain, mu_u - bl.matvec(lin.gain, mu_s), cov, low_b, high_b)
         opened = TVLGC(jnp.zeros_like(lin.gain), mu_u, marginal, low_b, high_b)
         time_first = (2, 1, 2, 1, 1)  # the T axis of each field, back to the front
         return tuple(
@@ -448,18 +437,18 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
         def step(s, ctrl_t):
             z = joint_of(ctrl_t, s)
             # one factorisation (and one set of nodes when the rules agree) for both uses
-            chol = cholesky_bl(z.cov)
-            sp = sigma_points_bl(z, config.temperature_rule, chol=chol)
+            chol = bl.cholesky(z.cov)
+            sp = bl.sigma_points(z, config.temperature_rule, chol=chol)
             if isinstance(config.dynamics_rule, Linearization):
                 dyn_points = None
             elif config.dynamics_rule == config.temperature_rule:
                 dyn_points = sp
             else:
-                dyn_points = sigma_points_bl(z, config.dynamics_rule, chol=chol)
-            pr = propagate_bl(dyn_z, z, config.dynamics_rule, points=dyn_points)
+                dyn_points = bl.sigma_points(z, config.dynamics_rule, chol=chol)
+            pr = bl.propagate(dyn_z, z, config.dynamics_rule, points=dyn_points)
             pred = predicted(pr.output)
-            node_costs = map_points_bl(cost_z, sp.points)
-            return pred, (z, map_bl(cost_z, z.mean), node_costs, pr.ok & sp.ok)
+            node_costs = bl.map_points(cost_z, sp.points)
+            return pred, (z, bl.map_batch(cost_z, z.mean), node_costs, pr.ok & sp.ok)
 
         _, (joints, mean_costs, node_costs, ok) = jax.lax.scan(step, s0, ctrl)
         weights = np.asarray(unit_nodes(config.temperature_rule, d).mean_weights, s0.mean.dtype)
@@ -581,7 +570,7 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         return problem.cost(z[:n], z[n:])
 
     def cost_of_means(mean):  # [T, n+m, N] -> [T, N]
-        return jax.vmap(lambda z: map_bl(cost_z, z))(mean)
+        return jax.vmap(lambda z: bl.map_batch(cost_z, z))(mean)
 
     def init(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CState:
         # shapes and dtype by chex (static, so also under jit). Not finiteness: a non-finite
@@ -662,7 +651,7 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         )
         below = jnp.where(small, state.below + 1, 0)
         stop = below >= config.window
-        mean_action = matvec_bl(
+        mean_action = bl.matvec(
             jnp.moveaxis(closed.K, 0, 2), jnp.moveaxis(joints.mean[:, :n], 0, 1)
         ) + jnp.moveaxis(closed.k, 0, 1)  # [m, T, N]
         row = I2CMetrics(

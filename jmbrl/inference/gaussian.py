@@ -36,18 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_solve, solve_triangular
 
-from jmbrl.inference.linalg import (
-    DEFAULT_JITTER,
-    cho_solve_bl,
-    cholesky,
-    cholesky_bl,
-    diagonal,
-    matmul_bl,
-    matvec_bl,
-    symmetrize,
-    symmetrize_bl,
-    transpose_bl,
-)
+from jmbrl.inference.linalg import DEFAULT_JITTER, cholesky, diagonal, symmetrize
 
 __all__ = [
     "Gaussian",
@@ -137,6 +126,16 @@ def _indices(idx: Sequence[int], n: int) -> np.ndarray:
     return out
 
 
+def split_indices(idx_given: Sequence[int], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(given, rest)``: the validated indices ``idx_given`` and the other components of an
+    ``n``-vector in increasing order (shared with :mod:`jmbrl.inference.batch_last`)."""
+    gi = _indices(idx_given, n)
+    ai = np.setdiff1d(np.arange(n), gi)
+    if ai.size == 0:
+        raise ValueError("conditioning on every component leaves nothing to condition")
+    return gi, ai
+
+
 def marginal(g: Gaussian, idx: Sequence[int]) -> Gaussian:
     """The marginal of the components ``idx`` (in that order).
 
@@ -170,11 +169,7 @@ def linear_conditional(
         ``LinearGaussian(gain [n - k, k], offset [n - k], cov [n - k, n - k])``; NaN under
         tracing if ``Sigma_gg`` is not positive definite (``ValueError`` eagerly).
     """
-    n = check_gaussian(joint_g, "linear_conditional")
-    gi = _indices(idx_given, n)
-    ai = np.setdiff1d(np.arange(n), gi)
-    if ai.size == 0:
-        raise ValueError("conditioning on every component leaves nothing to condition")
+    gi, ai = split_indices(idx_given, check_gaussian(joint_g, "linear_conditional"))
     mu, cov = joint_g
     chol = cholesky(cov[np.ix_(gi, gi)], jitter)
     cov_ag = cov[np.ix_(ai, gi)]
@@ -182,28 +177,6 @@ def linear_conditional(
     gain = jnp.where(chol.ok, gain, jnp.nan)
     offset = mu[ai] - gain @ mu[gi]
     cond_cov = symmetrize(cov[np.ix_(ai, ai)] - gain @ cov_ag.T)
-    return LinearGaussian(gain, offset, cond_cov)
-
-
-def linear_conditional_bl(
-    joint_g: Gaussian, idx_given: Sequence[int], jitter: tuple[float, ...] = DEFAULT_JITTER
-) -> LinearGaussian:
-    """:func:`linear_conditional` for a batch with the batch axes last (``mean [n, *B]``,
-    ``cov [n, n, *B]``; see :mod:`jmbrl.inference.linalg`): ``gain [n - k, k, *B]``,
-    ``offset [n - k, *B]``, ``cov [n - k, n - k, *B]``; NaN where ``Sigma_gg`` is not positive
-    definite (never raises)."""
-    n = joint_g.mean.shape[0]
-    gi = _indices(idx_given, n)
-    ai = np.setdiff1d(np.arange(n), gi)
-    if ai.size == 0:
-        raise ValueError("conditioning on every component leaves nothing to condition")
-    mu, cov = joint_g
-    chol = cholesky_bl(cov[np.ix_(gi, gi)], jitter)
-    cov_ag = cov[np.ix_(ai, gi)]
-    gain = transpose_bl(cho_solve_bl(chol.factor, transpose_bl(cov_ag)))  # Sigma_ag Sigma_gg^-1
-    gain = jnp.where(chol.ok, gain, jnp.nan)
-    offset = mu[ai] - matvec_bl(gain, mu[gi])
-    cond_cov = symmetrize_bl(cov[np.ix_(ai, ai)] - matmul_bl(gain, transpose_bl(cov_ag)))
     return LinearGaussian(gain, offset, cond_cov)
 
 

@@ -84,23 +84,34 @@ def is_concrete(x) -> bool:
     return jax.core.is_concrete(x)
 
 
-def _ladder(cov: jax.Array, levels: tuple[float, ...]) -> jax.Array:
-    """Absolute jitters ``[len(levels) + 1]``: the scaled ladder, then the Gershgorin rung."""
+def jitter_ladder(cov: jax.Array, levels: tuple[float, ...]) -> jax.Array:
+    """Absolute jitters ``[len(levels) + 1, *B]`` for ``cov [n, n, *B]`` (``*B`` may be
+    empty): the scaled ladder, then the Gershgorin rung. Shared by :func:`cholesky` and
+    :func:`jmbrl.inference.batch_last.cholesky`."""
     # NumPy constants instead of jnp.eye/jnp.diagonal/concatenate: with jit disabled every jnp
     # op is compiled on its own, so fewer ops make the eager (fast-mode) path much cheaper.
-    n = cov.shape[-1]
+    n = cov.shape[0]
+    unit = (1,) * (cov.ndim - 2)
     eps = float(jnp.finfo(cov.dtype).eps)
     rel = [0.0 if r == 0 else max(r, 10 * eps) for r in levels]
     rel_all = np.array([*rel, rel[-1] if rel[-1] > 0 else 10 * eps], dtype=cov.dtype)
     last = np.zeros(len(rel) + 1, dtype=cov.dtype)
     last[-1] = 1.0
-    diag = diagonal(cov)
+    diag = jnp.sum(cov * np.eye(n, dtype=cov.dtype).reshape((n, n) + unit), axis=1)  # [n, *B]
     abs_diag = jnp.abs(diag)
-    scale = jnp.sum(abs_diag) / n
+    scale = jnp.sum(abs_diag, axis=0) / n
     scale = jnp.where(scale > 0, scale, 1.0)
     # Gershgorin: cov + s I is strictly diagonally dominant for s > max_i(off_i - cov_ii)
-    gershgorin = jnp.maximum(jnp.max(jnp.sum(jnp.abs(cov), axis=-1) - abs_diag - diag), 0.0)
-    return rel_all * scale + last * gershgorin
+    off = jnp.sum(jnp.abs(cov), axis=1) - abs_diag - diag
+    gershgorin = jnp.maximum(jnp.max(off, axis=0), 0.0)
+    return rel_all.reshape((-1, *unit)) * scale + last.reshape((-1, *unit)) * gershgorin
+
+
+def tangent_mask(n: int, dtype, ndim_batch: int = 0) -> np.ndarray:
+    """``Phi``'s mask of the Cholesky JVP (lower triangle, half the diagonal), ``[n, n]`` with
+    ``ndim_batch`` trailing unit axes. Shared with :mod:`jmbrl.inference.batch_last`."""
+    mask = (np.tril(np.ones((n, n)), -1) + 0.5 * np.eye(n)).astype(dtype)
+    return mask.reshape((n, n) + (1,) * ndim_batch)
 
 
 def _attempt(cov: jax.Array, jitter: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -128,8 +139,9 @@ def _ladder_body(carry):
 
 
 @jax.custom_jvp
-def _jittered_cholesky(cov: jax.Array, ladder: jax.Array):
-    """``(factor, level index, jitter)`` for the first rung of ``ladder`` that factorises."""
+def jittered_cholesky(cov: jax.Array, ladder: jax.Array):
+    """``(factor, level index, jitter)`` for the first rung of ``ladder`` that factorises
+    (``cov [n, n]``, ``ladder`` from :func:`jitter_ladder`; differentiable in ``cov``)."""
     jitter0 = ladder[0]
     factor0, found0 = _attempt(cov, jitter0)
     init = (jnp.zeros((), jnp.int32), factor0, found0, jitter0, cov, ladder)
@@ -137,16 +149,15 @@ def _jittered_cholesky(cov: jax.Array, ladder: jax.Array):
     return factor, i, jitter
 
 
-@_jittered_cholesky.defjvp
+@jittered_cholesky.defjvp
 def _jittered_cholesky_jvp(primals, tangents):
     cov, ladder = primals
     dcov, _ = tangents  # the jitter is a constant: no tangent through the ladder
-    factor, i, jitter = _jittered_cholesky(cov, ladder)
+    factor, i, jitter = jittered_cholesky(cov, ladder)
     # dL = L Phi(L^-1 dA L^-T), the rule jax uses for jnp.linalg.cholesky.
     y = solve_triangular(factor, dcov, lower=True)
     x = solve_triangular(factor, y.T, lower=True).T
-    n = cov.shape[-1]
-    phi = x * (np.tril(np.ones((n, n)), -1) + 0.5 * np.eye(n)).astype(x.dtype)
+    phi = x * tangent_mask(cov.shape[-1], x.dtype)
     di = np.zeros(np.shape(i), dtype=jax.dtypes.float0)
     return (factor, i, jitter), (factor @ phi, di, jnp.zeros_like(jitter))
 
@@ -188,8 +199,8 @@ def cholesky(cov: jax.Array, jitter: tuple[float, ...] = DEFAULT_JITTER) -> Chol
     if len(jitter) == 0:
         raise ValueError("jitter needs at least one level (use (0.0,) for no jitter)")
     cov = symmetrize(cov)
-    ladder = jax.lax.stop_gradient(_ladder(cov, tuple(jitter)))
-    factor, i, used = _jittered_cholesky(cov, ladder)
+    ladder = jax.lax.stop_gradient(jitter_ladder(cov, tuple(jitter)))
+    factor, i, used = jittered_cholesky(cov, ladder)
     ok = i < len(jitter)  # a rung of the ladder worked (the fallback rung is not success)
     if is_concrete(ok) and not bool(ok):
         _raise_not_pd(cov, ladder[-2])
@@ -211,202 +222,4 @@ def psd_solve(a: jax.Array, b: jax.Array, jitter: tuple[float, ...] = DEFAULT_JI
     """
     res = cholesky(a, jitter)
     x = cho_solve((res.factor, True), b)
-    return jnp.where(res.ok, x, jnp.nan)
-
-
-# ---------------------------------------------------------------------------------------------
-# Batch-last kernels (``*_bl``): for callers that hold thousands of tiny matrices at once.
-#
-# Everything above is unbatched and meant to be ``vmap``-ed, which puts the batch axis first:
-# ``[N, n, n]``. For I2C's 2x2/3x3 covariances that layout is slow on CPU: batched LAPACK
-# calls and fusions over tiny minor axes were most of the N = 1000 filter's time in a
-# profile. Here the batch axes are *last* (``[n, n, *B]``, ``[n, *B]``), so each entry of a
-# small matrix is a contiguous ``[*B]`` vector and the closed-form (unrolled) factorisation
-# and solves below are plain vectorised elementwise code. Not exported: helpers for the
-# batched passes (``jmbrl.control.i2c``); they never raise (a failed factorisation is
-# flagged, as under tracing above), whether or not jit is enabled.
-# ---------------------------------------------------------------------------------------------
-
-#: Largest ``n`` factorised in closed form; larger matrices go through LAPACK (vmapped).
-MAX_UNROLLED = 6
-
-
-def transpose_bl(a: jax.Array) -> jax.Array:
-    """Swap the two leading (matrix) axes of ``a [i, j, *B]``."""
-    return jnp.swapaxes(a, 0, 1)
-
-
-def symmetrize_bl(a: jax.Array) -> jax.Array:
-    """``(a + a^T) / 2`` over the two leading axes of ``a [n, n, *B]``."""
-    return 0.5 * (a + transpose_bl(a))
-
-
-def matmul_bl(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a [i, j, *B] @ b [j, k, *B] -> [i, k, *B]`` (the same batch axes ``*B`` on both).
-
-    A broadcast product summed over ``j`` rather than ``dot_general``: XLA's CPU dot wants the
-    batch axes leading and would transpose; this stays one vectorised fusion."""
-    return jnp.sum(a[:, :, None] * b[None], axis=1)
-
-
-def matvec_bl(a: jax.Array, x: jax.Array) -> jax.Array:
-    """``a [i, j, *B] @ x [j, *B] -> [i, *B]``."""
-    return jnp.sum(a * x[None], axis=1)
-
-
-def eye_bl(n: int, ndim_batch: int, dtype) -> np.ndarray:
-    """The identity ``[n, n, 1, ...]`` (``ndim_batch`` unit axes) to broadcast against ``*B``."""
-    return np.eye(n, dtype=dtype).reshape((n, n) + (1,) * ndim_batch)
-
-
-def _stack_bl(rows) -> jax.Array:
-    """``[[a_ij [*B]]] -> [n, k, *B]`` from nested lists of equally shaped arrays."""
-    return jnp.stack([jnp.stack(r) for r in rows])
-
-
-def _ladder_bl(cov: jax.Array, levels: tuple[float, ...]) -> jax.Array:
-    """:func:`_ladder` for ``cov [n, n, *B]``: the absolute jitters ``[len(levels) + 1, *B]``."""
-    n = cov.shape[0]
-    eps = float(jnp.finfo(cov.dtype).eps)
-    rel = [0.0 if r == 0 else max(r, 10 * eps) for r in levels]
-    rel_all = np.array([*rel, rel[-1] if rel[-1] > 0 else 10 * eps], dtype=cov.dtype)
-    last = np.zeros(len(rel) + 1, dtype=cov.dtype)
-    last[-1] = 1.0
-    shape = (-1,) + (1,) * (cov.ndim - 2)
-    diag = jnp.stack([cov[i, i] for i in range(n)])
-    abs_diag = jnp.abs(diag)
-    scale = jnp.sum(abs_diag, axis=0) / n
-    scale = jnp.where(scale > 0, scale, 1.0)
-    off = jnp.sum(jnp.abs(cov), axis=1) - abs_diag - diag
-    gershgorin = jnp.maximum(jnp.max(off, axis=0), 0.0)
-    return rel_all.reshape(shape) * scale + last.reshape(shape) * gershgorin
-
-
-def _attempt_bl(cov: jax.Array, jitter: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Closed-form factor of ``cov [n, n, *B] + jitter I`` (column by column, as LAPACK's
-    ``potf2``); NaN where a pivot is not positive, so ``found [*B]`` is False there."""
-    n = cov.shape[0]
-    zero = jnp.zeros_like(jitter)
-    L = [[zero] * n for _ in range(n)]
-    for j in range(n):
-        s = cov[j, j] + jitter - sum((L[j][k] ** 2 for k in range(j)), zero)
-        d = jnp.sqrt(jnp.where(s > 0, s, jnp.nan))
-        L[j][j] = d
-        for i in range(j + 1, n):
-            L[i][j] = (cov[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), zero)) / d
-    factor = _stack_bl(L)
-    return factor, jnp.all(jnp.isfinite(factor), axis=(0, 1))
-
-
-def _ladder_bl_cond(carry):
-    i, _, found, _, _, _, ladder = carry
-    return jnp.logical_and(jnp.any(jnp.logical_not(found)), i < ladder.shape[0] - 1)
-
-
-def _ladder_bl_body(carry):
-    # every element that has not found a rung yet moves to the next one (what vmap of the
-    # unbatched ladder does); the others keep their factor
-    i, factor, found, level, jitter, cov, ladder = carry
-    j = jax.lax.dynamic_index_in_dim(ladder, i + 1, keepdims=False)
-    f, ok = _attempt_bl(cov, j)
-    move = jnp.logical_not(found)
-    factor = jnp.where(move, f, factor)
-    level = jnp.where(move, i + 1, level)
-    jitter = jnp.where(move, j, jitter)
-    return i + 1, factor, jnp.logical_or(found, ok), level, jitter, cov, ladder
-
-
-@jax.custom_jvp
-def _jittered_cholesky_bl(cov: jax.Array, ladder: jax.Array):
-    """``(factor [n, n, *B], level [*B], jitter [*B])``, the first rung that factorises."""
-    factor, found = _attempt_bl(cov, ladder[0])
-    level = jnp.zeros(found.shape, jnp.int32)
-    init = (jnp.zeros((), jnp.int32), factor, found, level, ladder[0], cov, ladder)
-    _, factor, _, level, jitter, _, _ = jax.lax.while_loop(_ladder_bl_cond, _ladder_bl_body, init)
-    return factor, level, jitter
-
-
-@_jittered_cholesky_bl.defjvp
-def _jittered_cholesky_bl_jvp(primals, tangents):
-    cov, ladder = primals
-    dcov, _ = tangents  # the jitter is a constant, as in the unbatched rule
-    factor, level, jitter = _jittered_cholesky_bl(cov, ladder)
-    n = cov.shape[0]
-    x = transpose_bl(solve_lower_bl(factor, transpose_bl(solve_lower_bl(factor, dcov))))
-    mask = (np.tril(np.ones((n, n)), -1) + 0.5 * np.eye(n)).astype(x.dtype)
-    phi = x * mask.reshape((n, n) + (1,) * (cov.ndim - 2))
-    dlevel = np.zeros(level.shape, dtype=jax.dtypes.float0)
-    return (factor, level, jitter), (matmul_bl(factor, phi), dlevel, jnp.zeros_like(jitter))
-
-
-def cholesky_bl(cov: jax.Array, jitter: tuple[float, ...] = DEFAULT_JITTER) -> CholeskyResult:
-    """:func:`cholesky` of every matrix of ``cov [n, n, *B]`` (batch axes last).
-
-    The same symmetrisation, jitter ladder, fallback rung and ``ok`` flag, per matrix; it
-    never raises. Closed form for ``n <= MAX_UNROLLED``, LAPACK otherwise.
-
-    Returns:
-        :class:`CholeskyResult` ``(factor [n, n, *B], jitter [*B], ok [*B])``.
-    """
-    n, batch = cov.shape[0], cov.shape[2:]
-    if cov.ndim < 2 or cov.shape[1] != n:
-        raise ValueError(f"cholesky_bl expects [n, n, *B], got shape {cov.shape}")
-    if len(jitter) == 0:
-        raise ValueError("jitter needs at least one level (use (0.0,) for no jitter)")
-    cov = symmetrize_bl(cov)
-    if n <= MAX_UNROLLED:
-        ladder = jax.lax.stop_gradient(_ladder_bl(cov, tuple(jitter)))
-        factor, level, used = _jittered_cholesky_bl(cov, ladder)
-    else:
-        flat = jnp.moveaxis(cov.reshape(n, n, -1), -1, 0)
-        ladder = jax.lax.stop_gradient(jax.vmap(lambda c: _ladder(c, tuple(jitter)))(flat))
-        factor, level, used = jax.vmap(_jittered_cholesky)(flat, ladder)
-        factor = jnp.moveaxis(factor, 0, -1).reshape(cov.shape)
-        level, used = level.reshape(batch), used.reshape(batch)
-    return CholeskyResult(factor, used, level < len(jitter))
-
-
-def solve_lower_bl(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """``L^-1 b`` for lower-triangular ``L [n, n, *B]`` and ``b [n, *R]`` where ``*R`` ends in
-    ``*B`` (``[n, *B]`` or ``[n, k, *B]``): forward substitution, unrolled over ``n``."""
-    n = factor.shape[0]
-    x = []
-    for i in range(n):
-        r = b[i]
-        for k in range(i):
-            r = r - factor[i, k] * x[k]
-        x.append(r / factor[i, i])
-    return jnp.stack(x)
-
-
-def solve_upper_t_bl(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """``L^-T b`` (back substitution with the transpose of ``L``), shapes as in
-    :func:`solve_lower_bl`."""
-    n = factor.shape[0]
-    x = [None] * n
-    for i in reversed(range(n)):
-        r = b[i]
-        for k in range(i + 1, n):
-            r = r - factor[k, i] * x[k]
-        x[i] = r / factor[i, i]
-    return jnp.stack(x)
-
-
-def cho_solve_bl(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """``(L L^T)^-1 b`` for ``L [n, n, *B]``, ``b [n, *B]`` or ``[n, k, *B]``."""
-    if factor.shape[0] > MAX_UNROLLED:
-        n, batch = factor.shape[0], factor.shape[2:]
-        lead = b.shape[1 : b.ndim - len(batch)]
-        fl = jnp.moveaxis(factor.reshape(n, n, -1), -1, 0)
-        bl = jnp.moveaxis(b.reshape((n, *lead, -1)), -1, 0)
-        x = jax.vmap(lambda f, r: cho_solve((f, True), r))(fl, bl)
-        return jnp.moveaxis(x, 0, -1).reshape(b.shape)
-    return solve_upper_t_bl(factor, solve_lower_bl(factor, b))
-
-
-def psd_solve_bl(a: jax.Array, b: jax.Array, jitter: tuple[float, ...] = DEFAULT_JITTER):
-    """:func:`psd_solve` for ``a [n, n, *B]``, ``b [n, *B]`` or ``[n, k, *B]`` (NaN where
-    ``a`` is not positive definite; never raises)."""
-    res = cholesky_bl(a, jitter)
-    x = cho_solve_bl(res.factor, b)
     return jnp.where(res.ok, x, jnp.nan)

@@ -38,14 +38,7 @@ import numpy as np
 
 from jmbrl.inference.gaussian import Gaussian, check_gaussian
 from jmbrl.inference.linalg import DEFAULT_JITTER, is_concrete, symmetrize
-from jmbrl.inference.propagate import (
-    Expectation,
-    expectation,
-    map_points_bl,
-    sigma_points,
-    sigma_points_bl,
-    weighted_cov_bl,
-)
+from jmbrl.inference.propagate import Expectation, expectation, sigma_points
 from jmbrl.inference.rules import Linearization, MonteCarlo, Rule, unit_nodes
 
 __all__ = ["NudgeResult", "expected_cost", "nudge", "nudge_quadratic"]
@@ -72,7 +65,7 @@ class NudgeResult(NamedTuple):
     ok: jax.Array
 
 
-def _check_alpha(alpha, who: str) -> None:
+def check_alpha(alpha, who: str) -> None:
     """Eagerly (a concrete ``alpha``), ``ValueError`` unless every entry is finite and
     ``>= 0``: a negative inverse temperature rewards cost and NaN poisons every moment.
     Traced values cannot be checked here; I2C's temperature strategies keep them in range."""
@@ -82,7 +75,8 @@ def _check_alpha(alpha, who: str) -> None:
             raise ValueError(f"{who}: alpha must be finite and >= 0, got {a.tolist()}")
 
 
-def _check_rule(rule: Rule, n: int) -> None:
+def check_nudge_rule(rule: Rule, n: int) -> None:
+    """``ValueError`` for Linearization or a rule with a negative weight in dimension ``n``."""
     if isinstance(rule, Linearization):
         raise ValueError("nudge needs a node rule (Unscented, GaussHermite or MonteCarlo)")
     if not isinstance(rule, MonteCarlo):
@@ -92,6 +86,16 @@ def _check_rule(rule: Rule, n: int) -> None:
                 f"{rule} has negative weights in dimension {n} (min {w.min():.3g}); importance "
                 "weights need w_i >= 0: use cubature(), GaussHermite or kappa >= 0"
             )
+
+
+def log_weights(w):
+    """``log w`` (``-inf`` where ``w = 0``) of the nodes' mean weights ``[p]``: computed once in
+    NumPy for the deterministic rules' constant weights, else traced. Shared with
+    :func:`jmbrl.inference.batch_last.nudge`."""
+    if isinstance(w, np.ndarray):
+        with np.errstate(divide="ignore"):
+            return np.log(w).astype(w.dtype)
+    return jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
 
 
 def nudge(
@@ -123,15 +127,13 @@ def nudge(
             ``alpha`` that is negative or not finite.
     """
     n = check_gaussian(prior, "nudge")
-    _check_rule(rule, n)
-    _check_alpha(alpha, "nudge")
+    check_nudge_rule(rule, n)
+    check_alpha(alpha, "nudge")
     sp = sigma_points(prior, rule, key=key, jitter=jitter)
     costs = jax.vmap(cost)(sp.points)
     if costs.shape != sp.mean_weights.shape:
         raise ValueError(f"cost must return a scalar per input, got shape {costs.shape[1:]}")
-    wm = sp.mean_weights
-    log_w = jnp.where(wm > 0, jnp.log(jnp.where(wm > 0, wm, 1.0)), -jnp.inf)
-    logits = log_w - jnp.asarray(alpha, costs.dtype) * costs
+    logits = log_weights(sp.mean_weights) - jnp.asarray(alpha, costs.dtype) * costs
     log_z = jax.nn.logsumexp(logits)
     log_pi = logits - log_z
     pi = jnp.exp(log_pi)
@@ -159,7 +161,7 @@ def nudge_quadratic(
         ``log_normalizer``; ``ok`` is False if the result is not finite.
     """
     n = check_gaussian(prior, "nudge_quadratic")
-    _check_alpha(alpha, "nudge_quadratic")
+    check_alpha(alpha, "nudge_quadratic")
     m, S = prior
     Q = symmetrize(jnp.asarray(Q, m.dtype))
     target = jnp.asarray(target, m.dtype)
@@ -201,40 +203,3 @@ def expected_cost(
     if out.value.shape != ():
         raise ValueError(f"cost must return a scalar, got shape {out.value.shape}")
     return out
-
-
-def nudge_bl(
-    cost: Cost,
-    prior: Gaussian,
-    alpha: jax.Array,
-    rule: Rule,
-    *,
-    key: jax.Array | None = None,
-    jitter: tuple[float, ...] = DEFAULT_JITTER,
-) -> NudgeResult:
-    """:func:`nudge` for a batch with the batch axes last (see :mod:`jmbrl.inference.linalg`):
-    ``prior`` ``mean [n, *B]``, ``cov [n, n, *B]``, ``alpha [*B]``; results ``[..., *B]``.
-    Never raises for a covariance that is not positive definite (flagged in ``ok``)."""
-    n = prior.mean.shape[0]
-    _check_rule(rule, n)
-    sp = sigma_points_bl(prior, rule, key=key, jitter=jitter)
-    costs = map_points_bl(cost, sp.points)  # [p, *B]
-    if costs.shape != sp.points.shape[:1] + sp.points.shape[2:]:
-        raise ValueError("cost must return a scalar per input")
-    wm = sp.mean_weights
-    unit = (1,) * (costs.ndim - 1)
-    if isinstance(wm, np.ndarray):  # the log of constant weights, once, not per call
-        with np.errstate(divide="ignore"):
-            log_w = np.log(wm).astype(wm.dtype).reshape(-1, *unit)
-    else:
-        log_w = jnp.where(wm > 0, jnp.log(jnp.where(wm > 0, wm, 1.0)), -jnp.inf).reshape(-1, *unit)
-    logits = log_w - jnp.asarray(alpha, costs.dtype)[None] * costs
-    log_z = jax.nn.logsumexp(logits, axis=0)
-    log_pi = logits - log_z[None]
-    pi = jnp.exp(log_pi)
-    mean = jnp.sum(pi[:, None] * sp.points, axis=0)
-    d = sp.points - mean[None]
-    cov = weighted_cov_bl(pi, d)  # exactly symmetric
-    ess = jnp.exp(-jax.nn.logsumexp(2.0 * log_pi, axis=0))
-    ok = jnp.logical_and(sp.ok, jnp.isfinite(log_z))
-    return NudgeResult(Gaussian(mean, cov), ess, log_z, ok)

@@ -28,19 +28,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jmbrl.inference.gaussian import Gaussian, check_gaussian
-from jmbrl.inference.linalg import (
-    DEFAULT_JITTER,
-    CholeskyResult,
-    cholesky,
-    cholesky_bl,
-    matmul_bl,
-    symmetrize,
-    symmetrize_bl,
-    transpose_bl,
-)
+from jmbrl.inference.linalg import DEFAULT_JITTER, cholesky, symmetrize
 from jmbrl.inference.rules import Linearization, Rule, unit_nodes
 
 __all__ = ["Expectation", "Propagated", "SigmaPoints", "expectation", "propagate", "sigma_points"]
@@ -127,22 +117,28 @@ def _split_output(y, who: str) -> tuple[jax.Array, jax.Array | None]:
     return y, None
 
 
-def _linearize(f: Function, gaussian: Gaussian, jitter: tuple[float, ...]) -> Propagated:
-    # The input covariance is checked as the node rules check it (they factorise it to place
-    # their nodes): eagerly a ValueError, under tracing ok = False.
-    input_ok = cholesky(jnp.asarray(gaussian.cov), jitter).ok
+def value_and_output(f: Function) -> Callable:
+    """``x -> (mean of f(x), f(x))``: the function Linearization differentiates (its
+    auxiliary output keeps a stochastic ``f``'s covariance); shared with the batch-last twin."""
 
     def with_aux(x):
         out = f(x)
         return (out.mean if isinstance(out, Gaussian) else out), out
 
-    jac, out = jax.jacfwd(with_aux, has_aux=True)(gaussian.mean)
+    return with_aux
+
+
+def _linearize(f: Function, gaussian: Gaussian, jitter: tuple[float, ...]) -> Propagated:
+    # The input covariance is checked as the node rules check it (they factorise it to place
+    # their nodes): eagerly a ValueError, under tracing ok = False.
+    input_ok = cholesky(jnp.asarray(gaussian.cov), jitter).ok
+    jac, out = jax.jacfwd(value_and_output(f), has_aux=True)(gaussian.mean)
     y_mean, y_cov = _split_output(jax.tree.map(lambda a: a[None], out), "propagate")
     cross = gaussian.cov @ jac.T
     cov = jac @ cross
     if y_cov is not None:
         cov = cov + y_cov[0]
-    return _checked(Gaussian(y_mean[0], symmetrize(cov)), cross, input_ok)
+    return checked_propagation(Gaussian(y_mean[0], symmetrize(cov)), cross, input_ok)
 
 
 def propagate(
@@ -186,13 +182,21 @@ def propagate(
         cov = cov + jnp.einsum("p,pij->ij", sp.mean_weights, y_covs)
     dx = sp.points - gaussian.mean
     cross = (sp.cov_weights[:, None] * dx).T @ dy
-    return _checked(Gaussian(y_mean, symmetrize(cov)), cross, sp.ok)
+    return checked_propagation(Gaussian(y_mean, symmetrize(cov)), cross, sp.ok)
 
 
-def _checked(output: Gaussian, cross: jax.Array, ok: jax.Array) -> Propagated:
-    """The result, with ``ok`` also False when a moment is not finite (no silent NaN)."""
-    finite = jnp.all(jnp.isfinite(output.mean)) & jnp.all(jnp.isfinite(output.cov))
-    return Propagated(output, cross, ok & finite & jnp.all(jnp.isfinite(cross)))
+def checked_propagation(
+    output: Gaussian, cross: jax.Array, ok: jax.Array, ndim_batch: int = 0
+) -> Propagated:
+    """The result, with ``ok`` also False when a moment is not finite (no silent NaN).
+
+    ``ndim_batch``: trailing batch axes kept in the flag (the batch-last layout of
+    :mod:`jmbrl.inference.batch_last`; 0 for one Gaussian)."""
+
+    def finite(a: jax.Array) -> jax.Array:
+        return jnp.all(jnp.isfinite(a), axis=tuple(range(a.ndim - ndim_batch)))
+
+    return Propagated(output, cross, ok & finite(output.mean) & finite(output.cov) & finite(cross))
 
 
 class Expectation(NamedTuple):
@@ -236,149 +240,3 @@ def expectation(
         vals = jnp.asarray(jax.vmap(g)(sp.points))
         value, ok = jnp.tensordot(sp.mean_weights, vals, axes=1), sp.ok
     return Expectation(value, ok & jnp.all(jnp.isfinite(value)))
-
-
-# ---------------------------------------------------------------------------------------------
-# Batch-last versions (``*_bl``, see the note in :mod:`jmbrl.inference.linalg`): a batch of
-# Gaussians ``mean [n, *B]``, ``cov [n, n, *B]``; nodes ``[p, n, *B]``. Same formulas as above,
-# written as broadcast products summed over the small leading axes so that XLA emits
-# vectorised loops over ``*B``. Not exported; used by the batched I2C passes.
-# ---------------------------------------------------------------------------------------------
-
-
-def map_bl(f: Callable, x: jax.Array):
-    """Apply the unbatched ``f([n]) -> pytree`` to every ``x [n, *B]``; outputs ``[..., *B]``."""
-    batch = x.shape[1:]
-    out = jax.vmap(f, in_axes=1, out_axes=-1)(x.reshape(x.shape[0], -1))
-    return jax.tree.map(lambda a: a.reshape(a.shape[:-1] + batch), out)
-
-
-#: Below this many node values per call, :func:`map_points_bl` skips its conditional: its two
-#: compiled copies of ``f`` cost more compile time than the duplicated evaluations cost at run
-#: time on small batches (measured on the I2C pendulum at N = 10; BENCHMARKS.md).
-MIN_ELEMENTS_COMPUTED_ONCE = 4096
-
-
-def map_points_bl(f: Callable, points: jax.Array):
-    """:func:`map_bl` over nodes ``points [p, n, *B]``: outputs ``[p, ..., *B]``.
-
-    For large batches ``f`` runs inside a conditional whose two branches are both ``f`` (so
-    the result is exactly ``f`` at the nodes, whatever the predicate): XLA:CPU fuses an
-    elementwise producer into *every* consumer fusion (and removes
-    ``lax.optimization_barrier`` before fusion), so the cost at the nodes, read by the
-    nudge's five reductions, was evaluated five times; a conditional's outputs are
-    materialised once. With XLA's CPU ``cos`` that was most of the N = 1000 pendulum
-    filter's time (a micro-benchmark of the nudge; BENCHMARKS.md).
-    """
-
-    def at_nodes(x):
-        return jax.vmap(lambda xi: map_bl(f, xi))(x)
-
-    if points.size < MIN_ELEMENTS_COMPUTED_ONCE:
-        return at_nodes(points)
-    unknown = jnp.isnan(points.reshape(-1)[0])  # a predicate XLA cannot fold
-    return jax.lax.cond(unknown, at_nodes, at_nodes, points)
-
-
-def sigma_points_bl(
-    gaussian: Gaussian,
-    rule: Rule,
-    *,
-    key: jax.Array | None = None,
-    jitter: tuple[float, ...] = DEFAULT_JITTER,
-    chol: CholeskyResult | None = None,
-) -> SigmaPoints:
-    """:func:`sigma_points` for ``mean [n, *B]``, ``cov [n, n, *B]``.
-
-    ``chol``: the covariance's :func:`~jmbrl.inference.linalg.cholesky_bl`, when the caller
-    already has it (so several rules on one Gaussian factorise once).
-
-    Returns:
-        :class:`SigmaPoints` with ``points [p, n, *B]``, ``ok [*B]`` and the weights ``[p]``
-        (NumPy constants for the deterministic rules).
-    """
-    n = gaussian.mean.shape[0]
-    dtype = jnp.result_type(gaussian.mean, gaussian.cov)
-    nodes = unit_nodes(rule, n, key=key, dtype=dtype)
-    if chol is None:
-        chol = cholesky_bl(jnp.asarray(gaussian.cov, dtype), jitter)
-    as_dtype = np.asarray if isinstance(nodes.xi, np.ndarray) else jnp.asarray
-    xi = as_dtype(nodes.xi, dtype)
-    # points[p, i] = mean[i] + sum_k xi[p, k] L[i, k], the sum over k unrolled: one
-    # elementwise fusion (a reduce over k could not fuse with the add of the mean, so the
-    # [p, n, *B] nodes were written twice, a measurable share of I2C at N = 1000)
-    unit = (1,) * (gaussian.mean.ndim - 1)
-    points = jnp.asarray(gaussian.mean, dtype)[None]
-    for k in range(n):
-        points = points + xi[:, k].reshape(-1, 1, *unit) * chol.factor[None, :, k]
-    wm, wc = as_dtype(nodes.mean_weights, dtype), as_dtype(nodes.cov_weights, dtype)
-    return SigmaPoints(points, wm, wc, chol.ok)
-
-
-def _weighted_sum(w, a: jax.Array) -> jax.Array:
-    """``sum_p w[p] a[p]`` for ``a [p, ...]``."""
-    return jnp.sum(w.reshape(w.shape + (1,) * (a.ndim - 1)) * a, axis=0)
-
-
-def _weighted_outer(w, a: jax.Array, b: jax.Array) -> jax.Array:
-    """``sum_p w[p] a[p, i] b[p, j]`` for ``a [p, i, *B]``, ``b [p, j, *B]`` -> ``[i, j, *B]``."""
-    return _weighted_sum(w, a[:, :, None] * b[:, None, :])
-
-
-def weighted_cov_bl(w, d: jax.Array) -> jax.Array:
-    """The symmetric ``sum_p w[p] d[p] d[p]^T`` for ``d [p, i, *B]`` (``w [p]`` or
-    ``[p, *B]``) -> ``[i, i, *B]``.
-
-    Only the ``i (i + 1) / 2`` entries on and above the diagonal are summed, then mirrored:
-    half the work of the full product (nudge covariance, 27 x 1000 nodes: 45 -> 25 us in
-    isolation), and exactly symmetric."""
-    k = d.shape[1]
-    wd = (w.reshape(-1, *(1,) * (d.ndim - 1)) if w.ndim == 1 else w[:, None]) * d
-    upper = {(i, j): jnp.sum(wd[:, i] * d[:, j], axis=0) for i in range(k) for j in range(i, k)}
-    return jnp.stack([jnp.stack([upper[min(i, j), max(i, j)] for j in range(k)]) for i in range(k)])
-
-
-def propagate_bl(
-    f: Function,
-    gaussian: Gaussian,
-    rule: Rule,
-    *,
-    key: jax.Array | None = None,
-    jitter: tuple[float, ...] = DEFAULT_JITTER,
-    points: SigmaPoints | None = None,
-) -> Propagated:
-    """:func:`propagate` for a batch ``mean [n, *B]``, ``cov [n, n, *B]`` (never raises).
-
-    ``points``: the rule's :func:`sigma_points_bl` on ``gaussian``, when the caller has them.
-
-    Returns:
-        :class:`Propagated` ``(output (mean [m, *B], cov [m, m, *B]), cross_cov [n, m, *B],
-        ok [*B])``.
-    """
-    if isinstance(rule, Linearization):
-
-        def with_aux(x):
-            out = f(x)
-            return (out.mean if isinstance(out, Gaussian) else out), out
-
-        jac, out = map_bl(jax.jacfwd(with_aux, has_aux=True), gaussian.mean)
-        y_mean = out.mean if isinstance(out, Gaussian) else out
-        cross = matmul_bl(gaussian.cov, transpose_bl(jac))
-        cov = matmul_bl(jac, cross)
-        if isinstance(out, Gaussian):
-            cov = cov + out.cov
-        ok = jnp.ones(y_mean.shape[1:], bool)
-        return Propagated(Gaussian(y_mean, symmetrize_bl(cov)), cross, ok)
-    sp = sigma_points_bl(gaussian, rule, key=key, jitter=jitter) if points is None else points
-    out = map_points_bl(f, sp.points)
-    y, y_covs = (out.mean, out.cov) if isinstance(out, Gaussian) else (out, None)
-    if y.ndim != sp.points.ndim:
-        raise ValueError("propagate: f must return a vector [m] per input")
-    y_mean = _weighted_sum(sp.mean_weights, y)
-    dy = y - y_mean[None]
-    cov = weighted_cov_bl(sp.cov_weights, dy)
-    if y_covs is not None:
-        cov = cov + _weighted_sum(sp.mean_weights, y_covs)
-    dx = sp.points - gaussian.mean[None]
-    cross = _weighted_outer(sp.cov_weights, dx, dy)
-    return Propagated(Gaussian(y_mean, symmetrize_bl(cov)), cross, sp.ok)

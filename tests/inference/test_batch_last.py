@@ -1,4 +1,4 @@
-"""Tests of the private batch-last (``*_bl``) twins of the inference API (issue 14 §1).
+"""Tests of :mod:`jmbrl.inference.batch_last`, the batch-last twins of the inference API.
 
 The batch-last kernels hold a batch with its axes *last* (``cov [n, n, *B]``,
 ``mean [n, *B]``, nodes ``[p, n, *B]``); I2C's batched passes run on them.
@@ -40,28 +40,7 @@ from jmbrl.inference import (
     psd_solve,
     sigma_points,
 )
-from jmbrl.inference.gaussian import linear_conditional_bl
-from jmbrl.inference.linalg import (
-    MAX_UNROLLED,
-    cho_solve_bl,
-    cholesky_bl,
-    matmul_bl,
-    matvec_bl,
-    psd_solve_bl,
-    solve_lower_bl,
-    solve_upper_t_bl,
-    symmetrize_bl,
-    transpose_bl,
-)
-from jmbrl.inference.nudge import nudge_bl
-from jmbrl.inference.propagate import (
-    MIN_ELEMENTS_COMPUTED_ONCE,
-    map_bl,
-    map_points_bl,
-    propagate_bl,
-    sigma_points_bl,
-    weighted_cov_bl,
-)
+from jmbrl.inference import batch_last as bl
 from tests.inference.references import random_spd
 
 pytestmark = pytest.mark.x64  # float64 throughout: tight references
@@ -123,21 +102,21 @@ def assert_close(actual, expected, **tol):
 
 
 def test_matrix_helpers_match_numpy_over_two_batch_axes():
-    """transpose/symmetrize/matmul/matvec_bl over *B = (2, 3) against NumPy's batch-first
+    """transpose/symmetrize/matmul/bl.matvec over *B = (2, 3) against NumPy's batch-first
     ``swapaxes`` / ``@``, moved back with ``moveaxis``."""
     rng = np.random.default_rng(0)
     a, b = rng.standard_normal((2, 3, 3, 4)), rng.standard_normal((2, 3, 4, 2))
     x = rng.standard_normal((2, 3, 4))
     abl, bbl, xbl = to_bl(a, 2), to_bl(b, 2), to_bl(x, 1)
-    assert_close(from_bl(transpose_bl(abl), 2), np.swapaxes(a, -1, -2))
+    assert_close(from_bl(bl.transpose(abl), 2), np.swapaxes(a, -1, -2))
     sq = a[..., :3]
-    assert_close(from_bl(symmetrize_bl(to_bl(sq, 2)), 2), 0.5 * (sq + np.swapaxes(sq, -1, -2)))
-    assert_close(from_bl(matmul_bl(abl, bbl), 2), a @ b)
-    assert_close(from_bl(matvec_bl(abl, xbl), 1), np.einsum("...ij,...j->...i", a, x))
+    assert_close(from_bl(bl.symmetrize(to_bl(sq, 2)), 2), 0.5 * (sq + np.swapaxes(sq, -1, -2)))
+    assert_close(from_bl(bl.matmul(abl, bbl), 2), a @ b)
+    assert_close(from_bl(bl.matvec(abl, xbl), 1), np.einsum("...ij,...j->...i", a, x))
 
 
 def test_triangular_solves_match_numpy():
-    """solve_lower_bl, solve_upper_t_bl and cho_solve_bl against np.linalg.solve, for a
+    """bl.solve_lower, bl.solve_upper_t and bl.cho_solve against np.linalg.solve, for a
     vector and a matrix right-hand side."""
     cov = spd_batch((4,), 3, seed=1)
     L = np.linalg.cholesky(cov)
@@ -151,9 +130,9 @@ def test_triangular_solves_match_numpy():
         ref_cho = np.linalg.solve(cov, rhs)
         if core == 1:
             ref_lower, ref_upper, ref_cho = ref_lower[..., 0], ref_upper[..., 0], ref_cho[..., 0]
-        assert_close(from_bl(solve_lower_bl(Lbl, bbl), core), ref_lower)
-        assert_close(from_bl(solve_upper_t_bl(Lbl, bbl), core), ref_upper)
-        assert_close(from_bl(cho_solve_bl(Lbl, bbl), core), ref_cho)
+        assert_close(from_bl(bl.solve_lower(Lbl, bbl), core), ref_lower)
+        assert_close(from_bl(bl.solve_upper_t(Lbl, bbl), core), ref_upper)
+        assert_close(from_bl(bl.cho_solve(Lbl, bbl), core), ref_cho)
 
 
 # --- Cholesky -------------------------------------------------------------------------------
@@ -168,14 +147,14 @@ def assert_cholesky_equal(res_bl, res_ref, **tol):
 
 @pytest.mark.parametrize(
     ("batch", "n"),
-    [((4,), 3), ((2, 3), 2), ((3,), MAX_UNROLLED + 1)],
+    [((4,), 3), ((2, 3), 2), ((3,), bl.MAX_UNROLLED + 1)],
     ids=["B4-n3", "B2x3-n2", "B3-lapack"],
 )
 def test_cholesky_bl_matches_vmap_on_spd(batch, n):
     """SPD batch: the factor, jitter (0) and ok (True) of vmap(cholesky); also the LAPACK
-    branch for n > MAX_UNROLLED, and two batch axes."""
+    branch for n > bl.MAX_UNROLLED, and two batch axes."""
     cov = spd_batch(batch, n, seed=3)
-    res = cholesky_bl(to_bl(cov, 2))
+    res = bl.cholesky(to_bl(cov, 2))
     ref = vmap_n(cholesky, len(batch))(jnp.asarray(cov))
     assert res.factor.shape == (n, n, *batch) and res.ok.shape == batch
     assert_cholesky_equal(res, ref)
@@ -183,20 +162,20 @@ def test_cholesky_bl_matches_vmap_on_spd(batch, n):
     assert_close(from_bl(res.factor, 2), np.linalg.cholesky(cov))
 
 
-@pytest.mark.parametrize("n_pad", [0, MAX_UNROLLED + 1 - 3], ids=["unrolled", "lapack"])
+@pytest.mark.parametrize("n_pad", [0, bl.MAX_UNROLLED + 1 - 3], ids=["unrolled", "lapack"])
 @pytest.mark.parametrize("jitter", [(0.0, 1e-9, 1e-7, 1e-5), (0.0,)], ids=["ladder", "exact"])
 def test_cholesky_bl_ladder_rungs_match_vmap(jitter, n_pad):
     """[SPD, rank one, not PD]: the batch-last ladder picks the same rung as vmap(cholesky)
     per element: jitter 0 / a small jitter / the Gershgorin fallback with ok False (with the
     exact-only ladder the rank-one matrix is flagged too). Padded with an identity block for
-    the LAPACK branch (n > MAX_UNROLLED)."""
+    the LAPACK branch (n > bl.MAX_UNROLLED)."""
     cov = ladder_batch()
     if n_pad:
         pad = np.zeros((3, 3 + n_pad, 3 + n_pad))
         pad[:, :3, :3] = cov
         pad[:, 3:, 3:] = np.eye(n_pad)
         cov = pad
-    res = cholesky_bl(to_bl(cov, 2), jitter)
+    res = bl.cholesky(to_bl(cov, 2), jitter)
     ref = jax.vmap(lambda c: cholesky(c, jitter))(jnp.asarray(cov))
     ok, used = np.asarray(res.ok), np.asarray(res.jitter)
     np.testing.assert_array_equal(ok, np.asarray(ref.ok))
@@ -222,12 +201,12 @@ def test_cholesky_bl_ladder_rungs_match_vmap(jitter, n_pad):
 def test_cholesky_bl_failure_contract_element_by_element():
     """The unbatched contract (linalg docstring): eagerly, elements 0 and 1 factorise with the
     batch-last jitter and the not-PD element raises ValueError; under jax.jit it is flagged
-    with the batch-last fallback. cholesky_bl itself never raises, eagerly or under jit, and
+    with the batch-last fallback. bl.cholesky itself never raises, eagerly or under jit, and
     returns the same result both ways."""
     cov = ladder_batch()
-    res = cholesky_bl(to_bl(cov, 2))  # eager in fast mode: no raise
+    res = bl.cholesky(to_bl(cov, 2))  # eager in fast mode: no raise
     with jax.disable_jit(False):
-        jres = jax.jit(cholesky_bl)(to_bl(cov, 2))
+        jres = jax.jit(bl.cholesky)(to_bl(cov, 2))
         jit_ref = jax.jit(cholesky)(jnp.asarray(cov[2]))
     assert_close(jres.factor, res.factor)
     assert_close(jres.jitter, res.jitter)
@@ -247,9 +226,9 @@ def test_cholesky_bl_failure_contract_element_by_element():
 def test_cholesky_bl_rejects_bad_shapes_and_empty_ladders():
     """The same argument checks as the unbatched cholesky."""
     with pytest.raises(ValueError, match=r"\[n, n, \*B\]"):
-        cholesky_bl(jnp.zeros((3, 2, 4)))
+        bl.cholesky(jnp.zeros((3, 2, 4)))
     with pytest.raises(ValueError, match="at least one level"):
-        cholesky_bl(jnp.zeros((2, 2, 4)), jitter=())
+        bl.cholesky(jnp.zeros((2, 2, 4)), jitter=())
 
 
 def _np_cholesky_fd(cov: np.ndarray, dcov: np.ndarray, h: float = 1e-6) -> np.ndarray:
@@ -263,12 +242,12 @@ def _np_cholesky_fd(cov: np.ndarray, dcov: np.ndarray, h: float = 1e-6) -> np.nd
 
 @pytest.mark.slow  # the full grid in the jit suite; the fast suite keeps one case a kernel
 def test_cholesky_bl_jvp_matches_vmap_and_finite_differences():
-    """jax.jvp through cholesky_bl (custom JVP) equals jax.jvp through vmap(cholesky), and
+    """jax.jvp through bl.cholesky (custom JVP) equals jax.jvp through vmap(cholesky), and
     both equal central finite differences of np.linalg.cholesky, over *B = (2, 3); the
     tangent is not symmetric (both symmetrise first)."""
     cov = spd_batch((2, 3), 3, seed=5)
     dcov = np.random.default_rng(6).standard_normal(cov.shape)
-    _, t_bl = jax.jvp(lambda c: cholesky_bl(c).factor, (to_bl(cov, 2),), (to_bl(dcov, 2),))
+    _, t_bl = jax.jvp(lambda c: bl.cholesky(c).factor, (to_bl(cov, 2),), (to_bl(dcov, 2),))
     _, t_ref = jax.jvp(
         lambda c: vmap_n(cholesky, 2)(c).factor, (jnp.asarray(cov),), (jnp.asarray(dcov),)
     )
@@ -278,11 +257,11 @@ def test_cholesky_bl_jvp_matches_vmap_and_finite_differences():
 
 @pytest.mark.slow  # the full grid in the jit suite; the fast suite keeps one case a kernel
 def test_cholesky_bl_grad_matches_vmap_and_finite_differences():
-    """jax.grad of sum(W * factor) through cholesky_bl equals it through vmap(cholesky) and
+    """jax.grad of sum(W * factor) through bl.cholesky equals it through vmap(cholesky) and
     central finite differences (entrywise), for B = 3."""
     cov = spd_batch((3,), 3, seed=7)
     w = np.random.default_rng(8).standard_normal(cov.shape)
-    g_bl = jax.grad(lambda c: jnp.sum(to_bl(w, 2) * cholesky_bl(c).factor))(to_bl(cov, 2))
+    g_bl = jax.grad(lambda c: jnp.sum(to_bl(w, 2) * bl.cholesky(c).factor))(to_bl(cov, 2))
     g_ref = jax.grad(lambda c: jnp.sum(w * jax.vmap(cholesky)(c).factor))(jnp.asarray(cov))
     assert_close(from_bl(g_bl, 2), g_ref)
     fd = np.zeros_like(cov)
@@ -300,7 +279,7 @@ def test_cholesky_bl_jvp_on_the_ladder_matches_vmap():
     vmap(cholesky): the chosen jitter is a constant in both rules."""
     cov = ladder_batch()
     dcov = np.random.default_rng(9).standard_normal(cov.shape)
-    p_bl, t_bl = jax.jvp(lambda c: cholesky_bl(c).factor, (to_bl(cov, 2),), (to_bl(dcov, 2),))
+    p_bl, t_bl = jax.jvp(lambda c: bl.cholesky(c).factor, (to_bl(cov, 2),), (to_bl(dcov, 2),))
     p_ref, t_ref = jax.jvp(
         lambda c: jax.vmap(cholesky)(c).factor, (jnp.asarray(cov),), (jnp.asarray(dcov),)
     )
@@ -314,9 +293,9 @@ def test_cholesky_bl_jvp_on_the_ladder_matches_vmap():
 
 
 @pytest.mark.parametrize("k", [None, 2], ids=["vector", "matrix"])
-@pytest.mark.parametrize("n", [3, MAX_UNROLLED + 1], ids=["unrolled", "lapack"])
+@pytest.mark.parametrize("n", [3, bl.MAX_UNROLLED + 1], ids=["unrolled", "lapack"])
 def test_psd_solve_bl_matches_vmap(k, n):
-    """psd_solve_bl over [SPD, SPD, not PD] (NaN there, as vmap(psd_solve)), vector and
+    """bl.psd_solve over [SPD, SPD, not PD] (NaN there, as vmap(psd_solve)), vector and
     matrix right-hand sides, closed form and LAPACK branch."""
     cov = spd_batch((3,), n, seed=11)
     cov[2, :2, :2] = [[1.0, 2.0], [2.0, 1.0]]
@@ -324,7 +303,7 @@ def test_psd_solve_bl_matches_vmap(k, n):
     rng = np.random.default_rng(12)
     b = rng.standard_normal((3, n) if k is None else (3, n, k))
     core = 1 if k is None else 2
-    x = psd_solve_bl(to_bl(cov, 2), to_bl(b, core))
+    x = bl.psd_solve(to_bl(cov, 2), to_bl(b, core))
     ref = jax.vmap(psd_solve)(jnp.asarray(cov), jnp.asarray(b))
     assert_close(from_bl(x, core), ref)
     assert np.all(np.isnan(np.asarray(ref[2]))) and np.all(np.isfinite(np.asarray(ref[:2])))
@@ -339,7 +318,7 @@ def test_psd_solve_bl_two_batch_axes_and_jitter():
     cov = spd_batch((2, 3), 3, seed=13)
     cov[1, 2] = RANK_ONE
     b = means((2, 3), 3, seed=14)
-    x = psd_solve_bl(to_bl(cov, 2), to_bl(b, 1))
+    x = bl.psd_solve(to_bl(cov, 2), to_bl(b, 1))
     ref = vmap_n(psd_solve, 2)(jnp.asarray(cov), jnp.asarray(b))
     assert_close(from_bl(x, 1), ref, rtol=1e-6, atol=1e-9)
     assert np.all(np.isfinite(np.asarray(x)))
@@ -354,7 +333,7 @@ def test_linear_conditional_bl_matches_vmap(batch, given):
     any order, one or two batch axes."""
     n = 3
     cov, mu = spd_batch(batch, n, seed=15), means(batch, n, seed=16)
-    res = linear_conditional_bl(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), given)
+    res = bl.linear_conditional(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), given)
     ref = vmap_n(lambda m, c: linear_conditional(Gaussian(m, c), given), len(batch))(
         jnp.asarray(mu), jnp.asarray(cov)
     )
@@ -370,7 +349,7 @@ def test_linear_conditional_bl_not_pd_given_block_is_nan_as_vmap():
     cov[0] = random_spd(3, seed=17)
     mu = means((3,), 3, seed=18)
     given = (0, 1)
-    res = linear_conditional_bl(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), given)
+    res = bl.linear_conditional(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), given)
     ref = jax.vmap(lambda m, c: linear_conditional(Gaussian(m, c), given))(
         jnp.asarray(mu), jnp.asarray(cov)
     )
@@ -400,7 +379,7 @@ def f_stoch(x):
 def test_sigma_points_bl_matches_vmap(rule, batch):
     """Points [p, n, *B], the weights and ok of vmap(sigma_points)."""
     cov, mu = spd_batch(batch, 3, seed=19), means(batch, 3, seed=20)
-    sp = sigma_points_bl(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule)
+    sp = bl.sigma_points(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule)
     ref = vmap_n(lambda m, c: sigma_points(Gaussian(m, c), rule), len(batch))(
         jnp.asarray(mu), jnp.asarray(cov)
     )
@@ -417,14 +396,14 @@ def test_sigma_points_bl_flags_the_bad_element_and_reuses_chol(rule):
     equal (fallback factor included), and passing chol= gives the same points."""
     cov, mu = ladder_batch(), means((3,), 3, seed=21)
     g = Gaussian(to_bl(mu, 1), to_bl(cov, 2))
-    sp = sigma_points_bl(g, rule)
+    sp = bl.sigma_points(g, rule)
     ref = jax.vmap(lambda m, c: sigma_points(Gaussian(m, c), rule))(
         jnp.asarray(mu), jnp.asarray(cov)
     )
     np.testing.assert_array_equal(np.asarray(sp.ok), [True, True, False])
     np.testing.assert_array_equal(np.asarray(sp.ok), np.asarray(ref.ok))
     assert_close(from_bl(sp.points, 2), ref.points, rtol=1e-8, atol=1e-10)
-    again = sigma_points_bl(g, rule, chol=cholesky_bl(g.cov))
+    again = bl.sigma_points(g, rule, chol=bl.cholesky(g.cov))
     assert_close(again.points, sp.points, rtol=0, atol=0)
 
 
@@ -434,7 +413,7 @@ def test_sigma_points_bl_rejects_linearization_as_unbatched():
     with pytest.raises(ValueError, match="no nodes"):
         sigma_points(Gaussian(jnp.asarray(mu[0]), jnp.asarray(cov[0])), Linearization())
     with pytest.raises(ValueError, match="no nodes"):
-        sigma_points_bl(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), Linearization())
+        bl.sigma_points(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), Linearization())
 
 
 def assert_propagated_equal(res, ref, **tol):
@@ -452,7 +431,7 @@ def test_propagate_bl_matches_vmap(rule, batch, f):
     """Output mean [m, *B], cov [m, m, *B], cross-covariance [n, m, *B] and ok of
     vmap(propagate), for each rule, a deterministic and a stochastic f, *B = (4,), (2, 3)."""
     cov, mu = spd_batch(batch, 3, seed=24), means(batch, 3, seed=25)
-    res = propagate_bl(f, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule)
+    res = bl.propagate(f, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule)
     ref = vmap_n(lambda m, c: propagate(f, Gaussian(m, c), rule), len(batch))(
         jnp.asarray(mu), jnp.asarray(cov)
     )
@@ -460,25 +439,41 @@ def test_propagate_bl_matches_vmap(rule, batch, f):
     assert np.all(np.asarray(res.ok))
 
 
-@pytest.mark.parametrize("rule", NODE_RULES, ids=RULE_IDS[:2])
+@pytest.mark.parametrize("rule", RULES, ids=RULE_IDS)
 def test_propagate_bl_flags_a_not_pd_input_as_vmap(rule):
-    """Node rules on [SPD, rank one, not PD]: ok = [True, True, False] as vmap(propagate), the
-    moments equal (the not-PD element's from the fallback factor), and points= gives the
-    same result.
-
-    (Linearization is left out on purpose: propagate_bl's Linearization branch returns
-    ok = True without factorising the input covariance, whereas propagate flags a not-PD
-    input; see the report of issue 14.)"""
+    """Every rule on [SPD, rank one, not PD]: ok = [True, True, False] as vmap(propagate), the
+    moments equal (the not-PD element's from the fallback factor), and for the node rules
+    points= gives the same result. (Linearization factorises the input covariance only to
+    check it, as the unbatched propagate does.)"""
     cov, mu = ladder_batch(), means((3,), 3, seed=26)
     g = Gaussian(to_bl(mu, 1), to_bl(cov, 2))
-    res = propagate_bl(f_det, g, rule)
+    res = bl.propagate(f_det, g, rule)
     ref = jax.vmap(lambda m, c: propagate(f_det, Gaussian(m, c), rule))(
         jnp.asarray(mu), jnp.asarray(cov)
     )
     assert_propagated_equal(res, ref, rtol=1e-7, atol=1e-9)
     np.testing.assert_array_equal(np.asarray(res.ok), [True, True, False])
-    again = propagate_bl(f_det, g, rule, points=sigma_points_bl(g, rule))
-    assert_close(again.output.mean, res.output.mean, rtol=0, atol=0)
+    if not isinstance(rule, Linearization):
+        again = bl.propagate(f_det, g, rule, points=bl.sigma_points(g, rule))
+        assert_close(again.output.mean, res.output.mean, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("rule", RULES, ids=RULE_IDS)
+def test_propagate_bl_flags_a_non_finite_output_as_vmap(rule):
+    """An f that returns NaN for one element of the batch (a state with x[0] > 10): ok is
+    False there only, as vmap(propagate) flags it (no silent NaN)."""
+
+    def f_nan(x):
+        return jnp.where(x[0] > 10.0, jnp.nan, 1.0) * f_det(x)
+
+    cov, mu = spd_batch((3,), 3, seed=30), means((3,), 3, seed=31)
+    mu[1, 0] = 50.0
+    res = bl.propagate(f_nan, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule)
+    ref = jax.vmap(lambda m, c: propagate(f_nan, Gaussian(m, c), rule))(
+        jnp.asarray(mu), jnp.asarray(cov)
+    )
+    np.testing.assert_array_equal(np.asarray(ref.ok), [True, False, True])
+    np.testing.assert_array_equal(np.asarray(res.ok), np.asarray(ref.ok))
 
 
 # --- nudge ----------------------------------------------------------------------------------
@@ -497,7 +492,7 @@ def test_nudge_bl_matches_vmap(rule, batch):
     (0 included: the ESS is then 1 / sum w_i^2)."""
     cov, mu = spd_batch(batch, 3, seed=27), means(batch, 3, seed=28)
     alpha = np.array([0.0, 0.5, 2.0, 8.0, 1.0, 3.0])[: math.prod(batch)].reshape(batch)
-    res = nudge_bl(smooth_cost, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), jnp.asarray(alpha), rule)
+    res = bl.nudge(smooth_cost, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), jnp.asarray(alpha), rule)
     ref = vmap_n(lambda m, c, a: nudge(smooth_cost, Gaussian(m, c), a, rule), len(batch))(
         jnp.asarray(mu), jnp.asarray(cov), jnp.asarray(alpha)
     )
@@ -510,7 +505,7 @@ def test_nudge_bl_matches_vmap(rule, batch):
     cov_bl = np.asarray(res.posterior.cov)
     np.testing.assert_array_equal(cov_bl, np.swapaxes(cov_bl, 0, 1))  # exactly symmetric
     # alpha = 0 (the first element): the ESS of the prior weights
-    wm = np.asarray(sigma_points_bl(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule).mean_weights)
+    wm = np.asarray(bl.sigma_points(Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule).mean_weights)
     assert float(np.asarray(res.ess).reshape(-1)[0]) == pytest.approx(1 / np.sum(wm**2))
 
 
@@ -520,7 +515,7 @@ def test_nudge_bl_flags_a_not_pd_prior_as_vmap(rule):
     the moments agree (the flagged one from the fallback nodes)."""
     cov, mu = ladder_batch(), means((3,), 3, seed=29)
     alpha = jnp.array([1.0, 0.5, 2.0])
-    res = nudge_bl(smooth_cost, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), alpha, rule)
+    res = bl.nudge(smooth_cost, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), alpha, rule)
     ref = jax.vmap(lambda m, c, a: nudge(smooth_cost, Gaussian(m, c), a, rule))(
         jnp.asarray(mu), jnp.asarray(cov), alpha
     )
@@ -537,16 +532,16 @@ def test_nudge_bl_rejects_linearization_as_unbatched():
     with pytest.raises(ValueError, match="node rule"):
         nudge(smooth_cost, Gaussian(jnp.asarray(mu[0]), jnp.asarray(cov[0])), 1.0, Linearization())
     with pytest.raises(ValueError, match="node rule"):
-        nudge_bl(smooth_cost, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), jnp.ones(3), Linearization())
+        bl.nudge(smooth_cost, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), jnp.ones(3), Linearization())
 
 
-# --- map_bl / map_points_bl / weighted_cov_bl -----------------------------------------------
+# --- bl.map_batch / bl.map_points / bl.weighted_cov -----------------------------------------------
 
 
 def test_map_bl_matches_vmap_with_a_pytree_output():
-    """map_bl over x [n, 2, 3] equals vmap(vmap(f)) for an f returning a Gaussian."""
+    """bl.map_batch over x [n, 2, 3] equals vmap(vmap(f)) for an f returning a Gaussian."""
     x = means((2, 3), 3, seed=32)
-    out = map_bl(f_stoch, to_bl(x, 1))
+    out = bl.map_batch(f_stoch, to_bl(x, 1))
     ref = vmap_n(f_stoch, 2)(jnp.asarray(x))
     assert_close(from_bl(out.mean, 1), ref.mean)
     assert_close(from_bl(out.cov, 2), ref.cov)
@@ -555,13 +550,13 @@ def test_map_bl_matches_vmap_with_a_pytree_output():
 @pytest.mark.slow  # the full grid in the jit suite; the fast suite keeps one case a kernel
 @pytest.mark.parametrize("size", ["small", "large"])
 def test_map_points_bl_matches_vmap(size):
-    """map_points_bl over nodes [p, n, *B] equals vmap over nodes and batch, both below and
-    above MIN_ELEMENTS_COMPUTED_ONCE (the lax.cond branch)."""
+    """bl.map_points over nodes [p, n, *B] equals vmap over nodes and batch, both below and
+    above bl.MIN_ELEMENTS_COMPUTED_ONCE (the lax.cond branch)."""
     p, n = 7, 3
-    b = 2 if size == "small" else MIN_ELEMENTS_COMPUTED_ONCE // (p * n) + 1
+    b = 2 if size == "small" else bl.MIN_ELEMENTS_COMPUTED_ONCE // (p * n) + 1
     pts = np.random.default_rng(33).standard_normal((b, p, n))
-    assert (pts.size >= MIN_ELEMENTS_COMPUTED_ONCE) == (size == "large")
-    out = map_points_bl(f_det, jnp.moveaxis(jnp.asarray(pts), 0, -1))  # [p, n, b]
+    assert (pts.size >= bl.MIN_ELEMENTS_COMPUTED_ONCE) == (size == "large")
+    out = bl.map_points(f_det, jnp.moveaxis(jnp.asarray(pts), 0, -1))  # [p, n, b]
     ref = vmap_n(f_det, 2)(jnp.asarray(pts))  # [b, p, m]
     assert_close(jnp.moveaxis(out, -1, 0), ref)
 
@@ -574,6 +569,6 @@ def test_weighted_cov_bl_matches_einsum(per_element):
     d = rng.standard_normal((5, 3, 2, 3))
     w = rng.uniform(0.1, 1.0, (5, 2, 3) if per_element else (5,))
     ref = np.einsum("pi...,pj...,p...->ij...", d, d, w if per_element else w[:, None, None])
-    out = np.asarray(weighted_cov_bl(jnp.asarray(w), jnp.asarray(d)))
+    out = np.asarray(bl.weighted_cov(jnp.asarray(w), jnp.asarray(d)))
     assert_close(out, ref)
     np.testing.assert_array_equal(out, np.swapaxes(out, 0, 1))
