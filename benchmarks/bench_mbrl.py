@@ -98,7 +98,7 @@ def sac(kind: str, seed: int, eval_every: int) -> dict:
             raise _SolvedError
 
     try:
-        train_sac(env, config, progress=progress)
+        train_sac(env, config, on_eval=progress, log=None)
         solved = False
     except _SolvedError:
         solved = True

@@ -40,7 +40,7 @@ def bench_sac(steps: int) -> list[dict]:
             num_eval_envs=2,
         )
         t0 = time.perf_counter()
-        _, _, metrics = train_sac(env, config)
+        _, _, metrics = train_sac(env, config, log=None)
         wall = time.perf_counter() - t0
         sps = float(metrics["training/sps"])
         rows.append(

@@ -14,7 +14,7 @@ the evaluations), ``process_s`` (the same plus importing jax/brax/jmbrl, from pr
 this machine (2 cores, default settings, [64, 64]): Stable-Baselines3 SAC 63 s, SBX SAC 28 s.
 
 ``--quick`` runs only the default setting; the full run tries a few settings and seeds.
-``--trainer both`` runs every setting with jmbrl's loop (:mod:`jmbrl.agents.sac_train`) and
+``--trainer both`` runs every setting with jmbrl's loop (:mod:`jmbrl.agents.sac.train`) and
 with brax's own ``sac.train`` (the same settings and seed, hence the same learning curve up
 to float rounding), alternating, so the two loops' speeds compare on the same machine.
 """
@@ -115,7 +115,7 @@ def _one(overrides: dict, seed: int, eval_every: int, trainer: str = "jmbrl") ->
         if trainer == "brax":
             _brax_train(env, config, progress)
         else:
-            train_sac(env, config, progress=progress)
+            train_sac(env, config, on_eval=progress, log=None)
     except _SolvedError:
         solved = True
     now = time.perf_counter()

@@ -5,7 +5,7 @@ logging every evaluation, then rolls the deterministic policy out for 10 episode
 
 * ``policy/`` — the checkpoint (:func:`jmbrl.agents.sac.load_policy` reads it);
 * ``sac_state/`` — the whole training state after the latest evaluation (networks,
-  optimisers, replay buffer, env states, keys; :mod:`jmbrl.agents.sac_train`):
+  optimisers, replay buffer, env states, keys; :mod:`jmbrl.agents.sac.train`):
   ``--resume DIR`` continues a stopped run from it in a new run directory and ends as the
   uninterrupted run would;
 * ``learning_curve.png`` — evaluation return (mean and std over the evaluation episodes) and
@@ -99,9 +99,9 @@ class _SACSettings:
             raise ValueError(f"--eval_episodes must be >= 1, got {self.eval_episodes}")
         if self.steps < 2:
             raise ValueError(f"--steps must be >= 2, got {self.steps}")
-        self.sac_config().validate()
+        self.sac_config()  # SACConfig checks its settings when built
         if self.resume:
-            from jmbrl.agents.sac_train import STATE_SPEC_FILE
+            from jmbrl.agents.sac import STATE_SPEC_FILE
 
             if not (Path(self.resume) / self.STATE_DIR / STATE_SPEC_FILE).is_file():
                 raise ValueError(
@@ -219,16 +219,6 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
         f"{config.target_entropy} (nan: brax's)"
     )
 
-    def progress(step, m):
-        ctx.log(
-            f"  steps {step:>8d}/{config.steps}  eval return "
-            f"{m.get('eval/episode_reward', float('nan')):9.2f} "
-            f"+- {m.get('eval/episode_reward_std', float('nan')):7.2f}  critic loss "
-            f"{m.get('training/critic_loss', float('nan')):9.4f}  alpha "
-            f"{m.get('training/alpha', float('nan')):.4f}  "
-            f"{m.get('training/sps', float('nan')):7.0f} steps/s"
-        )
-
     resume_from = None
     if config.resume:  # the same experiment and settings, checked before any work
         check_resume(Path(config.resume), config, ctx.name, config.RESUME_FREE)
@@ -237,9 +227,9 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
     make_policy, params, train_metrics = train_sac(
         env,
         sac_config,
-        progress=progress,
         checkpoint_dir=ctx.out_dir / config.STATE_DIR,
         resume_from=resume_from,
+        log=ctx.log,  # the library's line of every evaluation
     )
     history = train_metrics["history"]
     check_finite("training losses", np.asarray(history["critic_loss"][1:]))

@@ -103,6 +103,6 @@ def test_the_warp_notice_is_dropped_and_nothing_else(capsys):
         print("Failed to import mujoco_warp:", "No module named 'warp'")
         print("and another", 2)
     assert capsys.readouterr().out == "a line of the user's\nand another 2\n"
-    code = "import jmbrl.envs, jmbrl.agents.sac, jmbrl.agents.sac_train"
+    code = "import jmbrl.envs, jmbrl.agents.sac, jmbrl.agents.sac.train"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout == ""

@@ -40,16 +40,21 @@ TINY = SACConfig(
 def trained():
     """One tiny training run shared by the tests below (jit on: eager SAC is slow)."""
     env = make("Pendulum-v0")
-    calls = []
+    calls, lines = [], []
     with jax.disable_jit(False):
-        make_pol, params, metrics = train_sac(env, TINY, progress=lambda s, m: calls.append(s))
-    return env, make_pol, params, metrics, calls
+        make_pol, params, metrics = train_sac(
+            env, TINY, on_eval=lambda s, m: calls.append(s), log=lines.append
+        )
+    return env, make_pol, params, metrics, calls, lines
 
 
 @pytest.mark.compiled
 def test_tiny_training_gives_finite_metrics_and_policies_of_the_right_shape(trained):
-    env, make_pol, params, metrics, calls = trained
+    env, make_pol, params, metrics, calls, lines = trained
     assert calls[0] == 0 and calls[-1] >= TINY.num_timesteps and len(calls) == 2
+    # one log line per evaluation: env steps and the evaluation return
+    assert len(lines) == 2 and all("eval return" in line for line in lines)
+    assert f"{calls[-1]}/{TINY.num_timesteps}" in lines[-1]
     hist = metrics["history"]
     assert hist["env_steps"] == calls
     for key in ("critic_loss", "actor_loss", "alpha"):
@@ -76,7 +81,7 @@ def test_tiny_training_gives_finite_metrics_and_policies_of_the_right_shape(trai
 
 @pytest.mark.compiled
 def test_checkpoint_round_trip_gives_identical_actions(trained, tmp_path):
-    env, make_pol, params, _, _ = trained
+    env, make_pol, params, _, _, _ = trained
     save_policy(tmp_path / "policy", params, TINY, env, env_id="Pendulum-v0")
     make2, params2, spec = load_policy(tmp_path / "policy", env=env)
     assert spec["config"] == TINY and spec["env_id"] == "Pendulum-v0"
@@ -125,12 +130,15 @@ def test_missing_and_mismatched_checkpoints_raise_clear_errors(tmp_path):
 
 
 def test_config_validation_names_the_problem():
+    """A bad setting is refused when the config is built, naming the field."""
     with pytest.raises(ValueError, match="min_replay_size"):
-        dataclasses.replace(TINY, min_replay_size=1000).validate()
+        dataclasses.replace(TINY, min_replay_size=1000)
     with pytest.raises(ValueError, match="num_evals"):
-        dataclasses.replace(TINY, num_evals=1).validate()
+        dataclasses.replace(TINY, num_evals=1)
     with pytest.raises(ValueError, match="hidden_layer_sizes"):
-        dataclasses.replace(TINY, hidden_layer_sizes=()).validate()
+        dataclasses.replace(TINY, hidden_layer_sizes=())
+    with pytest.raises(ValueError, match="target_entropy"):
+        SACConfig(target_entropy=float("inf"))
 
 
 EXPERIMENT_ARGS = ["pendulum-sac", "--steps", "1000", "--min_replay_size", "100"]

@@ -1,4 +1,4 @@
-"""jmbrl's SAC loop (jmbrl.agents.sac_train): the same parameters as brax's own
+"""jmbrl's SAC loop (jmbrl.agents.sac.train): the same parameters as brax's own
 ``sac.train`` (the independent reference), a resume that ends bit-identically to a run that
 was never stopped, and training states that cannot lie."""
 
@@ -13,8 +13,9 @@ import jax
 import numpy as np
 import pytest
 
-from jmbrl.agents import sac_train
 from jmbrl.agents.sac import SACConfig, ScaledActionWrapper
+from jmbrl.agents.sac import checkpoint as ckpt
+from jmbrl.agents.sac import train as loop
 from jmbrl.envs import make
 
 CONFIG = SACConfig(
@@ -42,9 +43,7 @@ def full_run(tmp_path_factory):
     """One uninterrupted run that saves its state after every evaluation."""
     directory = tmp_path_factory.mktemp("full")
     with jax.disable_jit(False):
-        _, params, metrics, history = sac_train.train(
-            _env(), CONFIG, EPISODE, checkpoint_dir=directory
-        )
+        _, params, metrics, history = loop.train(_env(), CONFIG, EPISODE, checkpoint_dir=directory)
     return directory, params, metrics, history
 
 
@@ -97,7 +96,7 @@ def test_the_loop_trains_the_parameters_brax_trains(full_run):
 
 @pytest.mark.compiled
 def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
-    """Stopped after its first evaluation past the pre-fill (the progress hook raises), then
+    """Stopped after its first evaluation past the pre-fill (the on_eval hook raises), then
     resumed from the saved state: the same parameters and learning curve, to the bit."""
     _, params, _, history = full_run
     calls = []
@@ -109,17 +108,15 @@ def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
 
     with jax.disable_jit(False):
         with pytest.raises(_StopError):
-            sac_train.train(
-                _env(), CONFIG, EPISODE, progress=stop_at_second, checkpoint_dir=tmp_path
-            )
-        spec = json.loads((tmp_path / sac_train.STATE_SPEC_FILE).read_text())
+            loop.train(_env(), CONFIG, EPISODE, on_eval=stop_at_second, checkpoint_dir=tmp_path)
+        spec = json.loads((tmp_path / ckpt.STATE_SPEC_FILE).read_text())
         assert spec["done_epochs"] == 1 and spec["env_steps"] == calls[1]
         resumed = []
-        _, params2, _, history2 = sac_train.train(
+        _, params2, _, history2 = loop.train(
             _env(),
             CONFIG,
             EPISODE,
-            progress=lambda step, m: resumed.append(step),
+            on_eval=lambda step, m: resumed.append(step),
             checkpoint_dir=tmp_path,
             resume_from=tmp_path,
         )
@@ -129,7 +126,7 @@ def test_a_resumed_run_ends_bit_identically(full_run, tmp_path):
         np.testing.assert_array_equal(history[key], history2[key], err_msg=key)
 
 
-def _small_carry(seed: int) -> sac_train.Carry:
+def _small_carry(seed: int) -> loop.Carry:
     """A carry of the real structure with small random leaves, built without networks or
     envs (so the test runs eagerly in a second)."""
     from brax.envs.base import State
@@ -138,7 +135,7 @@ def _small_carry(seed: int) -> sac_train.Carry:
 
     rng = np.random.default_rng(seed)
     leaf = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
-    learner = sac_train.TrainState(
+    learner = loop.TrainState(
         policy_params={"w": leaf(3, 2)},
         policy_optimizer_state=({"mu": leaf(3, 2)},),
         q_params={"w": leaf(4, 1)},
@@ -154,45 +151,45 @@ def _small_carry(seed: int) -> sac_train.Carry:
     buffer = ReplayBufferState(
         data=leaf(8, 5), insert_position=np.int32(3), sample_position=np.int32(0), key=leaf(2)
     )
-    return sac_train.Carry(learner, env_state, buffer, leaf(2), leaf(2))
+    return loop.Carry(learner, env_state, buffer, leaf(2), leaf(2))
 
 
 def test_a_saved_state_reads_back_exactly_and_other_settings_or_damage_are_refused(tmp_path):
     """Reference: the carry written (every leaf compared), the settings it was saved with and
     the bytes this test flips."""
     carry = _small_carry(1)
-    history = {k: [0.5, float("nan")] for k in sac_train._HISTORY_KEYS}
-    sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, 1, history)
+    history = {k: [0.5, float("nan")] for k in ckpt._HISTORY_KEYS}
+    ckpt.save_state(tmp_path, carry, CONFIG, EPISODE, 1, history)
     template = _small_carry(2)  # other values, the same structure
-    loaded, done, got_history = sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
+    loaded, done, got_history = ckpt.load_state(tmp_path, template, CONFIG, EPISODE)
     assert done == 1 and _max_diff(loaded, carry) == 0.0
     assert got_history["alpha"][0] == 0.5 and np.isnan(got_history["alpha"][1])
     other = dataclasses.replace(CONFIG, batch_size=8)
     with pytest.raises(ValueError, match=r"other settings.*batch_size"):
-        sac_train.load_state(tmp_path, template, other, EPISODE)
+        ckpt.load_state(tmp_path, template, other, EPISODE)
     with pytest.raises(ValueError, match="episode_length"):
-        sac_train.load_state(tmp_path, template, CONFIG, EPISODE + 1)
+        ckpt.load_state(tmp_path, template, CONFIG, EPISODE + 1)
     with pytest.raises(FileNotFoundError, match="sac_state.json is missing"):
-        sac_train.load_state(tmp_path / "nowhere", template, CONFIG, EPISODE)
-    sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, 2, history)
-    spec = json.loads((tmp_path / sac_train.STATE_SPEC_FILE).read_text())
+        ckpt.load_state(tmp_path / "nowhere", template, CONFIG, EPISODE)
+    ckpt.save_state(tmp_path, carry, CONFIG, EPISODE, 2, history)
+    spec = json.loads((tmp_path / ckpt.STATE_SPEC_FILE).read_text())
     payload = tmp_path / spec["payload"]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        [payload.name, sac_train.STATE_SPEC_FILE]
+        [payload.name, ckpt.STATE_SPEC_FILE]
     )  # the payload of the earlier save is gone
     data = bytearray(payload.read_bytes())
     data[len(data) // 2] ^= 0x01  # one flipped bit in the payload
     payload.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=r"sac_state\.[0-9a-f]+\.msgpack .*checksum"):
-        sac_train.load_state(tmp_path, template, CONFIG, EPISODE)
+        ckpt.load_state(tmp_path, template, CONFIG, EPISODE)
 
 
 @pytest.mark.slow  # eager network init and env reset take seconds
 def test_the_real_carry_round_trips(tmp_path):
     """Reference: the carry of the real networks, buffer and envs, leaf by leaf."""
-    init = sac_train._pieces(_env(), CONFIG, EPISODE)[0]
+    init = loop._pieces(_env(), CONFIG, EPISODE)[0]
     carry = init(CONFIG.seed)
-    history = {k: [] for k in sac_train._HISTORY_KEYS}
-    sac_train.save_state(tmp_path, carry, CONFIG, EPISODE, -1, history)
-    loaded, done, _ = sac_train.load_state(tmp_path, init(CONFIG.seed + 1), CONFIG, EPISODE)
+    history = {k: [] for k in ckpt._HISTORY_KEYS}
+    ckpt.save_state(tmp_path, carry, CONFIG, EPISODE, -1, history)
+    loaded, done, _ = ckpt.load_state(tmp_path, init(CONFIG.seed + 1), CONFIG, EPISODE)
     assert done == -1 and _max_diff(loaded, carry) == 0.0

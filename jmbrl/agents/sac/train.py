@@ -1,6 +1,7 @@
 """The SAC training loop: brax's algorithm and pieces, driven by a state that can be saved.
 
-:func:`jmbrl.agents.sac.train_sac` runs this loop. It is built from brax's own pieces:
+:func:`train_sac` (the entry point: a jmbrl env, a :class:`~jmbrl.agents.sac.SACConfig`,
+physical actions) runs :func:`train`, this loop. It is built from brax's own pieces:
 
 * the networks and their tanh-Gaussian policy (``brax.training.agents.sac.networks``);
 * the three losses (``sac.losses``);
@@ -17,13 +18,17 @@ instead of calling ``sac.train``:
   training envs' states, the training key and the evaluation key. brax's trainer keeps all of
   this in the locals of one call; its ``restore_checkpoint_path`` brings back only the
   policy and the normaliser. Here :func:`train` writes the carry after every evaluation
-  (:func:`save_state`). A run restarted from that state ends bit-identically to one that
-  was never stopped.
+  (:func:`~jmbrl.agents.sac.checkpoint.save_state`). A run restarted from that state ends
+  bit-identically to one that was never stopped.
 * **The temperature's settings.** brax builds the alpha optimiser inside ``train`` with a
   fixed step size of 3e-4. Here it is ``optax.adam(config.alpha_learning_rate)``. The entropy
   target goes through brax's own alpha loss: ``make_losses`` uses ``action_size`` only for
   its target ``-0.5 * action_size``, so ``action_size = -2 * target`` gives the target.
   No global of brax is touched.
+
+Reporting: after every evaluation (the initial one included) ``log`` gets one text line
+(env steps, evaluation return, critic loss, alpha, elapsed time; ``None``: silent) and
+``on_eval(env_steps, metrics)`` brax's metrics as floats.
 
 The loop runs in one process on one device (brax's ``pmap`` over local devices is left out).
 """
@@ -36,15 +41,22 @@ import math
 import os
 import time
 from collections.abc import Callable
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jmbrl.utils.io import config_differences, read_checked, write_checked
+from jmbrl.agents.sac.checkpoint import _HISTORY_KEYS, load_state, save_state
+from jmbrl.agents.sac.config import SACConfig
+from jmbrl.agents.sac.networks import (
+    Params,
+    Policy,
+    ScaledActionWrapper,
+    action_scale,
+    policy_factory,
+)
 from jmbrl.utils.quiet import import_mjx
 
 import_mjx()  # before brax: mujoco.mjx prints a warp notice (jmbrl.utils.quiet)
@@ -56,32 +68,7 @@ from brax.training.agents.sac import losses as sac_losses  # noqa: E402
 from brax.training.agents.sac import networks as sac_networks  # noqa: E402
 from brax.training.types import Transition  # noqa: E402
 
-if TYPE_CHECKING:
-    from jmbrl.agents.sac import SACConfig
-
-__all__ = [
-    "STATE_FILE",
-    "STATE_SPEC_FILE",
-    "Carry",
-    "TrainState",
-    "load_state",
-    "save_state",
-    "train",
-]
-
-STATE_FILE = "sac_state.msgpack"  # the payload's base name: written as sac_state.<sha>.msgpack
-STATE_SPEC_FILE = "sac_state.json"
-_STATE_FORMAT = "jmbrl-sac-train-state"
-_STATE_VERSION = 1
-_HISTORY_KEYS = (
-    "env_steps",
-    "eval_return",
-    "eval_return_std",
-    "critic_loss",
-    "actor_loss",
-    "alpha",
-    "wall_s",
-)
+__all__ = ["Carry", "TrainState", "train", "train_sac"]
 
 
 class TrainState(NamedTuple):
@@ -335,28 +322,45 @@ def _eval_metrics(episode_metrics, episode_steps) -> dict[str, float]:
     return metrics
 
 
+def _eval_line(step: int, total: int, metrics: dict[str, float], elapsed: float) -> str:
+    """The progress line of one evaluation."""
+    nan = math.nan
+    return (
+        f"SAC env steps {step:>8d}/{total}  eval return "
+        f"{metrics.get('eval/episode_reward', nan):9.2f} "
+        f"+- {metrics.get('eval/episode_reward_std', nan):7.2f}  critic loss "
+        f"{metrics.get('training/critic_loss', nan):9.4f}  alpha "
+        f"{metrics.get('training/alpha', nan):.4f}  ({elapsed:.1f} s)"
+    )
+
+
 def train(
     env: Env,
     config: SACConfig,
     episode_length: int,
-    progress: Callable[[int, dict[str, float]], None] | None = None,
+    on_eval: Callable[[int, dict[str, float]], None] | None = None,
     checkpoint_dir: str | os.PathLike | None = None,
     resume_from: str | os.PathLike | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[Callable[..., Any], tuple[Any, Any], dict[str, float], dict[str, list[float]]]:
     """Train SAC on ``env`` (an unbatched brax env whose actions are in ``[-1, 1]``).
 
     Args:
         env: the env; the episode, vmap and auto-reset wrappers are added here.
-        config: the (validated) settings.
+        config: the settings.
         episode_length: steps per episode of training and evaluation.
-        progress: ``progress(env_steps, metrics)`` after every evaluation (the initial one
+        on_eval: ``on_eval(env_steps, metrics)`` after every evaluation (the initial one
             included), ``metrics`` as floats under brax's names (``eval/episode_reward``,
             ``training/critic_loss``, ``training/alpha``, ``training/sps``, ...). An
             exception raised in it stops training and propagates; the state of that
             evaluation is already saved.
         checkpoint_dir: if given, the carry is saved there after every evaluation
-            (:func:`save_state`, atomic; the previous state stays valid until the new one
-            is complete).
+            (:func:`~jmbrl.agents.sac.checkpoint.save_state`, atomic; the previous state
+            stays valid until the new one is complete).
+        log: called with one progress line after every evaluation, before ``on_eval``
+            (env steps, evaluation return and its std over the episodes, critic loss,
+            alpha, elapsed seconds; None: silent). An exception raised in it propagates
+            as one of ``on_eval``'s.
         resume_from: a ``checkpoint_dir`` of an earlier run with the same config and
             episode length; training continues after its last saved evaluation.
 
@@ -384,6 +388,12 @@ def train(
         if checkpoint_dir is not None:
             save_state(checkpoint_dir, carry, config, episode_length, done, history)
 
+    def report(step: int, metrics: dict[str, float]) -> None:  # after record and checkpoint
+        if log is not None:
+            log(_eval_line(step, config.num_timesteps, metrics, history["wall_s"][-1]))
+        if on_eval is not None:
+            on_eval(step, metrics)
+
     def run_eval(training_metrics: dict[str, float]) -> dict[str, float]:
         nonlocal carry
         t = time.perf_counter()
@@ -401,8 +411,7 @@ def train(
             metrics = run_eval({})
             record(0, metrics)
             checkpoint(-1)  # -1: the initial evaluation, before the pre-fill
-            if progress is not None:
-                progress(0, metrics)
+            report(0, metrics)
     if done_epochs < 1:  # not yet past the pre-fill (-1: resumed after the initial evaluation)
         carry = prefill(carry)
         done_epochs = 0
@@ -417,77 +426,58 @@ def train(
         step = int(carry.learner.env_steps)
         record(step, metrics)
         checkpoint(index + 1)
-        if progress is not None:
-            progress(step, metrics)
+        report(step, metrics)
     params = (carry.learner.normalizer_params, carry.learner.policy_params)
     return make_policy, params, metrics, history
 
 
-# --------------------------------------------------------------------------- the state
-# Format: STATE_FILE holds flax's msgpack of the carry; STATE_SPEC_FILE (written after it)
-# the config, the episode length, how many evaluations after the initial one are done
-# (-1: only the initial evaluation, the pre-fill not yet run), the learning curve so far and
-# the SHA-256 of STATE_FILE. A complete spec vouches for a complete, unmodified state.
-
-
-def save_state(
-    path: str | os.PathLike,
-    carry: Carry,
+def train_sac(
+    env: Env,
     config: SACConfig,
-    episode_length: int,
-    done_epochs: int,
-    history: dict[str, list[float]],
-) -> Path:
-    """Write the carry after ``done_epochs`` evaluations (atomically); returns ``path``."""
-    from flax import serialization
+    on_eval: Callable[[int, dict[str, float]], None] | None = None,
+    scale: float | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume_from: str | os.PathLike | None = None,
+    log: Callable[[str], None] | None = print,
+) -> tuple[Callable[..., Policy], Params, dict[str, Any]]:
+    """Train SAC on ``env`` (:func:`train`, brax's algorithm).
 
-    payload = serialization.to_bytes(jax.tree.map(np.asarray, carry))
-    spec = {
-        "format": _STATE_FORMAT,
-        "version": _STATE_VERSION,
-        "config": dataclasses.asdict(config),
-        "episode_length": int(episode_length),
-        "done_epochs": int(done_epochs),
-        "env_steps": int(carry.learner.env_steps),
-        "history": history,
-    }
-    write_checked(path, STATE_FILE, payload, STATE_SPEC_FILE, spec)
-    return Path(path)
+    Args:
+        env: an unwrapped jmbrl (brax) ``Env``; the episode, vmap and auto-reset wrappers
+            are added.
+        config: :class:`~jmbrl.agents.sac.SACConfig`.
+        on_eval: called after every evaluation as ``on_eval(env_steps, metrics)`` with
+            brax's metrics as floats (``eval/episode_reward``, ``training/critic_loss``, ...).
+            An exception raised in it stops training and propagates.
+        scale: the action bound (default :func:`~jmbrl.agents.sac.networks.action_scale`).
+        checkpoint_dir: if given, the whole training state (networks, optimisers, replay
+            buffer, env states, keys) is saved there after every evaluation.
+        resume_from: the ``checkpoint_dir`` of a stopped run with the same config: training
+            continues after its last evaluation and ends as the uninterrupted run would.
+        log: called with one progress line per evaluation (env steps, evaluation return,
+            critic loss, alpha, elapsed seconds; None: silent).
 
-
-def load_state(
-    path: str | os.PathLike, template: Carry, config: SACConfig, episode_length: int
-) -> tuple[Carry, int, dict[str, list[float]]]:
-    """Read a :func:`save_state` directory into ``template``'s structure.
-
-    Returns ``(carry, done_epochs, history)``.
-
-    Raises:
-        FileNotFoundError: the directory or one of its files is missing.
-        ValueError: not a jmbrl SAC training state, a state of another config or episode
-            length, or bytes whose SHA-256 differs from the recorded one (each names the file).
+    Returns:
+        ``(make_policy, params, metrics)``: ``make_policy(params, deterministic=True)`` gives
+        a :func:`~jmbrl.agents.sac.networks.make_policy` policy; ``params`` the inference
+        params; ``metrics`` brax's last metrics plus ``history`` (one entry per evaluation:
+        ``env_steps``, ``eval_return``, ``eval_return_std``, ``critic_loss``, ``actor_loss``,
+        ``alpha``, ``wall_s``) and ``train_s`` (wall time including compilation).
     """
-    from flax import serialization
-
-    spec, data, file = read_checked(
-        path, STATE_SPEC_FILE, _STATE_FORMAT, _STATE_VERSION, "SAC training state"
+    scale = action_scale(env) if scale is None else float(scale)
+    episode_length = config.episode_length or int(env.horizon)
+    t0 = time.perf_counter()
+    _, params, final, history = train(
+        ScaledActionWrapper(env, scale),
+        config,
+        episode_length,
+        on_eval=on_eval,
+        checkpoint_dir=checkpoint_dir,
+        resume_from=resume_from,
+        log=log,
     )
-    changed = config_differences(spec.get("config"), dataclasses.asdict(config))
-    if changed or spec.get("episode_length") != episode_length:
-        raise ValueError(
-            f"{Path(path) / STATE_SPEC_FILE} is the state of a run with other settings "
-            f"(differs in {changed or ['episode_length']}); a resume needs the same settings"
-        )
-    try:
-        carry = serialization.from_bytes(template, data)
-    except Exception as err:  # msgpack / structure errors of many types
-        raise ValueError(
-            f"{file} does not match the networks and envs of its config: "
-            f"{type(err).__name__}: {err}"
-        ) from None
-    # JSON has no NaN (atomic_write_json writes null): the curve's gaps come back as NaN
-    history = {
-        k: [math.nan if v is None else v for v in spec.get("history", {}).get(k, [])]
-        for k in _HISTORY_KEYS
-    }
-    return jax.tree.map(jnp.asarray, carry), int(spec["done_epochs"]), history
+    metrics: dict[str, Any] = dict(final)
+    metrics["history"] = history
+    metrics["train_s"] = time.perf_counter() - t0
+    make = policy_factory(config, env.observation_size, env.action_size, scale)
+    return make, params, metrics
