@@ -84,6 +84,34 @@ def test_two_processes_equal_one(tmp_path):
     assert len(m["train_loss"]) == len(m["reference_train_loss"]) == 3
     assert m["loss_max_rel_diff"] <= 1e-5, m
     assert m["train_loss"][-1] < m["train_loss"][0]
+    # the orbax checkpoint: both processes wrote their shards, each read it back bit for bit
+    # (with the arrays' own shardings and replicated), and one process (this one) reads it
+    assert m["checkpoint_roundtrip_max_abs_diff"] == 0.0, m
+    assert m["checkpoint_replicated_max_abs_diff"] == 0.0, m
+    assert m["checkpoint_sharded_leaves"] == ["gain", "offset", "x", "x0", "y"]
+    state = Path(m["checkpoint"]) / "0" / "state"
+    assert (state / "ocdbt.process_0").is_dir() and (state / "ocdbt.process_1").is_dir()
+    _check_checkpoint_in_one_process(m)
+
+
+def _check_checkpoint_in_one_process(m: dict) -> None:
+    """Reference: the fingerprints the two processes recorded of their global arrays (checked
+    by ``load``), and the initial states drawn again here from the same seed."""
+    import jax
+    import numpy as np
+
+    from experiments.pendulum_common import initial_states, pendulum_problem
+    from jmbrl.utils import sharded_checkpoint as sc
+
+    target = {
+        k: jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype))
+        for k, (shape, dtype) in m["checkpoint_leaves"].items()
+    }
+    restored = sc.load(m["checkpoint"], target)
+    assert restored.step == 0 and restored.metadata["seed"] == 0
+    p, _ = pendulum_problem()
+    x0 = np.asarray(initial_states(p, jax.random.key(0), 8))
+    np.testing.assert_array_equal(np.asarray(restored.tree["x0"]), x0)
 
 
 def test_supervise_stops_the_others_when_one_fails(tmp_path):

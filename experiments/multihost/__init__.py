@@ -3,8 +3,8 @@
 The processes run JAX's multi-controller runtime (``jax.distributed``, through
 :mod:`jmbrl.utils.distributed`): each process runs this same program, the mesh spans the
 devices of all of them, and ``jax.jit`` over arrays sharded on that mesh is one SPMD program
-in which XLA inserts the collectives. There is no communication of jmbrl's own. Three parts,
-each checked against the same computation in one process:
+in which XLA inserts the collectives. There is no communication of jmbrl's own. Four parts,
+each checked against the same computation in one process or against what was written:
 
 1. **I2C** on ``--initial_states`` (64) thesis pendulum initial states, the batch sharded over
    the processes (each passes only its own rows), then every closed-loop controller in the
@@ -16,6 +16,11 @@ each checked against the same computation in one process:
    rows are sharded over the processes: every minibatch is split over the devices and XLA
    reduces the gradients; ``loss_max_abs_diff`` of the loss curves against
    :func:`jmbrl.models.train.fit` in one process.
+4. **A checkpoint** (:mod:`jmbrl.utils.sharded_checkpoint`, orbax) of the sharded initial
+   states, gains, offsets and data and of the replicated SNGP variables, every process writing
+   its own shards into ``--checkpoint_dir`` (the launcher: ``<run>/checkpoint``), then read
+   back with the same shardings and replicated: ``checkpoint_roundtrip_max_abs_diff`` and
+   ``checkpoint_replicated_max_abs_diff`` (0: bit for bit). One process can read it too.
 
 Two ways to run it::
 
@@ -80,6 +85,12 @@ class MultihostConfig:
     num_features: int = option(64, "SNGP random Fourier features")
     learning_rate: float = option(3e-3, "Adam step size")
     reference: bool = option(True, "process 0 also runs each part in one process and compares")
+    checkpoint_dir: str = option(
+        "",
+        "directory that every process writes the orbax checkpoint of the sharded arrays to "
+        "(on a cluster a shared file system; '': no checkpoint; the launcher uses its run "
+        "directory's checkpoint/)",
+    )
     timeout: float = option(900.0, "launcher: seconds before the processes are stopped")
 
     def validate(self) -> None:
@@ -107,8 +118,9 @@ class MultihostConfig:
 
 
 # ------------------------------------------------------------------------ the SPMD program
-def _i2c_part(config: MultihostConfig, ctx: RunContext, mesh) -> dict:
-    """I2C with the initial states sharded, then each controller in the true env."""
+def _i2c_part(config: MultihostConfig, ctx: RunContext, mesh) -> tuple[dict, dict]:
+    """I2C with the initial states sharded, then each controller in the true env. Returns the
+    metrics and the sharded arrays (initial states, gains, offsets) for the checkpoint."""
     import jax
 
     from experiments.pendulum_common import closed_loop, initial_states, pendulum_problem
@@ -139,9 +151,10 @@ def _i2c_part(config: MultihostConfig, ctx: RunContext, mesh) -> dict:
     t0 = time.perf_counter()
     compiled = jax.jit(solve_and_evaluate).lower(x0).compile()
     t1 = time.perf_counter()
-    gains, cost, iterations = jax.block_until_ready(compiled(x0))
+    sharded_gains, cost, iterations = jax.block_until_ready(compiled(x0))
     t2 = time.perf_counter()
-    gains, cost, iterations = dist.gather((gains, cost, iterations))
+    arrays = {"x0": x0, "gain": sharded_gains[0], "offset": sharded_gains[1]}
+    gains, cost, iterations = dist.gather((sharded_gains, cost, iterations))
     out = {
         "env_cost": cost.tolist(),
         "mean_env_cost": float(cost.mean()),
@@ -167,7 +180,7 @@ def _i2c_part(config: MultihostConfig, ctx: RunContext, mesh) -> dict:
             reference_i2c_s=time.perf_counter() - t,
         )
         ctx.log(f"I2C one process: max |env cost difference| {out['max_abs_diff']:.3g}")
-    return out
+    return out, arrays
 
 
 def _rollout_part(config: MultihostConfig, ctx: RunContext, mesh) -> dict:
@@ -210,8 +223,10 @@ def _data(seed: int, n: int):
     return x, y.astype(np.float32)
 
 
-def _fit_part(config: MultihostConfig, ctx: RunContext, mesh) -> dict:
-    """An SNGP fit with the rows sharded over the processes, against ``fit`` in one."""
+def _fit_part(config: MultihostConfig, ctx: RunContext, mesh) -> tuple[dict, dict]:
+    """An SNGP fit with the rows sharded over the processes, against ``fit`` in one. Returns
+    the metrics and the arrays for the checkpoint (the sharded data, the replicated
+    variables flattened to ``variables/<path>``)."""
     import jax
 
     from jmbrl.models import SNGP
@@ -254,6 +269,60 @@ def _fit_part(config: MultihostConfig, ctx: RunContext, mesh) -> dict:
             reference_fit_s=ref.train_s,
         )
         ctx.log(f"SNGP one process: max |loss difference| {diff:.3g}")
+    from flax import traverse_util
+
+    flat = traverse_util.flatten_dict(dict(result.variables), sep="/")
+    return out, {"x": x, "y": y, **{f"variables/{k}": v for k, v in flat.items()}}
+
+
+def _checkpoint_part(config: MultihostConfig, ctx: RunContext, arrays: dict) -> dict:
+    """The sharded and replicated arrays written by every process into one orbax checkpoint
+    (:mod:`jmbrl.utils.sharded_checkpoint`), then read back twice: with their own shardings
+    and replicated on every device. Both must equal what was written, bit for bit."""
+    import jax
+    import jax.numpy as jnp
+
+    from jmbrl.utils import distributed as dist
+    from jmbrl.utils import sharded_checkpoint as sc
+
+    if not config.checkpoint_dir:
+        ctx.log("checkpoint: skipped (no --checkpoint_dir)")
+        return {}
+    path = Path(config.checkpoint_dir)
+    step = len(sc.steps(path))  # the next step: a rerun into the same directory appends
+    t0 = time.perf_counter()
+    sc.save(path, step, arrays, metadata={"what": "multihost-demo arrays", "seed": config.seed})
+    t1 = time.perf_counter()
+    same = sc.load(path, arrays, step=step).tree
+    t2 = time.perf_counter()
+    replicated = sc.load(
+        path, {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in arrays.items()}, step=step
+    ).tree
+
+    @jax.jit
+    def max_abs_diff(a, b):  # one SPMD reduction per pair, replicated result
+        return jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
+
+    def worst(tree):
+        return max(float(dist.gather(max_abs_diff(arrays[k], tree[k]))) for k in arrays)
+
+    out = {
+        "checkpoint": os.fspath(path),
+        "checkpoint_step": step,
+        "checkpoint_leaves": {k: [list(v.shape), str(v.dtype)] for k, v in arrays.items()},
+        "checkpoint_sharded_leaves": sorted(
+            k for k, v in arrays.items() if not v.sharding.is_fully_replicated
+        ),
+        "checkpoint_roundtrip_max_abs_diff": worst(same),
+        "checkpoint_replicated_max_abs_diff": worst(replicated),
+        "checkpoint_save_s": t1 - t0,
+        "checkpoint_load_s": t2 - t1,
+    }
+    ctx.log(
+        f"checkpoint: {len(arrays)} arrays in {path}, read back with max |difference| "
+        f"{out['checkpoint_roundtrip_max_abs_diff']:.3g} (own shardings) and "
+        f"{out['checkpoint_replicated_max_abs_diff']:.3g} (replicated)"
+    )
     return out
 
 
@@ -275,9 +344,12 @@ def run_spmd(config: MultihostConfig, ctx: RunContext) -> dict:
         "jax": jax.__version__,
         "initial_states": config.initial_states,
     }
-    metrics.update(_i2c_part(config, ctx, mesh))
+    i2c_metrics, i2c_arrays = _i2c_part(config, ctx, mesh)
+    metrics.update(i2c_metrics)
     metrics.update(_rollout_part(config, ctx, mesh))
-    metrics.update(_fit_part(config, ctx, mesh))
+    fit_metrics, fit_arrays = _fit_part(config, ctx, mesh)
+    metrics.update(fit_metrics)
+    metrics.update(_checkpoint_part(config, ctx, {**i2c_arrays, **fit_arrays}))
     return metrics
 
 
@@ -479,6 +551,8 @@ def run_processes(config: MultihostConfig, out: Path, timeout: float | None = No
 
     port = _free_port()
     n = config.num_processes
+    if not config.checkpoint_dir:
+        config = dataclasses.replace(config, checkpoint_dir=str(out / "checkpoint"))
     commands = [
         [sys.executable, "-m", "experiments.multihost", "--process_id", str(i)]
         + ["--coordinator", f"localhost:{port}", "--out", str(out / "spmd")]

@@ -13,8 +13,13 @@
 * :mod:`jmbrl.inference.linalg` — :func:`symmetrize`, :func:`cholesky` (jitter ladder + flag),
   :func:`psd_solve`.
 
-All functions are unbatched and free of ``jax.jit``: ``vmap`` over batches and jit at the
-call site. A covariance that is not positive definite raises ``ValueError`` eagerly and is
+* :mod:`jmbrl.inference.batch_last` — the same operations (``cholesky``, ``psd_solve``,
+  ``linear_conditional``, ``sigma_points``, ``propagate``, ``nudge``, ...) for a batch held
+  with its axes *last* (``mean [n, *B]``, ``cov [n, n, *B]``): thousands of small Gaussians
+  at once, as I2C's batched passes hold them (``from jmbrl.inference import batch_last``).
+
+The functions above are unbatched and free of ``jax.jit``: ``vmap`` over batches (or use
+:mod:`~jmbrl.inference.batch_last`) and jit at the call site. A covariance that is not positive definite raises ``ValueError`` eagerly and is
 flagged (``ok = False``) or NaN under tracing; see :mod:`jmbrl.inference.linalg`.
 """
 
