@@ -191,17 +191,17 @@ LIBRARY_CASES = {
         "eval_fraction=-0.5 must be in [0, 1)",
     ),
     "max_epochs 0": (
-        lambda: TrainConfig(max_epochs=0).validate(),
+        lambda: TrainConfig(max_epochs=0),
         ValueError,
         "max_epochs=0 must be an integer >= 1",
     ),
     "batch_size 0": (
-        lambda: TrainConfig(batch_size=0).validate(),
+        lambda: TrainConfig(batch_size=0),
         ValueError,
         "batch_size=0 must be an integer >= 1",
     ),
     "several bad settings named at once": (
-        lambda: TrainConfig(learning_rate=-1.0, lr_schedule="linear").validate(),
+        lambda: TrainConfig(learning_rate=-1.0, lr_schedule="linear"),
         ValueError,
         "learning_rate=-1.0 must be a finite number > 0; lr_schedule='linear' must be one of",
     ),

@@ -231,47 +231,10 @@ class DAggerState(NamedTuple):
     best: tuple[float, int, Any] | None = None
 
 
-def dagger(
-    expert: Callable,
-    learner: Learner,
-    step: Callable,
-    reward: Callable,
-    initial_states: Callable,
-    config: DAggerConfig,
-    key: jax.Array,
-    log: Callable[[str], None] | None = None,
-    state: DAggerState | None = None,
-    on_round: Callable[[DAggerState], None] | None = None,
-) -> DAggerResult:
-    """Distil ``expert`` into ``learner`` by DAgger.
-
-    Args:
-        expert: ``expert(key, obs, t) -> action [m]`` (its deterministic labels are taken
-            with a fixed key; pass a deterministic expert).
-        learner: a :class:`Learner`.
-        step: the system ``step(obs, action) -> next obs`` (e.g. pure dynamics).
-        reward: ``reward(obs, action) -> []`` for the returns in the history.
-        initial_states: ``initial_states(key, num) -> [num, o]``.
-        config: :class:`DAggerConfig`.
-        key: PRNG key.
-        log: called with one line per round.
-        state: a :class:`DAggerState` of an earlier run with the same arguments (e.g. from
-            :func:`load_dagger_state`): the run continues with its ``next_round``.
-        on_round: called with the :class:`DAggerState` after every round (e.g. to save it);
-            an exception raised in it stops the run and propagates.
-    """
-    T, E = config.horizon, config.episodes_per_round
-    if state is None:
-        key, key_init = jax.random.split(key)
-        state = DAggerState(0, learner.init(key_init), key, (None, None), [], np.zeros((0,)))
-    elif not 0 < state.next_round <= config.rounds:
-        raise ValueError(
-            f"DAgger state after {state.next_round} rounds cannot continue a run of "
-            f"{config.rounds} rounds"
-        )
-    params, key, (buf_x, buf_u) = state.params, state.key, state.buffer
-    history, best = list(state.history), state.best  # best: (learner return, round, params)
-    visited = list(state.visited) if state.next_round else []
+def _episodes(expert: Callable, learner: Learner, step: Callable, reward: Callable, T: int):
+    """``episodes(params, beta, x0 [E, o], keys [E]) -> (xs [E, T, o], labels [E, T, m],
+    returns [E])`` (jitted): ``T``-step roll-outs that execute the expert with probability
+    ``beta`` at each step and the learner otherwise, labelled with the expert's actions."""
 
     def run_episode(params, beta, x0, key):
         policy = learner.policy(params)
@@ -289,7 +252,61 @@ def dagger(
         _, (xs, labels, r) = jax.lax.scan(body, x0, (jnp.arange(T), keys))
         return xs, labels, jnp.sum(r)
 
-    episodes = jax.jit(jax.vmap(run_episode, in_axes=(None, None, 0, 0)))
+    return jax.jit(jax.vmap(run_episode, in_axes=(None, None, 0, 0)))
+
+
+def _aggregate(buffer, xs: np.ndarray, labels: np.ndarray, size: int):
+    """The buffer ``(observations, actions)`` (``(None, None)`` when empty) with the round's
+    ``xs [E, T, o]`` and ``labels [E, T, m]`` appended, cut to its last ``size`` pairs."""
+    buf_x, buf_u = buffer
+    new_x, new_u = xs.reshape(-1, xs.shape[-1]), labels.reshape(-1, labels.shape[-1])
+    buf_x = new_x if buf_x is None else np.concatenate([buf_x, new_x])
+    buf_u = new_u if buf_u is None else np.concatenate([buf_u, new_u])
+    return buf_x[-size:], buf_u[-size:]
+
+
+def dagger(
+    expert: Callable,
+    learner: Learner,
+    step: Callable,
+    reward: Callable,
+    initial_states: Callable,
+    config: DAggerConfig,
+    key: jax.Array,
+    log: Callable[[str], None] | None = print,
+    state: DAggerState | None = None,
+    on_round: Callable[[DAggerState], None] | None = None,
+) -> DAggerResult:
+    """Distil ``expert`` into ``learner`` by DAgger.
+
+    Args:
+        expert: ``expert(key, obs, t) -> action [m]`` (its deterministic labels are taken
+            with a fixed key; pass a deterministic expert).
+        learner: a :class:`Learner`.
+        step: the system ``step(obs, action) -> next obs`` (e.g. pure dynamics).
+        reward: ``reward(obs, action) -> []`` for the returns in the history.
+        initial_states: ``initial_states(key, num) -> [num, o]``.
+        config: :class:`DAggerConfig`.
+        key: PRNG key.
+        log: called with one line per round (None: silent).
+        state: a :class:`DAggerState` of an earlier run with the same arguments (e.g. from
+            :func:`load_dagger_state`): the run continues with its ``next_round``.
+        on_round: called with the :class:`DAggerState` after every round (e.g. to save it);
+            an exception raised in it stops the run and propagates.
+    """
+    T, E = config.horizon, config.episodes_per_round
+    if state is None:
+        key, key_init = jax.random.split(key)
+        state = DAggerState(0, learner.init(key_init), key, (None, None), [], np.zeros((0,)))
+    elif not 0 < state.next_round <= config.rounds:
+        raise ValueError(
+            f"DAgger state after {state.next_round} rounds cannot continue a run of "
+            f"{config.rounds} rounds"
+        )
+    params, key, (buf_x, buf_u) = state.params, state.key, state.buffer
+    history, best = list(state.history), state.best  # best: (learner return, round, params)
+    visited = list(state.visited) if state.next_round else []
+    episodes = _episodes(expert, learner, step, reward, T)
     for r in range(state.next_round, config.rounds):
         beta = config.beta0 * config.beta_decay**r
         key, k_x0, k_ep, k_fit = jax.random.split(key, 4)
@@ -299,10 +316,7 @@ def dagger(
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(labels))):
             raise FloatingPointError(f"DAgger round {r}: the roll-outs or labels are not finite")
         visited.append(xs)
-        new_x, new_u = xs.reshape(-1, xs.shape[-1]), labels.reshape(-1, labels.shape[-1])
-        buf_x = new_x if buf_x is None else np.concatenate([buf_x, new_x])
-        buf_u = new_u if buf_u is None else np.concatenate([buf_u, new_u])
-        buf_x, buf_u = buf_x[-config.buffer_size :], buf_u[-config.buffer_size :]
+        buf_x, buf_u = _aggregate((buf_x, buf_u), xs, labels, config.buffer_size)
         params, info = learner.fit(params, buf_x, buf_u, k_fit)
         entry = {
             "round": r,

@@ -40,6 +40,7 @@ Usage::
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -60,6 +61,7 @@ __all__ = [
     "DistillConfig",
     "DistillData",
     "DistillResult",
+    "RowSplit",
     "distillation_data",
     "distilled_policy",
     "fit_moment_matching",
@@ -87,8 +89,10 @@ class DistillData(NamedTuple):
     groups: np.ndarray
 
 
-class DistillConfig(NamedTuple):
-    """Settings of :func:`fit_moment_matching` (thesis defaults where it gives them).
+@dataclasses.dataclass(frozen=True)
+class DistillConfig:
+    """Settings of :func:`fit_moment_matching` (thesis defaults where it gives them; frozen,
+    hashable, checked on construction).
 
     Attributes:
         learning_rate: Adam step size (thesis: ``1e-4``).
@@ -113,6 +117,11 @@ class DistillConfig(NamedTuple):
     stop_loss: float = 1e-3
     log_every: int = 100
     grad_clip: float = 10.0
+
+    def __post_init__(self):
+        """Raise ``ValueError`` naming every bad setting
+        (:func:`~jmbrl.models.train.check_training_settings`)."""
+        check_training_settings(self, {"split_by": _SPLITS})
 
 
 class DistillResult(NamedTuple):
@@ -260,10 +269,25 @@ def validate_distillation_data(inputs, target_mean, target_cov, groups) -> Disti
     return DistillData(x, mean, cov, groups.astype(np.int64))
 
 
+class RowSplit(NamedTuple):
+    """A held-out split of the rows (:func:`split_rows`); unpacks as
+    ``train_index, eval_index``.
+
+    Attributes:
+        train_index: ``[P_train]`` int, the sorted training rows.
+        eval_index: ``[P_eval]`` int, the sorted evaluation rows (``[0]`` without an
+            evaluation set).
+    """
+
+    train_index: np.ndarray
+    eval_index: np.ndarray
+
+
 def split_rows(
     groups, eval_fraction: float, split_by: str = "controller", key: jax.Array | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(train_index, eval_index)`` (sorted row indices) of a held-out split.
+) -> RowSplit:
+    """:class:`RowSplit` ``(train_index, eval_index)`` (sorted row indices) of a held-out
+    split.
 
     ``"controller"``: ``round(eval_fraction * G)`` of the ``G`` distinct groups (at least one,
     at most ``G - 1``) are held out entirely; ``"random"``: ``round(eval_fraction * P)`` rows.
@@ -281,7 +305,7 @@ def split_rows(
     P = groups.shape[0]
     key = jax.random.key(0) if key is None else key
     if eval_fraction == 0.0:
-        return np.arange(P), np.arange(0)
+        return RowSplit(np.arange(P), np.arange(0))
     if split_by == "random":
         n_eval = min(max(int(round(eval_fraction * P)), 1), P - 1)
         if n_eval < 1:
@@ -299,7 +323,7 @@ def split_rows(
         n_eval = min(max(int(round(eval_fraction * G)), 1), G - 1)
         held_ids = ids[np.asarray(jax.random.permutation(key, G))[:n_eval]]
         held = np.isin(groups, held_ids)
-    return np.flatnonzero(~held), np.flatnonzero(held)
+    return RowSplit(np.flatnonzero(~held), np.flatnonzero(held))
 
 
 def mm_loss(model, variables, x, target_mean, target_cov, train: bool = False, mutable=()):
@@ -339,7 +363,6 @@ def fit_moment_matching(
         FloatingPointError: a non-finite loss (divergence).
     """
     config = DistillConfig() if config is None else config
-    check_training_settings(config, {"split_by": ("controller", "random")})
     data = validate_distillation_data(*data)
     check_target_width(model, data.target_mean.shape[1], "the target actions")
     key = jax.random.key(0) if key is None else key

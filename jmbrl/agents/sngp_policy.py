@@ -41,6 +41,7 @@ from jmbrl.utils.checks import check_array
 
 __all__ = [
     "POLICY_KIND",
+    "LoadedPolicy",
     "PolicyModel",
     "PolicyParams",
     "as_policy",
@@ -92,6 +93,19 @@ def as_policy(pm: PolicyModel):
         return predict_action(pm, x)[0]
 
     return act
+
+
+class LoadedPolicy(NamedTuple):
+    """What :func:`load_sngp_policy` returns; unpacks as ``pm, info``.
+
+    Attributes:
+        policy: the :class:`PolicyModel`.
+        info: the recorded metadata (``kind``, ``env_id``, ``angle_dims``, ``low``, ``high``
+            and any keyword info of :func:`save_sngp_policy`).
+    """
+
+    policy: PolicyModel
+    info: dict
 
 
 class _Spec(NamedTuple):
@@ -205,8 +219,9 @@ def save_sngp_policy(path, pm: PolicyModel, env_id: str | None = None, **info):
     )
 
 
-def load_sngp_policy(path) -> tuple[PolicyModel, dict]:
-    """Load a :func:`save_sngp_policy` checkpoint: ``(PolicyModel, info)``.
+def load_sngp_policy(path) -> LoadedPolicy:
+    """Load a :func:`save_sngp_policy` checkpoint: :class:`LoadedPolicy` ``(PolicyModel,
+    info)``.
 
     Raises:
         FileNotFoundError: no checkpoint at ``path``.
@@ -223,4 +238,5 @@ def load_sngp_policy(path) -> tuple[PolicyModel, dict]:
     low, high = float(info["low"]), float(info["high"])
     if not low <= high:
         raise ValueError(f"checkpoint {path}: bad action bounds [{low}, {high}]")
-    return PolicyModel(model, params, tuple(int(d) for d in info["angle_dims"]), low, high), info
+    angle_dims = tuple(int(d) for d in info["angle_dims"])
+    return LoadedPolicy(PolicyModel(model, params, angle_dims, low, high), info)

@@ -387,7 +387,9 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
             else:
                 res = bl.nudge(nudged_cost, z, alpha, config.cost_rule)
             zf = res.posterior
-            pr = bl.propagate(dyn_z, zf, config.dynamics_rule)
+            # check_finite=False: a non-finite prediction reaches the next step's nudge,
+            # whose ok is False for non-finite costs (log Z), and the evaluation's costs
+            pr = bl.propagate(dyn_z, zf, config.dynamics_rule, check_finite=False)
             pred = predicted(pr.output)
             ok = res.ok & pr.ok
             return pred, _Filtered(z, zf, pred, pr.cross_cov, res.ess, ok)
@@ -445,7 +447,7 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
                 dyn_points = sp
             else:
                 dyn_points = bl.sigma_points(z, config.dynamics_rule, chol=chol)
-            pr = bl.propagate(dyn_z, z, config.dynamics_rule, points=dyn_points)
+            pr = bl.propagate(dyn_z, z, config.dynamics_rule, points=dyn_points, check_finite=False)
             pred = predicted(pr.output)
             node_costs = bl.map_points(cost_z, sp.points)
             return pred, (z, bl.map_batch(cost_z, z.mean), node_costs, pr.ok & sp.ok)

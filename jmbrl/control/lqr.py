@@ -69,8 +69,9 @@ References:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -446,6 +447,216 @@ def _project_psd(Q, N, R):
     return H[:, :n, :n], H[:, :n, n:], H[:, n:, n:]
 
 
+class _ILQRProblem(NamedTuple):
+    """The fixed setting of one :func:`ilqr` run (closed over by its steps; not a pytree
+    argument of any transformation)."""
+
+    dynamics: Callable[[jax.Array, jax.Array], jax.Array]
+    cost: Callable[[jax.Array, jax.Array], jax.Array]
+    terminal_cost: Callable[[jax.Array], jax.Array]
+    x0: jax.Array  # [n]
+    low: jax.Array | None  # [m]
+    high: jax.Array | None  # [m]
+    bounded: tuple[jax.Array, jax.Array] | None  # [T, m] bounds of the clamped backward pass
+    make_psd: bool
+    dtype: Any
+
+
+class _ILQRSchedule(NamedTuple):
+    """The static options of the iterations: line search, stopping test and regularisation."""
+
+    alphas: jax.Array  # [S] step sizes
+    tol: float
+    tiny: float
+    mu_min: float
+    mu_max: float
+    mu_factor: float
+    max_iterations: int
+
+
+def _check_ilqr_options(x0, U0, max_iterations, step_sizes):
+    """``(x0 [n], U0 [T, m], step sizes [S] numpy)`` after the shape and option checks."""
+    x0 = jnp.asarray(x0)
+    U0 = jnp.asarray(U0)
+    if x0.ndim != 1:
+        raise ValueError(
+            f"ilqr: x0 must have shape [n] (vmap ilqr for a batch), got {list(x0.shape)}"
+        )
+    if U0.ndim != 2 or U0.shape[0] < 1:
+        raise ValueError(f"ilqr: U0 must have shape [T, m] with T >= 1, got {list(U0.shape)}")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int | np.integer):
+        raise ValueError(f"ilqr: max_iterations must be an int, got {max_iterations!r}")
+    if max_iterations < 1:
+        raise ValueError(f"ilqr: max_iterations must be >= 1, got {max_iterations}")
+    alphas = np.asarray(step_sizes, dtype=float)
+    if alphas.ndim != 1 or alphas.size == 0 or not np.all(alphas > 0):
+        raise ValueError(
+            f"ilqr: step_sizes must be a non-empty sequence of positive numbers, got {step_sizes!r}"
+        )
+    return x0, U0, alphas
+
+
+def _check_scalar_output(out, what: str) -> None:
+    if getattr(out, "shape", None) != ():
+        raise ValueError(
+            f"ilqr: {what} must return a scalar, got {getattr(out, 'shape', type(out).__name__)}"
+        )
+
+
+def _ilqr_problem(
+    dynamics, cost, terminal_cost, x0, horizon: int, m: int, action_low, action_high, make_psd
+) -> _ILQRProblem:
+    """The :class:`_ILQRProblem` of checked ``x0`` (already of the run's dtype): the bounds
+    broadcast to ``[m]`` (and ``[T, m]``), the callbacks' output shapes checked, a zero
+    ``terminal_cost`` when none is given."""
+    n, dtype = x0.shape[0], x0.dtype
+    low = _bound("action_low", action_low, m, dtype)
+    high = _bound("action_high", action_high, m, dtype)
+    bounded = None
+    if low is not None or high is not None:
+        inf = jnp.full((horizon, m), jnp.inf, dtype)
+        bounded = (
+            -inf if low is None else jnp.broadcast_to(low, (horizon, m)),
+            inf if high is None else jnp.broadcast_to(high, (horizon, m)),
+        )
+
+    x_spec = jax.ShapeDtypeStruct((n,), dtype)
+    u_spec = jax.ShapeDtypeStruct((m,), dtype)
+    out = jax.eval_shape(dynamics, x_spec, u_spec)
+    if getattr(out, "shape", None) != (n,):
+        raise ValueError(
+            f"ilqr: dynamics(x [{n}], u [{m}]) must return shape [{n}], got "
+            f"{getattr(out, 'shape', type(out).__name__)}"
+        )
+    _check_scalar_output(jax.eval_shape(cost, x_spec, u_spec), f"cost(x [{n}], u [{m}])")
+    if terminal_cost is None:
+
+        def terminal_cost(x):
+            del x
+            return jnp.zeros((), dtype)
+
+    else:
+        _check_scalar_output(jax.eval_shape(terminal_cost, x_spec), f"terminal_cost(x [{n}])")
+    return _ILQRProblem(dynamics, cost, terminal_cost, x0, low, high, bounded, make_psd, dtype)
+
+
+def _ilqr_rollout(pb: _ILQRProblem, X_ref, U_ref, K, k, alpha):
+    """Closed-loop roll-out ``u_t = clip(U_t + alpha k_t + K_t (x_t - X_t))`` from ``pb.x0``:
+    ``(X [T+1, n], U [T, m], total cost [])``."""
+
+    def step(carry, _):
+        t, x = carry
+        x_ref, u_ref, K_t, k_t = _index((X_ref, U_ref, K, k), t)
+        u = _clip(u_ref + alpha * k_t + K_t @ (x - x_ref), pb.low, pb.high)
+        return (t + 1, pb.dynamics(x, u).astype(pb.dtype)), (x, u, pb.cost(x, u))
+
+    init = (jnp.zeros((), jnp.int32), pb.x0)
+    (_, x_T), (X, U, C) = jax.lax.scan(step, init, None, length=U_ref.shape[0])
+    X = jnp.concatenate([X, x_T[None]], axis=0)
+    return X, U, jnp.sum(C) + pb.terminal_cost(x_T)
+
+
+def _ilqr_backward(pb: _ILQRProblem, X, U, mu) -> _Backward:
+    """Steps 1 and 2 of an iteration (module docstring): the LQ model along ``(X, U)`` and its
+    regularised (and, with bounds, clamped) Riccati recursion."""
+    dynamics, cost, terminal_cost = pb.dynamics, pb.cost, pb.terminal_cost
+    A, B = jax.vmap(jax.jacfwd(dynamics, argnums=(0, 1)))(X[:-1], U)
+    q, r = jax.vmap(jax.grad(cost, argnums=(0, 1)))(X[:-1], U)
+    (Q, N), (_, R) = jax.vmap(jax.hessian(cost, argnums=(0, 1)))(X[:-1], U)
+    Qf = jax.hessian(terminal_cost)(X[-1])
+    if pb.make_psd:
+        Q, N, R = _project_psd(Q, N, R)
+        Qf = _project_psd(Qf[None], Qf[None, :, :0], Qf[None, :0, :0])[0][0]
+    qf = jax.grad(terminal_cost)(X[-1])
+    problem = _LQProblem(A, B, symmetrize(Q), symmetrize(R), N, q, r, jnp.zeros_like(q))
+    clamp = None if pb.bounded is None else (U, *pb.bounded)
+    return _backward(problem, symmetrize(Qf), qf, mu, clamp)
+
+
+def _line_search(pb: _ILQRProblem, alphas, state: _ILQRState, bw: _Backward):
+    """Step 3: every step size's roll-out at once (``vmap``); ``(X [T+1, n], U [T, m],
+    cost [])`` of the cheapest (a non-finite cost counts as ``inf``)."""
+    rollout = functools.partial(_ilqr_rollout, pb)
+    Xs, Us, Js = jax.vmap(rollout, in_axes=(None, None, None, None, 0))(
+        state.states, state.actions, bw.K, bw.k, alphas
+    )
+    Js = jnp.where(jnp.isfinite(Js), Js, jnp.inf)
+    best = jnp.argmin(Js)
+    return Xs[best], Us[best], Js[best]
+
+
+def _converged(sched: _ILQRSchedule, state: _ILQRState, bw: _Backward, ok, accepted, J_new):
+    """Step 4's stopping test: an accepted step's relative decrease, or (at ``mu <= mu_min``)
+    the quadratic model's predicted relative decrease, below ``tol``."""
+    scale = jnp.maximum(jnp.abs(state.cost), sched.tiny)
+    predicted = -(jnp.sum(bw.dv_linear) + 0.5 * jnp.sum(bw.dv_quadratic))
+    return (accepted & ((state.cost - J_new) < sched.tol * scale)) | (
+        ok & (state.mu <= sched.mu_min) & (predicted < sched.tol * scale)
+    )
+
+
+def _regularisation(sched: _ILQRSchedule, state: _ILQRState, accepted, converged):
+    """Tassa et al.'s schedule: ``(mu, delta)`` down after an accepted step, unchanged when
+    converged without one (at the optimum: the final gains stay), else up."""
+    f = sched.mu_factor
+    delta_up = jnp.maximum(f, state.delta * f)
+    mu_up = jnp.maximum(sched.mu_min, state.mu * delta_up)
+    delta_down = jnp.minimum(1.0 / f, state.delta / f)
+    mu_down = state.mu * delta_down
+    mu_down = jnp.where(mu_down > sched.mu_min, mu_down, 0.0)
+    keep = converged & jnp.logical_not(accepted)
+    mu = jnp.where(accepted, mu_down, jnp.where(keep, state.mu, mu_up))
+    delta = jnp.where(accepted, delta_down, jnp.where(keep, state.delta, delta_up))
+    return mu, delta
+
+
+def _ilqr_iteration(pb: _ILQRProblem, sched: _ILQRSchedule, state: _ILQRState) -> _ILQRState:
+    """One iteration (the ``while_loop`` body): backward pass, line search, stopping test and
+    regularisation update; the cost never increases (a rejected step keeps the trajectory)."""
+    bw = _ilqr_backward(pb, state.states, state.actions, state.mu)
+    ok = jnp.all(bw.ok)
+    X_new, U_new, J_new = _line_search(pb, sched.alphas, state, bw)
+    accepted = ok & (J_new < state.cost)
+    converged = _converged(sched, state, bw, ok, accepted, J_new)
+    mu, delta = _regularisation(sched, state, accepted, converged)
+    J = jnp.where(accepted, J_new, state.cost)
+    iteration = state.iteration + 1
+    done = converged | (mu > sched.mu_max) | (iteration >= sched.max_iterations)
+    return _ILQRState(
+        iteration=iteration,
+        states=jnp.where(accepted, X_new, state.states),
+        actions=jnp.where(accepted, U_new, state.actions),
+        cost=J,
+        K=jnp.where(ok, bw.K, state.K),
+        mu=mu.astype(pb.dtype),
+        delta=delta.astype(pb.dtype),
+        converged=converged,
+        done=done,
+        costs=state.costs.at[state.iteration].set(J),
+    )
+
+
+def _not_done(state: _ILQRState):
+    return jnp.logical_not(state.done)
+
+
+def _ilqr_result(pb: _ILQRProblem, final: _ILQRState) -> ILQRResult:
+    """The result of the last iteration, with the gains of the local model around the final
+    trajectory (the last positive definite ones if that backward pass fails)."""
+    bw = _ilqr_backward(pb, final.states, final.actions, final.mu)
+    K = jnp.where(jnp.all(bw.ok), bw.K, final.K)
+    k = final.actions - jnp.einsum("tmn,tn->tm", K, final.states[:-1])
+    return ILQRResult(
+        controller=LinearController(K, k),
+        states=final.states,
+        actions=final.actions,
+        cost=final.cost,
+        iterations=final.iteration,
+        converged=final.converged,
+        costs_per_iteration=final.costs,
+    )
+
+
 def ilqr(
     dynamics: Callable[[jax.Array, jax.Array], jax.Array],
     cost: Callable[[jax.Array, jax.Array], jax.Array],
@@ -508,150 +719,28 @@ def ilqr(
         ValueError: for wrong shapes of ``x0``, ``U0``, the bounds or the callbacks' outputs,
             or bad static options.
     """
-    x0 = jnp.asarray(x0)
-    U0 = jnp.asarray(U0)
-    if x0.ndim != 1:
-        raise ValueError(
-            f"ilqr: x0 must have shape [n] (vmap ilqr for a batch), got {list(x0.shape)}"
-        )
-    if U0.ndim != 2 or U0.shape[0] < 1:
-        raise ValueError(f"ilqr: U0 must have shape [T, m] with T >= 1, got {list(U0.shape)}")
-    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int | np.integer):
-        raise ValueError(f"ilqr: max_iterations must be an int, got {max_iterations!r}")
-    if max_iterations < 1:
-        raise ValueError(f"ilqr: max_iterations must be >= 1, got {max_iterations}")
-    alphas = np.asarray(step_sizes, dtype=float)
-    if alphas.ndim != 1 or alphas.size == 0 or not np.all(alphas > 0):
-        raise ValueError(
-            f"ilqr: step_sizes must be a non-empty sequence of positive numbers, got {step_sizes!r}"
-        )
+    x0, U0, alphas = _check_ilqr_options(x0, U0, max_iterations, step_sizes)
     n, (horizon, m) = x0.shape[0], U0.shape
     dtype = jnp.result_type(float, x0, U0)
     x0, U0 = x0.astype(dtype), U0.astype(dtype)
-    low = _bound("action_low", action_low, m, dtype)
-    high = _bound("action_high", action_high, m, dtype)
-    bounded = None  # [T, m] bounds for the clamped backward pass
-    if low is not None or high is not None:
-        inf = jnp.full((horizon, m), jnp.inf, dtype)
-        bounded = (
-            -inf if low is None else jnp.broadcast_to(low, (horizon, m)),
-            inf if high is None else jnp.broadcast_to(high, (horizon, m)),
-        )
-
-    x_spec = jax.ShapeDtypeStruct((n,), dtype)
-    u_spec = jax.ShapeDtypeStruct((m,), dtype)
-    out = jax.eval_shape(dynamics, x_spec, u_spec)
-    if getattr(out, "shape", None) != (n,):
-        raise ValueError(
-            f"ilqr: dynamics(x [{n}], u [{m}]) must return shape [{n}], got "
-            f"{getattr(out, 'shape', type(out).__name__)}"
-        )
-    out = jax.eval_shape(cost, x_spec, u_spec)
-    if getattr(out, "shape", None) != ():
-        raise ValueError(
-            f"ilqr: cost(x [{n}], u [{m}]) must return a scalar, got "
-            f"{getattr(out, 'shape', type(out).__name__)}"
-        )
-    if terminal_cost is None:
-
-        def terminal_cost(x):
-            del x
-            return jnp.zeros((), dtype)
-
-    else:
-        out = jax.eval_shape(terminal_cost, x_spec)
-        if getattr(out, "shape", None) != ():
-            raise ValueError(
-                f"ilqr: terminal_cost(x [{n}]) must return a scalar, got "
-                f"{getattr(out, 'shape', type(out).__name__)}"
-            )
-
-    alphas = jnp.asarray(alphas, dtype)
-    tiny = float(jnp.finfo(dtype).tiny)
-
-    def rollout(X_ref, U_ref, K, k, alpha):
-        """Closed-loop roll-out ``u_t = clip(U_t + alpha k_t + K_t (x_t - X_t))``."""
-
-        def step(carry, _):
-            t, x = carry
-            x_ref, u_ref, K_t, k_t = _index((X_ref, U_ref, K, k), t)
-            u = _clip(u_ref + alpha * k_t + K_t @ (x - x_ref), low, high)
-            return (t + 1, dynamics(x, u).astype(dtype)), (x, u, cost(x, u))
-
-        init = (jnp.zeros((), jnp.int32), x0)
-        (_, x_T), (X, U, C) = jax.lax.scan(step, init, None, length=horizon)
-        X = jnp.concatenate([X, x_T[None]], axis=0)
-        return X, U, jnp.sum(C) + terminal_cost(x_T)
-
-    def backward(X, U, mu) -> _Backward:
-        A, B = jax.vmap(jax.jacfwd(dynamics, argnums=(0, 1)))(X[:-1], U)
-        q, r = jax.vmap(jax.grad(cost, argnums=(0, 1)))(X[:-1], U)
-        (Q, N), (_, R) = jax.vmap(jax.hessian(cost, argnums=(0, 1)))(X[:-1], U)
-        Qf = jax.hessian(terminal_cost)(X[-1])
-        if make_psd:
-            Q, N, R = _project_psd(Q, N, R)
-            Qf = _project_psd(Qf[None], Qf[None, :, :0], Qf[None, :0, :0])[0][0]
-        qf = jax.grad(terminal_cost)(X[-1])
-        problem = _LQProblem(A, B, symmetrize(Q), symmetrize(R), N, q, r, jnp.zeros_like(q))
-        clamp = None if bounded is None else (U, *bounded)
-        return _backward(problem, symmetrize(Qf), qf, mu, clamp)
-
+    pb = _ilqr_problem(
+        dynamics, cost, terminal_cost, x0, horizon, m, action_low, action_high, make_psd
+    )
+    sched = _ILQRSchedule(
+        alphas=jnp.asarray(alphas, dtype),
+        tol=tol,
+        tiny=float(jnp.finfo(dtype).tiny),
+        mu_min=mu_min,
+        mu_max=mu_max,
+        mu_factor=mu_factor,
+        max_iterations=max_iterations,
+    )
     zeros_K = jnp.zeros((horizon, m, n), dtype)
     zeros_k = jnp.zeros((horizon, m), dtype)
-    X_init, U_init, J_init = rollout(
-        jnp.zeros((horizon + 1, n), dtype), U0, zeros_K, zeros_k, jnp.ones((), dtype)
+    # the first roll-out clips U0 to the bounds
+    X_init, U_init, J_init = _ilqr_rollout(
+        pb, jnp.zeros((horizon + 1, n), dtype), U0, zeros_K, zeros_k, jnp.ones((), dtype)
     )
-    # (U0 is clipped to the bounds by that first roll-out)
-
-    def increase(mu, delta):
-        delta = jnp.maximum(mu_factor, delta * mu_factor)
-        return jnp.maximum(mu_min, mu * delta), delta
-
-    def decrease(mu, delta):
-        delta = jnp.minimum(1.0 / mu_factor, delta / mu_factor)
-        mu = mu * delta
-        return jnp.where(mu > mu_min, mu, 0.0), delta
-
-    def cond(state: _ILQRState):
-        return jnp.logical_not(state.done)
-
-    def body(state: _ILQRState) -> _ILQRState:
-        bw = backward(state.states, state.actions, state.mu)
-        ok = jnp.all(bw.ok)
-        Xs, Us, Js = jax.vmap(rollout, in_axes=(None, None, None, None, 0))(
-            state.states, state.actions, bw.K, bw.k, alphas
-        )
-        Js = jnp.where(jnp.isfinite(Js), Js, jnp.inf)
-        best = jnp.argmin(Js)
-        J_new = Js[best]
-        accepted = ok & (J_new < state.cost)
-        scale = jnp.maximum(jnp.abs(state.cost), tiny)
-        predicted = -(jnp.sum(bw.dv_linear) + 0.5 * jnp.sum(bw.dv_quadratic))
-        converged = (accepted & ((state.cost - J_new) < tol * scale)) | (
-            ok & (state.mu <= mu_min) & (predicted < tol * scale)
-        )
-        mu_up, delta_up = increase(state.mu, state.delta)
-        mu_down, delta_down = decrease(state.mu, state.delta)
-        # converged without a step (at the optimum): keep mu, so the final gains are unchanged
-        keep = converged & jnp.logical_not(accepted)
-        mu = jnp.where(accepted, mu_down, jnp.where(keep, state.mu, mu_up))
-        delta = jnp.where(accepted, delta_down, jnp.where(keep, state.delta, delta_up))
-        J = jnp.where(accepted, J_new, state.cost)
-        iteration = state.iteration + 1
-        done = converged | (mu > mu_max) | (iteration >= max_iterations)
-        return _ILQRState(
-            iteration=iteration,
-            states=jnp.where(accepted, Xs[best], state.states),
-            actions=jnp.where(accepted, Us[best], state.actions),
-            cost=J,
-            K=jnp.where(ok, bw.K, state.K),
-            mu=mu.astype(dtype),
-            delta=delta.astype(dtype),
-            converged=converged,
-            done=done,
-            costs=state.costs.at[state.iteration].set(J),
-        )
-
     init = _ILQRState(
         iteration=jnp.zeros((), jnp.int32),
         states=X_init,
@@ -664,18 +753,5 @@ def ilqr(
         done=jnp.zeros((), bool),
         costs=jnp.full((max_iterations,), jnp.nan, dtype),
     )
-    final = jax.lax.while_loop(cond, body, init)
-
-    # gains of the local model around the final trajectory (fall back to the last good ones)
-    bw = backward(final.states, final.actions, final.mu)
-    K = jnp.where(jnp.all(bw.ok), bw.K, final.K)
-    k = final.actions - jnp.einsum("tmn,tn->tm", K, final.states[:-1])
-    return ILQRResult(
-        controller=LinearController(K, k),
-        states=final.states,
-        actions=final.actions,
-        cost=final.cost,
-        iterations=final.iteration,
-        converged=final.converged,
-        costs_per_iteration=final.costs,
-    )
+    step = functools.partial(_ilqr_iteration, pb, sched)
+    return _ilqr_result(pb, jax.lax.while_loop(_not_done, step, init))

@@ -19,8 +19,9 @@
   at once, as I2C's batched passes hold them (``from jmbrl.inference import batch_last``).
 
 The functions above are unbatched and free of ``jax.jit``: ``vmap`` over batches (or use
-:mod:`~jmbrl.inference.batch_last`) and jit at the call site. A covariance that is not positive definite raises ``ValueError`` eagerly and is
-flagged (``ok = False``) or NaN under tracing; see :mod:`jmbrl.inference.linalg`.
+:mod:`~jmbrl.inference.batch_last`) and jit at the call site. A covariance that is not
+positive definite raises ``ValueError`` eagerly and is flagged (``ok = False``) or NaN under
+tracing; see :mod:`jmbrl.inference.linalg`.
 """
 
 from jmbrl.inference.gaussian import (

@@ -399,6 +399,7 @@ def propagate(
     key: jax.Array | None = None,
     jitter: tuple[float, ...] = DEFAULT_JITTER,
     points: SigmaPoints | None = None,
+    check_finite: bool = True,
 ) -> Propagated:
     """:func:`jmbrl.inference.propagate` for ``mean [n, *B]``, ``cov [n, n, *B]``.
 
@@ -406,6 +407,9 @@ def propagate(
     ``points``: the rule's :func:`sigma_points` on ``gaussian``, when the caller has them.
     ``ok [*B]`` is False where the input covariance is not positive definite or an output
     moment is not finite, as in the unbatched function (never raises).
+    ``check_finite=False`` leaves the second test out of ``ok`` for a node rule, for callers
+    that catch non-finite moments downstream: the reductions over the moments cost I2C about
+    10 % at N = 1000 (XLA:CPU fuses the moments' sums into them a second time).
 
     Returns:
         :class:`~jmbrl.inference.Propagated` ``(output (mean [m, *B], cov [m, m, *B]),
@@ -434,7 +438,10 @@ def propagate(
         cov = cov + _weighted_sum(sp.mean_weights, y_covs)
     dx = sp.points - gaussian.mean[None]
     cross = _weighted_outer(sp.cov_weights, dx, dy)
-    return checked_propagation(Gaussian(y_mean, symmetrize(cov)), cross, sp.ok, ndim_batch)
+    output = Gaussian(y_mean, symmetrize(cov))
+    if not check_finite:
+        return Propagated(output, cross, sp.ok)
+    return checked_propagation(output, cross, sp.ok, ndim_batch)
 
 
 def nudge(

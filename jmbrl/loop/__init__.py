@@ -41,15 +41,32 @@ Example (a learned model's controllers judged in the true env)::
     print(result.returns.mean(), result.success.sum())
 """
 
-from jmbrl.loop.buffer import TransitionBuffer
-from jmbrl.loop.collect import Transitions, collect, noise_sequence
-from jmbrl.loop.evaluate import Evaluation, evaluate, evaluation_keys, initial_states
-from jmbrl.loop.mbrl import Iteration, LoopSpec, iterate, real_transitions, state_error
+from jmbrl.loop.buffer import BufferRows, TransitionBuffer
+from jmbrl.loop.collect import Collected, Transitions, collect, noise_sequence
+from jmbrl.loop.evaluate import (
+    Evaluation,
+    EvaluationKeys,
+    evaluate,
+    evaluation_keys,
+    initial_states,
+)
+from jmbrl.loop.mbrl import (
+    IterateResult,
+    Iteration,
+    LoopSpec,
+    iterate,
+    real_transitions,
+    state_error,
+)
 from jmbrl.loop.policies import PerState, dithered, from_observation, uniform
 from jmbrl.loop.steps import check_model_fits_env, env_step, mean_dynamics, model_step
 
 __all__ = [
+    "BufferRows",
+    "Collected",
     "Evaluation",
+    "EvaluationKeys",
+    "IterateResult",
     "Iteration",
     "LoopSpec",
     "PerState",

@@ -10,7 +10,20 @@ import numpy as np
 
 from jmbrl.loop.collect import Transitions
 
-__all__ = ["TransitionBuffer"]
+__all__ = ["BufferRows", "TransitionBuffer"]
+
+
+class BufferRows(NamedTuple):
+    """The valid transitions of a :class:`TransitionBuffer`, oldest first (numpy;
+    :meth:`TransitionBuffer.ordered`); unpacks as ``states, actions, next_states``.
+
+    Attributes:
+        states: ``[S, n]``; actions: ``[S, m]``; next_states: ``[S, n]``.
+    """
+
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
 
 
 class TransitionBuffer(NamedTuple):
@@ -79,9 +92,12 @@ class TransitionBuffer(NamedTuple):
             ((self.insert + k) % c).astype(jnp.int32),
         )
 
-    def ordered(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(states [S, n], actions [S, m], next_states [S, n])`` of the ``S = size`` valid
-        transitions, oldest first (numpy; outside ``jit``, as ``S`` is data-dependent)."""
+    def ordered(self) -> BufferRows:
+        """:class:`BufferRows` ``(states [S, n], actions [S, m], next_states [S, n])`` of the
+        ``S = size`` valid transitions, oldest first (numpy; outside ``jit``, as ``S`` is
+        data-dependent)."""
         size, insert, c = int(self.size), int(self.insert), self.capacity
         idx = np.arange(size) if size < c else (insert + np.arange(c)) % c
-        return tuple(np.asarray(a)[idx] for a in (self.states, self.actions, self.next_states))
+        return BufferRows(
+            *(np.asarray(a)[idx] for a in (self.states, self.actions, self.next_states))
+        )

@@ -11,7 +11,7 @@ from jmbrl.envs.rollout import Trajectory, rollout_model
 from jmbrl.loop.policies import PerState, dithered
 from jmbrl.loop.steps import env_step
 
-__all__ = ["Transitions", "collect", "noise_sequence"]
+__all__ = ["Collected", "Transitions", "collect", "noise_sequence"]
 
 
 class Transitions(NamedTuple):
@@ -39,6 +39,19 @@ class Transitions(NamedTuple):
             traj.rewards.reshape(-1),
             traj.dones.reshape(-1),
         )
+
+
+class Collected(NamedTuple):
+    """What :func:`collect` returns; unpacks as ``transitions, trajectory``.
+
+    Attributes:
+        transitions: the flat :class:`Transitions` ``[E * T]`` (every step, ``done`` or not).
+        trajectory: the :class:`~jmbrl.envs.rollout.Trajectory` ``[E, ...]`` of the
+            episodes (``observations`` are ``env.observe`` of its states).
+    """
+
+    transitions: Transitions
+    trajectory: Trajectory
 
 
 def _check_noise(std, correlation) -> None:
@@ -80,7 +93,7 @@ def collect(
     step=None,
     dither_std: float = 0.0,
     dither_correlation: float = 0.0,
-) -> tuple[Transitions, Trajectory]:
+) -> Collected:
     """Run ``episodes`` episodes of ``policy`` and return their transitions and trajectories.
 
     Args:
@@ -100,8 +113,8 @@ def collect(
             the dithered action is clipped to ``+-env.action_bound``.
 
     Returns:
-        ``(Transitions [E * T], Trajectory [E, ...])``; the trajectory's ``observations`` are
-        ``env.observe`` of its states.
+        :class:`Collected` ``(Transitions [E * T], Trajectory [E, ...])``; the trajectory's
+        ``observations`` are ``env.observe`` of its states.
 
     Each call compiles its roll-out afresh (the policy is a new closure each time; about a
     second for the pendulum): collect many episodes per call rather than few per call.
@@ -155,4 +168,4 @@ def collect(
 
     keys = jax.random.split(key, episodes)
     traj = jax.jit(jax.vmap(one))(keys, x0, rows)
-    return Transitions.from_trajectory(traj), traj
+    return Collected(Transitions.from_trajectory(traj), traj)

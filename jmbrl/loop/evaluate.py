@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jmbrl.envs.rollout import Trajectory, episode_returns
 from jmbrl.loop.collect import collect
 
-__all__ = ["Evaluation", "evaluate", "evaluation_keys", "initial_states"]
+__all__ = ["Evaluation", "EvaluationKeys", "evaluate", "evaluation_keys", "initial_states"]
 
 
 class Evaluation(NamedTuple):
@@ -43,10 +43,24 @@ class Evaluation(NamedTuple):
         }
 
 
-def evaluation_keys(seed: int) -> tuple[jax.Array, jax.Array]:
-    """``(key_x0, key_rollouts)`` of an evaluation with ``seed``: every comparison made with
-    the same seed starts from the same states and draws the same keys."""
-    return tuple(jax.random.split(jax.random.key(seed)))
+class EvaluationKeys(NamedTuple):
+    """The keys of an evaluation (:func:`evaluation_keys`); unpacks as
+    ``key_x0, key_rollouts``.
+
+    Attributes:
+        x0: the key of the initial states (:func:`initial_states`).
+        rollouts: the key of the roll-outs (:func:`evaluate`).
+    """
+
+    x0: jax.Array
+    rollouts: jax.Array
+
+
+def evaluation_keys(seed: int) -> EvaluationKeys:
+    """:class:`EvaluationKeys` ``(key_x0, key_rollouts)`` of an evaluation with ``seed``:
+    every comparison made with the same seed starts from the same states and draws the same
+    keys."""
+    return EvaluationKeys(*jax.random.split(jax.random.key(seed)))
 
 
 def initial_states(env, key: jax.Array, num: int) -> jax.Array:

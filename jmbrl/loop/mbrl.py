@@ -55,6 +55,7 @@ from jmbrl.loop.evaluate import Evaluation, evaluate
 from jmbrl.loop.policies import PerState
 
 __all__ = [
+    "IterateResult",
     "Iteration",
     "LoopSpec",
     "acting_rows",
@@ -147,6 +148,18 @@ class Iteration(NamedTuple):
     times: dict
 
 
+class IterateResult(NamedTuple):
+    """What :func:`iterate` returns; unpacks as ``buffer, it``.
+
+    Attributes:
+        buffer: the :class:`TransitionBuffer` with the iteration's new real transitions.
+        iteration: the :class:`Iteration` record.
+    """
+
+    buffer: TransitionBuffer
+    iteration: Iteration
+
+
 def acting_rows(k: int, episodes: int, num_states: int) -> np.ndarray:
     """``[E]`` initial-state rows of iteration ``k >= 1``: the episodes cycle through the
     ``N`` states over the iterations."""
@@ -183,7 +196,7 @@ def iterate(
     buffer: TransitionBuffer,
     x0: jax.Array,
     previous=None,
-) -> tuple[TransitionBuffer, Iteration]:
+) -> IterateResult:
     """Run iteration ``k >= 1`` of the loop: fit, plan, act, evaluate (see the module).
 
     Args:
@@ -195,7 +208,7 @@ def iterate(
         previous: the previous iteration's controllers (used when ``spec.warm_start``).
 
     Returns:
-        ``(buffer with the new transitions, Iteration)``.
+        :class:`IterateResult` ``(buffer with the new transitions, Iteration)``.
 
     Raises:
         ValueError: an empty buffer or a wrong ``x0`` shape.
@@ -249,7 +262,7 @@ def iterate(
     ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
     times["eval_s"] = time.perf_counter() - t0
     record = Iteration(params, info, plan, controller, rows, new, traj, model_error, ev, times)
-    return buffer, record
+    return IterateResult(buffer, record)
 
 
 def _keep_failed(plan, previous, k: int):

@@ -14,10 +14,17 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
-__all__ = ["StoredPolicy", "env_for", "load_controllers", "load_stored_policy"]
+__all__ = [
+    "StoredControllers",
+    "StoredPolicy",
+    "env_for",
+    "load_controllers",
+    "load_stored_policy",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +48,22 @@ class StoredPolicy:
         from jmbrl.loop.policies import PerState
 
         return PerState(lambda row: lambda k, x, t: self.policy(k, x, t, row), self.per_row)
+
+
+class StoredControllers(NamedTuple):
+    """What :func:`load_controllers` returns; unpacks as ``controller, arrays, env_id``.
+
+    Attributes:
+        controller: the :class:`~jmbrl.control.TVLGC` ``[C, T, ...]`` (``C`` controllers,
+            ``T`` steps; its bounds if the file holds ``low`` / ``high``).
+        arrays: every array of the file by name (``K``, ``k``, ``cov``, ``x0 [C, n]`` and
+            what else i2c-pendulum wrote, e.g. ``state_mean``, ``state_cov``, ``reward``).
+        env_id: the recorded environment id (``"Pendulum-v0"`` for files that record none).
+    """
+
+    controller: Any
+    arrays: dict[str, np.ndarray]
+    env_id: str
 
 
 def env_for(env_id: str, reward: str | None):
@@ -83,8 +106,9 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise _not_controllers(path, f"damaged: {type(err).__name__}: {err}") from None
 
 
-def load_controllers(path: Path):
-    """``(TVLGC, arrays, env_id)`` of the ``controllers.npz`` written by ``i2c-pendulum``.
+def load_controllers(path: Path) -> StoredControllers:
+    """:class:`StoredControllers` ``(TVLGC, arrays, env_id)`` of the ``controllers.npz``
+    written by ``i2c-pendulum``.
 
     Raises:
         FileNotFoundError: no file at ``path``.
@@ -117,7 +141,7 @@ def load_controllers(path: Path):
         jnp.asarray(data["high"]) if "high" in data else None,
     )
     env_id = str(data["env_id"]) if "env_id" in data else "Pendulum-v0"
-    return ctrl, data, env_id
+    return StoredControllers(ctrl, data, env_id)
 
 
 def _check_env_id(path: Path, recorded: str | None, env_id: str) -> None:

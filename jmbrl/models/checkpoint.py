@@ -21,9 +21,9 @@ still load, unverified: there is nothing to check them against.
 
 Why ``flax.serialization`` and a file layout of our own rather than orbax-checkpoint: every
 checkpoint here is written by one process. ``flax.serialization`` is flax's own format for
-exactly that case. orbax adds a dependency that is not pinned yet, and a layout of
-directories and background writers that this case does not need. Checkpoints of sharded
-state written across processes are the case for orbax (tracked in the scale-out issue).
+exactly that case, one file with a checksum, read without a layout of directories and
+background writers. Checkpoints of sharded state written across processes are the case for
+orbax: :mod:`jmbrl.utils.sharded_checkpoint`.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import flax.serialization
@@ -43,13 +43,38 @@ from jmbrl.models.sngp import SNGP, MLPRegressor, NeuralLinear
 from jmbrl.models.transforms import Whitening
 from jmbrl.utils.io import atomic_write_bytes, atomic_write_json, checksum_mismatch, sha256_hex
 
-__all__ = ["load", "load_kind", "read_info", "save"]
+__all__ = ["Checkpoint", "KindCheckpoint", "load", "load_kind", "read_info", "save"]
 
 MODEL_CLASSES = {cls.__name__: cls for cls in (SNGP, NeuralLinear, MLPRegressor)}
 _CONFIG_FIELDS = {"parent", "name"}
 STATE_FILE = "state.msgpack"
 META_FILE = "model.json"
 _ENVELOPE_FORMAT = "jmbrl-model-checkpoint"
+
+
+class Checkpoint(NamedTuple):
+    """What :func:`load` returns; unpacks as ``model, variables, extra``.
+
+    Attributes:
+        model: the rebuilt module (or the one passed to :func:`load`).
+        variables: its variables (a pytree of ``jax.Array``).
+        extra: the extra pytrees saved with it, by name (whitenings as :class:`Whitening`).
+    """
+
+    model: nn.Module
+    variables: Any
+    extra: dict
+
+
+class KindCheckpoint(NamedTuple):
+    """What :func:`load_kind` returns; unpacks as ``model, variables, extra, info``: the
+    fields of :class:`Checkpoint` and ``info``, the metadata dict recorded by :func:`save`
+    (its ``kind`` checked)."""
+
+    model: nn.Module
+    variables: Any
+    extra: dict
+    info: dict
 
 
 def _module_config(model: nn.Module) -> dict:
@@ -230,7 +255,7 @@ def read_info(path) -> dict[str, Any]:
     return dict(_read_state(Path(path))[1].get("info", {}))
 
 
-def load(path, expect_class: str | None = None, model: nn.Module | None = None):
+def load(path, expect_class: str | None = None, model: nn.Module | None = None) -> Checkpoint:
     """Load a checkpoint written by :func:`save`.
 
     Args:
@@ -240,7 +265,8 @@ def load(path, expect_class: str | None = None, model: nn.Module | None = None):
             config) instead of the saved config; every array's shape is checked against it.
 
     Returns:
-        ``(model, variables, extra)``; whitening entries come back as :class:`Whitening`.
+        :class:`Checkpoint` ``(model, variables, extra)``; whitening entries come back as
+        :class:`Whitening`.
 
     Raises:
         FileNotFoundError: the directory or one of its files is missing.
@@ -252,8 +278,8 @@ def load(path, expect_class: str | None = None, model: nn.Module | None = None):
     return _from_state(path, state, meta, expect_class, model)
 
 
-def _from_state(path: Path, state: dict, meta: dict, expect_class=None, model=None):
-    """The ``(model, variables, extra)`` of a read checkpoint (see :func:`load`)."""
+def _from_state(path: Path, state: dict, meta: dict, expect_class=None, model=None) -> Checkpoint:
+    """The :class:`Checkpoint` of a read checkpoint (see :func:`load`)."""
     cls_name = meta.get("class")
     if cls_name not in MODEL_CLASSES:
         raise ValueError(f"checkpoint {path} holds unknown model class {cls_name!r}")
@@ -284,13 +310,13 @@ def _from_state(path: Path, state: dict, meta: dict, expect_class=None, model=No
                 raise ValueError(f"{path / STATE_FILE}: whitening {k!r} lacks {missing}")
             v = Whitening(**{f: jnp.asarray(v[f]) for f in Whitening._fields})
         extra[k] = v
-    return model, variables, extra
+    return Checkpoint(model, variables, extra)
 
 
-def load_kind(path, kind: str, what: str):
+def load_kind(path, kind: str, what: str) -> KindCheckpoint:
     """:func:`load` a checkpoint whose ``info["kind"]`` must be ``kind``.
 
-    Returns ``(model, variables, extra, info)``.
+    Returns :class:`KindCheckpoint` ``(model, variables, extra, info)``.
 
     Raises:
         FileNotFoundError: no checkpoint at ``path``.
@@ -306,4 +332,4 @@ def load_kind(path, kind: str, what: str):
             f"checkpoint {path} is not a {kind} checkpoint (kind {info.get('kind')!r}; "
             f"expected {what})"
         )
-    return (*_from_state(path, state, meta), info)
+    return KindCheckpoint(*_from_state(path, state, meta), info)

@@ -22,6 +22,7 @@ Usage::
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -40,8 +41,11 @@ from jmbrl.models.transforms import (
 from jmbrl.utils.checks import check_array
 
 __all__ = [
+    "DynamicsFit",
     "DynamicsModel",
     "DynamicsSpec",
+    "LoadedDynamics",
+    "ReplayedActions",
     "as_stochastic_dynamics",
     "encode_inputs",
     "fit_dynamics",
@@ -77,6 +81,44 @@ class DynamicsModel(NamedTuple):
     target_whitening: Whitening
 
 
+class DynamicsFit(NamedTuple):
+    """What :func:`fit_dynamics` returns; unpacks as ``dm, result``.
+
+    Attributes:
+        dynamics: the trained :class:`DynamicsModel`.
+        result: the :class:`~jmbrl.models.train.FitResult` of the fit (losses ``[epochs]``,
+            epochs, wall time).
+    """
+
+    dynamics: DynamicsModel
+    result: FitResult
+
+
+class ReplayedActions(NamedTuple):
+    """What :func:`replay_actions` returns; unpacks as ``means, stds``.
+
+    Attributes:
+        means: ``[T, n]``, the predictive mean after each action.
+        stds: ``[T, n]``, the one-step predictive standard deviations at those steps.
+    """
+
+    means: jax.Array
+    stds: jax.Array
+
+
+class LoadedDynamics(NamedTuple):
+    """What :func:`load_dynamics` returns; unpacks as ``dm, info``.
+
+    Attributes:
+        dynamics: the :class:`DynamicsModel`.
+        info: the recorded metadata (``kind``, ``env_id``, ``angle_dims``, ``action_bound``,
+            ``state_dim`` and any keyword info of :func:`save_dynamics`).
+    """
+
+    dynamics: DynamicsModel
+    info: dict
+
+
 def encode_inputs(spec: DynamicsSpec, x: jax.Array, u: jax.Array) -> jax.Array:
     """``x [..., n], u [..., m] -> [..., n + len(angle_dims) + m]`` (before whitening)."""
     return jnp.concatenate(
@@ -92,9 +134,11 @@ def fit_dynamics(
     next_states,
     config: TrainConfig = TrainConfig(),
     key: jax.Array | None = None,
-    log=print,
-) -> tuple[DynamicsModel, FitResult]:
-    """Fit ``model`` on transitions ``states [N, n], actions [N, m] -> next_states [N, n]``."""
+    log: Callable[[str], None] | None = print,
+) -> DynamicsFit:
+    """Fit ``model`` on transitions ``states [N, n], actions [N, m] -> next_states [N, n]``:
+    :class:`DynamicsFit` ``(DynamicsModel, FitResult)``; ``log`` as in
+    :func:`~jmbrl.models.train.fit` (None: silent)."""
     states, next_states = validate_regression_data(states, next_states)
     actions = jnp.asarray(actions)
     if actions.ndim != 2 or actions.shape[0] != states.shape[0]:
@@ -107,7 +151,7 @@ def fit_dynamics(
     x_white = fit_whitening(inputs, "zca")
     y_white = fit_whitening(targets, "standard")
     result = fit(model, x_white.apply(inputs), y_white.apply(targets), config, key, log=log)
-    return DynamicsModel(model, result.variables, spec, x_white, y_white), result
+    return DynamicsFit(DynamicsModel(model, result.variables, spec, x_white, y_white), result)
 
 
 def predict(dm: DynamicsModel, x: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -122,20 +166,19 @@ def predict(dm: DynamicsModel, x: jax.Array, u: jax.Array) -> tuple[jax.Array, j
     return mean, cov
 
 
-def replay_actions(
-    dm: DynamicsModel, x0: jax.Array, actions: jax.Array
-) -> tuple[jax.Array, jax.Array]:
+def replay_actions(dm: DynamicsModel, x0: jax.Array, actions: jax.Array) -> ReplayedActions:
     """Open-loop roll-out of the predictive mean from ``x0 [n]`` under ``actions [T, m]``
-    (thesis Fig. 4.3: an expert's actions replayed in the model): ``(means [T, n], stds [T,
-    n])``, ``means[t]`` the mean after ``actions[t]`` and ``stds[t]`` the one-step predictive
-    std at that step (not the uncertainty propagated along the roll-out)."""
+    (thesis Fig. 4.3: an expert's actions replayed in the model): :class:`ReplayedActions`
+    ``(means [T, n], stds [T, n])``, ``means[t]`` the mean after ``actions[t]`` and
+    ``stds[t]`` the one-step predictive std at that step (not the uncertainty propagated
+    along the roll-out)."""
 
     def step(x, u):
         mean, cov = predict(dm, x, u)
         return mean, (mean, jnp.sqrt(jnp.diagonal(cov)))
 
     _, (means, stds) = jax.lax.scan(step, jnp.asarray(x0), jnp.asarray(actions))
-    return means, stds
+    return ReplayedActions(means, stds)
 
 
 def as_stochastic_dynamics(dm: DynamicsModel):
@@ -197,8 +240,9 @@ def save_dynamics(path, dm: DynamicsModel, env_id: str | None = None, **info):
     )
 
 
-def load_dynamics(path) -> tuple[DynamicsModel, dict]:
-    """Load a :func:`save_dynamics` checkpoint: ``(DynamicsModel, info)``.
+def load_dynamics(path) -> LoadedDynamics:
+    """Load a :func:`save_dynamics` checkpoint: :class:`LoadedDynamics` ``(DynamicsModel,
+    info)``.
 
     Raises:
         FileNotFoundError: no checkpoint at ``path``.
@@ -215,4 +259,4 @@ def load_dynamics(path) -> tuple[DynamicsModel, dict]:
             raise ValueError(f"dynamics checkpoint {path} lacks its {name}")
     spec = DynamicsSpec(tuple(int(d) for d in info["angle_dims"]), float(info["action_bound"]))
     dm = DynamicsModel(model, variables, spec, extra["input_whitening"], extra["target_whitening"])
-    return dm, info
+    return LoadedDynamics(dm, info)

@@ -26,6 +26,7 @@ Usage::
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -41,8 +42,10 @@ import optax
 from jmbrl.models.transforms import validate_regression_data
 
 __all__ = [
+    "EpochHistory",
     "FitResult",
     "TrainConfig",
+    "VariableParts",
     "check_target_width",
     "check_training_settings",
     "fit",
@@ -55,10 +58,11 @@ __all__ = [
 ]
 
 
-def check_training_settings(config: NamedTuple, choices: dict[str, tuple] | None = None) -> None:
+def check_training_settings(config: Any, choices: dict[str, tuple] | None = None) -> None:
     """Check the settings every training config shares, before any work.
 
-    ``config`` is a NamedTuple with any of ``learning_rate``, ``batch_size``, ``max_epochs``,
+    ``config`` is a dataclass (the house convention: call this from its ``__post_init__``) or a
+    NamedTuple with any of ``learning_rate``, ``batch_size``, ``max_epochs``,
     ``eval_fraction``, ``stop_loss``, ``log_every``, ``grad_clip``; ``choices`` maps further
     fields to their allowed values. Without the check, ``eval_fraction < 0`` inverted the
     split through negative slicing, ``max_epochs <= 0`` returned untrained variables and
@@ -76,9 +80,13 @@ def check_training_settings(config: NamedTuple, choices: dict[str, tuple] | None
         "log_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0 (0: silent)"),
         "grad_clip": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (0: off)"),
     }
+    if dataclasses.is_dataclass(config):
+        fields = {f.name for f in dataclasses.fields(config)}
+    else:
+        fields = set(config._fields)
     problems = []
     for name, (ok, what) in rules.items():
-        if name not in config._fields:
+        if name not in fields:
             continue
         value = getattr(config, name)
         try:
@@ -99,8 +107,9 @@ def _is_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
-class TrainConfig(NamedTuple):
-    """Training settings (hashable).
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (frozen, hashable; checked on construction).
 
     Attributes:
         learning_rate: Adam step size.
@@ -124,11 +133,9 @@ class TrainConfig(NamedTuple):
     grad_clip: float = 10.0
     lr_schedule: str = "constant"
 
-    def validate(self) -> TrainConfig:
-        """Raise ``ValueError`` naming every bad setting (:func:`check_training_settings`);
-        returns ``self``. :func:`fit` calls it first."""
+    def __post_init__(self):
+        """Raise ``ValueError`` naming every bad setting (:func:`check_training_settings`)."""
         check_training_settings(self, {"lr_schedule": ("constant", "cosine")})
-        return self
 
 
 class FitResult(NamedTuple):
@@ -142,15 +149,32 @@ class FitResult(NamedTuple):
     train_s: float
 
 
-def split_variables(variables) -> tuple[Any, dict, dict]:
-    """``(params, stats, consts)`` of a model's variables: the trainable ``params``, the
-    collections a train-mode call updates (``spectral_stats``, the power-iteration state)
-    and the constants (e.g. ``rff``, the random Fourier features' frequencies).
-    ``{"params": params, **stats, **consts}`` puts them back together."""
+class VariableParts(NamedTuple):
+    """A model's variables in three parts (:func:`split_variables`); unpacks as
+    ``params, stats, consts``.
+
+    Attributes:
+        params: the trainable ``params`` collection (a pytree).
+        stats: ``{"spectral_stats": ...}`` (the power-iteration state a train-mode call
+            updates), or ``{}``.
+        consts: every other collection (e.g. ``rff``, the random Fourier features'
+            frequencies), constants of the training.
+    """
+
+    params: Any
+    stats: dict
+    consts: dict
+
+
+def split_variables(variables) -> VariableParts:
+    """:class:`VariableParts` ``(params, stats, consts)`` of a model's variables: the
+    trainable ``params``, the collections a train-mode call updates (``spectral_stats``, the
+    power-iteration state) and the constants (e.g. ``rff``, the random Fourier features'
+    frequencies). ``{"params": params, **stats, **consts}`` puts them back together."""
     variables = dict(variables)
     params = variables.pop("params")
     stats = {k: variables.pop(k) for k in list(variables) if k == "spectral_stats"}
-    return params, stats, variables
+    return VariableParts(params, stats, variables)
 
 
 def check_target_width(model: nn.Module, width: int, what: str = "the targets y") -> None:
@@ -253,6 +277,23 @@ def make_optimizer(
     return optax.chain(*chain, optax.adam(lr))
 
 
+class EpochHistory(NamedTuple):
+    """What :func:`run_epochs` ran; unpacks as ``train_loss, eval_loss, epochs, train_s``.
+
+    Attributes:
+        train_loss: ``[epochs]`` numpy, the mean minibatch loss of each epoch.
+        eval_loss: ``[epochs]`` numpy, the evaluation loss after each epoch (the training
+            loss when there is no evaluation step).
+        epochs: the number of epochs run.
+        train_s: wall time of the loop in seconds.
+    """
+
+    train_loss: np.ndarray
+    eval_loss: np.ndarray
+    epochs: int
+    train_s: float
+
+
 def run_epochs(
     epoch_step: Callable[[jax.Array], float],
     eval_step: Callable[[], float] | None,
@@ -260,19 +301,20 @@ def run_epochs(
     stop_loss: float,
     key: jax.Array,
     log_every: int = 0,
-    log: Callable[[str], None] | None = None,
+    log: Callable[[str], None] | None = print,
     name: str = "epoch",
     hint: str = "lower the learning rate or whiten the data",
-) -> tuple[np.ndarray, np.ndarray, int, float]:
+) -> EpochHistory:
     """The epoch loop shared by the fits: the thesis's stopping rule and progress lines.
 
     ``epoch_step(key) -> train loss`` runs one (jitted) epoch and keeps its own state;
     ``eval_step() -> eval loss`` (None: the train loss stands in). Stops when both losses are
     below ``stop_loss`` or after ``max_epochs``; a non-finite loss raises ``FloatingPointError``
-    naming ``hint``.
+    naming ``hint``. ``log`` gets a progress line every ``log_every`` epochs (0 or
+    ``log=None``: silent).
 
     Returns:
-        ``(train_loss [epochs], eval_loss [epochs], epochs, seconds)``.
+        :class:`EpochHistory` ``(train_loss [epochs], eval_loss [epochs], epochs, train_s)``.
     """
     train_hist, eval_hist = [], []
     epoch_keys = jax.random.split(key, max(max_epochs, 1))
@@ -298,7 +340,9 @@ def run_epochs(
             )
         if done:
             break
-    return np.asarray(train_hist), np.asarray(eval_hist), epochs, time.perf_counter() - t0
+    return EpochHistory(
+        np.asarray(train_hist), np.asarray(eval_hist), epochs, time.perf_counter() - t0
+    )
 
 
 def train_loop(
@@ -306,7 +350,7 @@ def train_loop(
     variables: Any,
     train_data: Sequence[jax.Array],
     eval_data: Sequence[jax.Array],
-    config: NamedTuple,
+    config: Any,
     key: jax.Array,
     log: Callable[[str], None] | None = print,
     name: str = "epoch",
@@ -397,7 +441,6 @@ def fit(
         variables: start from these instead of ``model.init``.
         log: called with a progress line every ``config.log_every`` epochs (None: silent).
     """
-    config.validate()
     x, y = validate_regression_data(x, y)
     check_target_width(model, y.shape[1])
     key = jax.random.key(0) if key is None else key

@@ -261,7 +261,7 @@ def fit_sharded(
     key: jax.Array | None = None,
     mesh: Mesh | None = None,
     axis: str = BATCH,
-    log: Callable[[str], None] | None = None,
+    log: Callable[[str], None] | None = print,
 ):
     """:func:`jmbrl.models.train.fit` with the data sharded over ``mesh`` (data parallel).
 
@@ -290,15 +290,14 @@ def fit_sharded(
         key: PRNG key (default ``key(0)``), the same in every process.
         mesh: the mesh (default :func:`global_mesh`).
         axis: the mesh axis the data split over.
-        log: progress lines (as ``fit``'s; default silent).
+        log: progress lines, as ``fit``'s (``None``: silent).
 
     Returns:
         :class:`jmbrl.models.train.FitResult`; its variables are replicated global arrays.
     """
     from jmbrl.models.train import TrainConfig, check_target_width, model_loss, train_loop
 
-    config = TrainConfig() if config is None else config
-    config.validate()
+    config = TrainConfig() if config is None else config  # checked at construction
     mesh = global_mesh(axis) if mesh is None else mesh
     key = jax.random.key(0) if key is None else key
     rows, rep = batch_sharding(mesh, axis), replicated(mesh)

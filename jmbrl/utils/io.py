@@ -23,12 +23,13 @@ import re
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 __all__ = [
     "STALE_TMP_SECONDS",
+    "CheckedRead",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
@@ -233,14 +234,29 @@ def read_spec(spec_file: Path, fmt: str, version: int, what: str) -> dict:
     return spec
 
 
+class CheckedRead(NamedTuple):
+    """What :func:`read_checked` returns; unpacks as ``spec, payload, payload_file``.
+
+    Attributes:
+        spec: the parsed spec (JSON dict; its ``format``, ``version`` and checksum checked).
+        payload: the payload's bytes (their SHA-256 matches the spec's).
+        payload_file: the payload's path.
+    """
+
+    spec: dict
+    payload: bytes
+    payload_file: Path
+
+
 def read_checked(
     directory: str | os.PathLike,
     spec_name: str,
     fmt: str,
     version: int,
     what: str,
-) -> tuple[dict, bytes, Path]:
-    """Read a :func:`write_checked` pair: ``(spec, payload, payload path)``.
+) -> CheckedRead:
+    """Read a :func:`write_checked` pair: :class:`CheckedRead` ``(spec, payload, payload
+    path)``.
 
     ``fmt`` and ``version`` must match the spec's ``format`` and ``version``; ``what`` names
     the thing in messages ("SAC training state").
@@ -265,7 +281,7 @@ def read_checked(
     corrupt = checksum_mismatch(payload, str(spec.get("sha256", "")), spec_name)
     if corrupt:
         raise ValueError(f"{payload_file} {corrupt}")
-    return spec, payload, payload_file
+    return CheckedRead(spec, payload, payload_file)
 
 
 def config_differences(saved: Any, now: dict) -> list[str]:

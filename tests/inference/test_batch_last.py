@@ -474,6 +474,11 @@ def test_propagate_bl_flags_a_non_finite_output_as_vmap(rule):
     )
     np.testing.assert_array_equal(np.asarray(ref.ok), [True, False, True])
     np.testing.assert_array_equal(np.asarray(res.ok), np.asarray(ref.ok))
+    if not isinstance(rule, Linearization):  # the caller's opt-out (I2C checks downstream)
+        unchecked = bl.propagate(f_nan, Gaussian(to_bl(mu, 1), to_bl(cov, 2)), rule,
+                                 check_finite=False)  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(unchecked.ok), [True, True, True])
+        assert not np.all(np.isfinite(np.asarray(unchecked.output.mean)[:, 1]))
 
 
 # --- nudge ----------------------------------------------------------------------------------

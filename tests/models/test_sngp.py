@@ -18,6 +18,7 @@ module fixtures that re-enable jit themselves, so they cost the same in both tes
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from typing import Any, NamedTuple
 
@@ -252,7 +253,7 @@ def _check_like_sngp(fitted, sngp_fitted):
 def test_neural_linear_fits_and_predicts_with_sngp_shapes(gap_fit):
     """Reference: the SNGP's output shapes on the same inputs and the true function sin(2x)
     for the fit quality; without an eval split the eval loss is the train loss."""
-    config = FIT_CONFIG._replace(max_epochs=40, learning_rate=1e-2, eval_fraction=0.0)
+    config = dataclasses.replace(FIT_CONFIG, max_epochs=40, learning_rate=1e-2, eval_fraction=0.0)
     model = NeuralLinear(out_dim=1, hidden=HIDDEN)
     fitted = _fit_and_predict(model, GAP_X, GAP_Y, config, 3, GAP_QUERIES)
     result = fitted.result
@@ -324,7 +325,7 @@ def test_stopping_rule_stops_exactly_when_both_losses_are_below(mlp_fit):
         mlp_fit.model,
         GAP_X,
         GAP_Y,
-        MLP_CONFIG._replace(stop_loss=stop),
+        dataclasses.replace(MLP_CONFIG, stop_loss=stop),
         jax.random.key(3),
         log=lines.append,
     )
