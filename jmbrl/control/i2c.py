@@ -545,6 +545,65 @@ def make_i2c(problem: Problem, config: I2CConfig | None = None):
     return make_i2c_solver(problem, config).solve
 
 
+def _batch_last_inputs(
+    problem: Problem, config: I2CConfig, x0_mean, x0_cov, controller: TVLGC | None
+) -> tuple[Gaussian, TVLGC]:
+    """The solver's checked inputs, batch axis last: ``s0`` (``mean [n, N]``, ``cov [n, n,
+    N]``) and the initial controller (``K [T, m, n, N]``, ..., carrying the problem's bounds).
+
+    Shapes and dtype by chex (static, so also under jit). Not finiteness: a non-finite initial
+    state is flagged for that state alone (``ok = False``), the batch goes on."""
+    n, m, T = problem.state_dim, problem.action_dim, config.horizon
+    x0_mean = check_array(
+        jnp.asarray(x0_mean), "x0_mean", who="I2C solve", shape=(None, n), finite=False
+    )
+    N, dtype = x0_mean.shape[0], x0_mean.dtype
+    if x0_cov is None:
+        x0_cov = jnp.broadcast_to(config.init_state_cov * jnp.eye(n, dtype=dtype), (N, n, n))
+    x0_cov = check_array(
+        jnp.asarray(x0_cov, dtype), "x0_cov", who="I2C solve", shape=(N, n, n), finite=False
+    )
+    s0 = Gaussian(x0_mean, x0_cov)
+    low, high = _bounds(problem, dtype)
+    if controller is None:
+        controller = initial_controller(problem, config, dtype)
+    controller = jax.tree.map(lambda a: jnp.asarray(a, dtype), controller)
+    # the solver's controllers always carry the problem's bounds (inf where none)
+    per_step = (N, T, m) if controller.k.ndim == 3 else (T, m)
+    controller = controller._replace(
+        low=jnp.broadcast_to(low, per_step), high=jnp.broadcast_to(high, per_step)
+    )
+    if controller.k.ndim == 2:  # one controller for all states
+        controller = jax.tree.map(lambda a: jnp.broadcast_to(a, (N, *a.shape)), controller)
+    if controller.k.shape != (N, T, m) or controller.K.shape != (N, T, m, n):
+        raise ValueError(
+            f"controller must have K [N, T, m, n] = {(N, T, m, n)} and k {(N, T, m)}, "
+            f"got {controller.K.shape} and {controller.k.shape}"
+        )
+    # Inside, every array keeps the batch axis N last (see _make_batched_passes);
+    # result() moves it back to the API layout (N first).
+    return jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), (s0, controller))
+
+
+def _iteration_metrics(
+    n: int, closed: TVLGC, joints: Gaussian, post_cost, policy_cost, node_costs, weights,
+    alpha, ess,
+) -> I2CMetrics:  # fmt: skip
+    """One row ``[N]`` of :class:`I2CMetrics` (batch-last arrays: ``closed.K [T, m, n, N]``,
+    ``joints.mean [T, n+m, N]``, ``node_costs [T, p, N]``, ``ess [T, N]``)."""
+    mean_action = bl.matvec(
+        jnp.moveaxis(closed.K, 0, 2), jnp.moveaxis(joints.mean[:, :n], 0, 1)
+    ) + jnp.moveaxis(closed.k, 0, 1)  # [m, T, N]
+    return I2CMetrics(
+        post_cost,
+        policy_cost,
+        jnp.sum(node_costs * weights[:, None], axis=(0, 1)),
+        alpha,
+        jnp.min(ess, axis=0),
+        jnp.max(jnp.abs(mean_action), axis=(0, 1)),
+    )
+
+
 def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSolver:
     """I2C for ``problem`` as an :class:`I2CSolver` of pure ``init``/``update``/``result``/
     ``solve`` functions, to step the optimisation and look at it between iterations::
@@ -558,8 +617,7 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         posterior = solver.result(state).posterior      # mean [N, T, n+m]
     """
     config = I2CConfig() if config is None else config
-    n, m = problem.state_dim, problem.action_dim
-    T, limit = config.horizon, config.max_iterations
+    n, limit = problem.state_dim, config.max_iterations
     strategy = config.temperature
     forward, smooth, update_controller, evaluate = _make_batched_passes(problem, config)
     # the temperature strategies are written for one state: vmap over the last axis
@@ -575,37 +633,8 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         return jax.vmap(lambda z: bl.map_batch(cost_z, z))(mean)
 
     def init(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CState:
-        # shapes and dtype by chex (static, so also under jit). Not finiteness: a non-finite
-        # initial state is flagged for that state alone (ok = False), the batch goes on
-        x0_mean = check_array(
-            jnp.asarray(x0_mean), "x0_mean", who="I2C solve", shape=(None, n), finite=False
-        )
-        N, dtype = x0_mean.shape[0], x0_mean.dtype
-        if x0_cov is None:
-            x0_cov = jnp.broadcast_to(config.init_state_cov * jnp.eye(n, dtype=dtype), (N, n, n))
-        x0_cov = check_array(
-            jnp.asarray(x0_cov, dtype), "x0_cov", who="I2C solve", shape=(N, n, n), finite=False
-        )
-        s0 = Gaussian(x0_mean, x0_cov)
-        low, high = _bounds(problem, dtype)
-        if controller is None:
-            controller = initial_controller(problem, config, dtype)
-        controller = jax.tree.map(lambda a: jnp.asarray(a, dtype), controller)
-        # the solver's controllers always carry the problem's bounds (inf where none)
-        per_step = (N, T, m) if controller.k.ndim == 3 else (T, m)
-        controller = controller._replace(
-            low=jnp.broadcast_to(low, per_step), high=jnp.broadcast_to(high, per_step)
-        )
-        if controller.k.ndim == 2:  # one controller for all states
-            controller = jax.tree.map(lambda a: jnp.broadcast_to(a, (N, *a.shape)), controller)
-        if controller.k.shape != (N, T, m) or controller.K.shape != (N, T, m, n):
-            raise ValueError(
-                f"controller must have K [N, T, m, n] = {(N, T, m, n)} and k {(N, T, m)}, "
-                f"got {controller.K.shape} and {controller.k.shape}"
-            )
-        # Inside, every array keeps the batch axis N last (see _make_batched_passes);
-        # result() moves it back to the API layout (N first).
-        s0, controller = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), (s0, controller))
+        s0, controller = _batch_last_inputs(problem, config, x0_mean, x0_cov, controller)
+        N, dtype = s0.mean.shape[-1], s0.mean.dtype
         # Temperature from the initial controller's own trajectory (no wasted iteration 0).
         joints0, pc0, nc0, w0, ok0 = evaluate(controller, s0)
         stats0 = TemperatureStats(nc0, w0, pc0, pc0, pc0, jnp.zeros((N,), jnp.int32))
@@ -653,16 +682,8 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         )
         below = jnp.where(small, state.below + 1, 0)
         stop = below >= config.window
-        mean_action = bl.matvec(
-            jnp.moveaxis(closed.K, 0, 2), jnp.moveaxis(joints.mean[:, :n], 0, 1)
-        ) + jnp.moveaxis(closed.k, 0, 1)  # [m, T, N]
-        row = I2CMetrics(
-            post_cost,
-            pcost,
-            jnp.sum(ncosts * weights[:, None], axis=(0, 1)),
-            state.alpha,
-            jnp.min(filt.ess, axis=0),
-            jnp.max(jnp.abs(mean_action), axis=(0, 1)),
+        row = _iteration_metrics(
+            n, closed, joints, post_cost, pcost, ncosts, weights, state.alpha, filt.ess
         )
         metrics = jax.tree.map(
             lambda h, r: h.at[state.iteration].set(jnp.where(active, r.astype(dtype), jnp.nan)),

@@ -62,6 +62,8 @@ from jmbrl.agents.sac.checkpoint import (
     SPEC_FILE,
     STATE_FILE,
     STATE_SPEC_FILE,
+    SACCheckpoint,
+    SACTrainingState,
     load_policy,
     load_state,
     save_policy,
@@ -79,7 +81,7 @@ from jmbrl.agents.sac.networks import (
     make_policy,
     policy_factory,
 )
-from jmbrl.agents.sac.train import Carry, TrainState, train_sac
+from jmbrl.agents.sac.train import Carry, SACResult, TrainResult, TrainState, train_sac
 
 __all__ = [
     "BRAX_ALPHA_LR",
@@ -90,8 +92,12 @@ __all__ = [
     "Carry",
     "Params",
     "Policy",
+    "SACCheckpoint",
     "SACConfig",
+    "SACResult",
+    "SACTrainingState",
     "ScaledActionWrapper",
+    "TrainResult",
     "TrainState",
     "action_distribution",
     "action_scale",

@@ -18,7 +18,7 @@ import math
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +47,8 @@ __all__ = [
     "SPEC_FILE",
     "STATE_FILE",
     "STATE_SPEC_FILE",
+    "SACCheckpoint",
+    "SACTrainingState",
     "load_policy",
     "load_state",
     "save_policy",
@@ -144,9 +146,35 @@ def _config_from_dict(values: dict) -> SACConfig:
     return SACConfig(**values)
 
 
-def load_policy(
-    path: str | os.PathLike, env: Env | None = None
-) -> tuple[Callable[..., Policy], Params, dict[str, Any]]:
+class SACCheckpoint(NamedTuple):
+    """What :func:`load_policy` returns; unpacks as ``make_policy, params, spec``.
+
+    Attributes:
+        make_policy: ``make_policy(params, deterministic=True)`` (physical actions).
+        params: the inference params.
+        spec: ``policy.json`` with ``config`` as a :class:`SACConfig`.
+    """
+
+    make_policy: Callable[..., Policy]
+    params: Params
+    spec: dict[str, Any]
+
+
+class SACTrainingState(NamedTuple):
+    """What :func:`load_state` returns; unpacks as ``carry, done_epochs, history``.
+
+    Attributes:
+        carry: the training loop's :class:`~jmbrl.agents.sac.train.Carry`.
+        done_epochs: the epochs the saved run had finished.
+        history: its learning curve so far (NaN where JSON held null).
+    """
+
+    carry: Any
+    done_epochs: int
+    history: dict[str, list[float]]
+
+
+def load_policy(path: str | os.PathLike, env: Env | None = None) -> SACCheckpoint:
     """Load a :func:`save_policy` checkpoint.
 
     Args:
@@ -154,8 +182,8 @@ def load_policy(
         env: if given, its observation/action sizes and action bound must match.
 
     Returns:
-        ``(make_policy, params, spec)`` with ``spec`` the JSON (``config`` as a
-        :class:`SACConfig`).
+        :class:`SACCheckpoint` ``(make_policy, params, spec)`` with ``spec`` the JSON
+        (``config`` as a :class:`SACConfig`).
 
     Raises:
         FileNotFoundError: the directory or one of its two files is missing.
@@ -214,7 +242,7 @@ def load_policy(
             )
     params = jax.tree.map(jnp.asarray, params)
     spec = dict(spec, config=config)
-    return policy_factory(config, obs_size, act_size, scale), params, spec
+    return SACCheckpoint(policy_factory(config, obs_size, act_size, scale), params, spec)
 
 
 # --------------------------------------------------------------------------- the state
@@ -251,10 +279,10 @@ def save_state(
 
 def load_state(
     path: str | os.PathLike, template: Carry, config: SACConfig, episode_length: int
-) -> tuple[Carry, int, dict[str, list[float]]]:
+) -> SACTrainingState:
     """Read a :func:`save_state` directory into ``template``'s structure.
 
-    Returns ``(carry, done_epochs, history)``.
+    Returns :class:`SACTrainingState` ``(carry, done_epochs, history)``.
 
     Raises:
         FileNotFoundError: the directory or one of its files is missing.
@@ -284,4 +312,4 @@ def load_state(
         k: [math.nan if v is None else v for v in spec.get("history", {}).get(k, [])]
         for k in _HISTORY_KEYS
     }
-    return jax.tree.map(jnp.asarray, carry), int(spec["done_epochs"]), history
+    return SACTrainingState(jax.tree.map(jnp.asarray, carry), int(spec["done_epochs"]), history)

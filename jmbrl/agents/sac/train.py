@@ -68,7 +68,7 @@ from brax.training.agents.sac import losses as sac_losses  # noqa: E402
 from brax.training.agents.sac import networks as sac_networks  # noqa: E402
 from brax.training.types import Transition  # noqa: E402
 
-__all__ = ["Carry", "TrainState", "train", "train_sac"]
+__all__ = ["Carry", "SACResult", "TrainResult", "TrainState", "train", "train_sac"]
 
 
 class TrainState(NamedTuple):
@@ -334,6 +334,37 @@ def _eval_line(step: int, total: int, metrics: dict[str, float], elapsed: float)
     )
 
 
+class TrainResult(NamedTuple):
+    """What :func:`train` returns; unpacks as ``make_policy, params, metrics, history``.
+
+    Attributes:
+        make_policy: brax's ``make_policy(params, deterministic)`` of the trained networks.
+        params: ``(normalizer_params, policy_params)``, the inference params.
+        metrics: brax's metrics of the last evaluation (floats).
+        history: the learning curve, one entry per evaluation for each of ``_HISTORY_KEYS``.
+    """
+
+    make_policy: Callable[..., Any]
+    params: tuple[Any, Any]
+    metrics: dict[str, float]
+    history: dict[str, list[float]]
+
+
+class SACResult(NamedTuple):
+    """What :func:`train_sac` returns; unpacks as ``make_policy, params, metrics``.
+
+    Attributes:
+        make_policy: ``make_policy(params, deterministic=True)`` gives a
+            :func:`~jmbrl.agents.sac.networks.make_policy` policy (physical actions).
+        params: the inference params ``(normalizer_params, policy_params)``.
+        metrics: brax's last metrics plus ``history`` and ``train_s`` (see :func:`train_sac`).
+    """
+
+    make_policy: Callable[..., Policy]
+    params: Params
+    metrics: dict[str, Any]
+
+
 def train(
     env: Env,
     config: SACConfig,
@@ -342,7 +373,7 @@ def train(
     checkpoint_dir: str | os.PathLike | None = None,
     resume_from: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = None,
-) -> tuple[Callable[..., Any], tuple[Any, Any], dict[str, float], dict[str, list[float]]]:
+) -> TrainResult:
     """Train SAC on ``env`` (an unbatched brax env whose actions are in ``[-1, 1]``).
 
     Args:
@@ -428,7 +459,7 @@ def train(
         checkpoint(index + 1)
         report(step, metrics)
     params = (carry.learner.normalizer_params, carry.learner.policy_params)
-    return make_policy, params, metrics, history
+    return TrainResult(make_policy, params, metrics, history)
 
 
 def train_sac(
@@ -439,7 +470,7 @@ def train_sac(
     checkpoint_dir: str | os.PathLike | None = None,
     resume_from: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = print,
-) -> tuple[Callable[..., Policy], Params, dict[str, Any]]:
+) -> SACResult:
     """Train SAC on ``env`` (:func:`train`, brax's algorithm).
 
     Args:
@@ -458,7 +489,8 @@ def train_sac(
             critic loss, alpha, elapsed seconds; None: silent).
 
     Returns:
-        ``(make_policy, params, metrics)``: ``make_policy(params, deterministic=True)`` gives
+        :class:`SACResult` ``(make_policy, params, metrics)``: ``make_policy(params,
+        deterministic=True)`` gives
         a :func:`~jmbrl.agents.sac.networks.make_policy` policy; ``params`` the inference
         params; ``metrics`` brax's last metrics plus ``history`` (one entry per evaluation:
         ``env_steps``, ``eval_return``, ``eval_return_std``, ``critic_loss``, ``actor_loss``,
@@ -480,4 +512,4 @@ def train_sac(
     metrics["history"] = history
     metrics["train_s"] = time.perf_counter() - t0
     make = policy_factory(config, env.observation_size, env.action_size, scale)
-    return make, params, metrics
+    return SACResult(make, params, metrics)
