@@ -289,7 +289,7 @@ def _checkpoint_part(config: MultihostConfig, ctx: RunContext, arrays: dict) -> 
         ctx.log("checkpoint: skipped (no --checkpoint_dir)")
         return {}
     path = Path(config.checkpoint_dir)
-    step = len(sc.steps(path))  # the next step: a rerun into the same directory appends
+    step = max(sc.steps(path), default=-1) + 1  # a rerun into the same directory appends
     t0 = time.perf_counter()
     sc.save(path, step, arrays, metadata={"what": "multihost-demo arrays", "seed": config.seed})
     t1 = time.perf_counter()

@@ -225,13 +225,13 @@ def cholesky(cov: jax.Array, jitter: tuple[float, ...] = DEFAULT_JITTER) -> Chol
         raise ValueError("jitter needs at least one level (use (0.0,) for no jitter)")
     n, batch = cov.shape[0], cov.shape[2:]
     cov = symmetrize(cov)
+    ladder = jax.lax.stop_gradient(jitter_ladder(cov, tuple(jitter)))  # [levels + 1, *B]
     if n <= MAX_UNROLLED:
-        ladder = jax.lax.stop_gradient(jitter_ladder(cov, tuple(jitter)))
         factor, level, used = _jittered_cholesky(cov, ladder)
     else:
         flat = jnp.moveaxis(cov.reshape(n, n, -1), -1, 0)
-        ladder = jax.lax.stop_gradient(jax.vmap(lambda c: jitter_ladder(c, tuple(jitter)))(flat))
-        factor, level, used = jax.vmap(jittered_cholesky)(flat, ladder)
+        flat_ladder = jnp.moveaxis(ladder.reshape(ladder.shape[0], -1), -1, 0)
+        factor, level, used = jax.vmap(jittered_cholesky)(flat, flat_ladder)
         factor = jnp.moveaxis(factor, 0, -1).reshape(cov.shape)
         level, used = level.reshape(batch), used.reshape(batch)
     return CholeskyResult(factor, used, level < len(jitter))

@@ -61,9 +61,9 @@ __all__ = [
 def check_training_settings(config: Any, choices: dict[str, tuple] | None = None) -> None:
     """Check the settings every training config shares, before any work.
 
-    ``config`` is a dataclass (the house convention: call this from its ``__post_init__``) or a
-    NamedTuple with any of ``learning_rate``, ``batch_size``, ``max_epochs``,
-    ``eval_fraction``, ``stop_loss``, ``log_every``, ``grad_clip``; ``choices`` maps further
+    ``config`` is a config dataclass (call this from its ``__post_init__``) with any of
+    ``learning_rate``, ``batch_size``, ``max_epochs``, ``eval_fraction``, ``stop_loss``,
+    ``log_every``, ``grad_clip``; ``choices`` maps further
     fields to their allowed values. Without the check, ``eval_fraction < 0`` inverted the
     split through negative slicing, ``max_epochs <= 0`` returned untrained variables and
     ``batch_size = 0`` became 1.
@@ -80,10 +80,7 @@ def check_training_settings(config: Any, choices: dict[str, tuple] | None = None
         "log_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0 (0: silent)"),
         "grad_clip": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (0: off)"),
     }
-    if dataclasses.is_dataclass(config):
-        fields = {f.name for f in dataclasses.fields(config)}
-    else:
-        fields = set(config._fields)
+    fields = {f.name for f in dataclasses.fields(config)}
     problems = []
     for name, (ok, what) in rules.items():
         if name not in fields:

@@ -35,7 +35,6 @@ they are plain calls).
 
 from __future__ import annotations
 
-import functools
 import os
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -84,9 +83,7 @@ def _words(x: jax.Array) -> jax.Array:
     size = jnp.dtype(x.dtype).itemsize
     if x.dtype == jnp.bool_:
         return x.reshape(-1).astype(jnp.uint32)
-    if size == 4:
-        return jax.lax.bitcast_convert_type(x, jnp.uint32).reshape(-1)
-    if size == 8:  # [..., 2] words
+    if size in (4, 8):  # a 64-bit value becomes two words
         return jax.lax.bitcast_convert_type(x, jnp.uint32).reshape(-1)
     unsigned = {1: jnp.uint8, 2: jnp.uint16}[size]
     return jax.lax.bitcast_convert_type(x, unsigned).reshape(-1).astype(jnp.uint32)
@@ -168,11 +165,6 @@ def save(directory: str | os.PathLike, step: int, tree: Any, metadata: Any = Non
     tree = jax.tree.map(lambda leaf: _as_array(leaf, os.fspath(path)), tree)
     if not jax.tree.leaves(tree):
         raise ValueError(f"{path}: nothing to save (the tree has no arrays)")
-    if int(step) in steps(path):
-        raise ValueError(
-            f"{path}: step {int(step)} exists; a checkpoint step is never overwritten "
-            "(save under a new step)"
-        )
     spec = {
         "format": FORMAT,
         "version": VERSION,
@@ -188,6 +180,11 @@ def save(directory: str | os.PathLike, step: int, tree: Any, metadata: Any = Non
     ocp = _ocp()
     manager = _manager(path, create=True)
     try:
+        if int(step) in manager.all_steps():
+            raise ValueError(
+                f"{path}: step {int(step)} exists; a checkpoint step is never overwritten "
+                "(save under a new step)"
+            )
         manager.save(
             int(step),
             args=ocp.args.Composite(
@@ -200,7 +197,6 @@ def save(directory: str | os.PathLike, step: int, tree: Any, metadata: Any = Non
     return path / str(int(step))
 
 
-@functools.cache
 def _replicated_default():
     from jmbrl.utils.distributed import global_mesh
 
