@@ -57,6 +57,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -326,7 +327,17 @@ def make_passes(problem: Problem, config: I2CConfig | None = None) -> I2CPasses:
     return I2CPasses(forward, smooth, update_controller, evaluate)
 
 
-def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
+class _BatchedPasses(NamedTuple):
+    """The passes of :class:`I2CPasses` for a batch of states, batch axes last
+    (:func:`_make_batched_passes`)."""
+
+    forward: Callable
+    smooth: Callable
+    update_controller: Callable
+    evaluate: Callable
+
+
+def _make_batched_passes(problem: Problem, config: I2CConfig | None = None) -> _BatchedPasses:
     """The passes of :class:`I2CPasses` for a batch of states with the batch axes *last*.
 
     Shapes are those of the per-state passes with ``*B`` appended (``s0.mean [n, *B]``,
@@ -340,123 +351,156 @@ def _make_batched_passes(problem: Problem, config: I2CConfig | None = None):
     compile time (``benchmarks/bench_i2c.py``; the figures are in BENCHMARKS.md).
     """
     config = I2CConfig() if config is None else config
-    n = problem.state_dim
     if config.cost_rule is None and problem.quadratic_cost is None:
         raise ValueError("cost_rule=None (exact nudge) needs Problem.quadratic_cost = (W, z*)")
+    n = problem.state_dim
+    return _BatchedPasses(
+        forward=partial(_forward, problem, config),
+        smooth=partial(_smooth, n),
+        update_controller=partial(_update_controller, n, config.action_cov),
+        evaluate=partial(_evaluate, problem, config),
+    )
 
-    def cost_z(z):
-        return problem.cost(z[:n], z[n:])
 
-    def dyn_z(z):
-        return problem.dynamics(z[:n], z[n:])
+def _cost_z(problem: Problem, z):
+    """The per-step cost of one joint ``z = [x; u]`` (``[n+m] -> []``)."""
+    n = problem.state_dim
+    return problem.cost(z[:n], z[n:])
 
-    def joint_of(ctrl_t, s: Gaussian) -> Gaussian:
-        K, k, U = ctrl_t.K, ctrl_t.k, ctrl_t.cov
-        mu_u = bl.matvec(K, s.mean) + k
-        s_su = bl.matmul(s.cov, bl.transpose(K))
-        s_uu = bl.symmetrize(bl.matmul(K, s_su) + U)
-        mean = jnp.concatenate([s.mean, mu_u])
-        cov = jnp.concatenate(
-            [
-                jnp.concatenate([s.cov, s_su], axis=1),
-                jnp.concatenate([bl.transpose(s_su), s_uu], axis=1),
-            ]
+
+def _dynamics_z(problem: Problem, z):
+    """The dynamics of one joint ``z = [x; u]`` (``[n+m] -> [n]`` or a Gaussian)."""
+    n = problem.state_dim
+    return problem.dynamics(z[:n], z[n:])
+
+
+def _joint(ctrl_t: TVLGC, s: Gaussian) -> Gaussian:
+    """The joint ``[s; u]`` of a state belief and one step of a linear controller, exactly:
+    ``mu_u = K mu_s + k``, ``S_su = S_ss K^T``, ``S_uu = K S_ss K^T + U`` (batch-last:
+    ``s.mean [n, *B]``, ``ctrl_t.K [m, n, *B]`` -> ``mean [n+m, *B]``)."""
+    K, k, U = ctrl_t.K, ctrl_t.k, ctrl_t.cov
+    mu_u = bl.matvec(K, s.mean) + k
+    s_su = bl.matmul(s.cov, bl.transpose(K))
+    s_uu = bl.symmetrize(bl.matmul(K, s_su) + U)
+    mean = jnp.concatenate([s.mean, mu_u])
+    cov = jnp.concatenate(
+        [
+            jnp.concatenate([s.cov, s_su], axis=1),
+            jnp.concatenate([bl.transpose(s_su), s_uu], axis=1),
+        ]
+    )
+    return Gaussian(mean, cov)
+
+
+def _predicted(config: I2CConfig, out: Gaussian) -> Gaussian:
+    """A predicted state belief with ``dynamics_jitter`` added to its covariance."""
+    eye = bl.eye(out.mean.shape[0], out.mean.ndim - 1, out.mean.dtype)
+    return Gaussian(out.mean, out.cov + config.dynamics_jitter * eye)
+
+
+def _nudge(problem: Problem, config: I2CConfig, z: Gaussian, alpha, low, high):
+    """The cost nudge ``N(z) exp(-alpha c~(z))`` of the joints ``z`` (``mean [n+m, *B]``):
+    the exact update of a quadratic cost when ``cost_rule`` is None, else importance
+    weights on the rule's nodes with ``c~`` the cost plus the action-bound penalty."""
+    if config.cost_rule is None:
+        W, target = problem.quadratic_cost
+        exact = jax.vmap(nudge_quadratic, in_axes=(-1, -1, None, None), out_axes=-1)
+        flat = jax.tree.map(lambda a: a.reshape(a.shape[: a.ndim - alpha.ndim] + (-1,)), z)
+        res = exact(flat, alpha.reshape(-1), W, target)
+        return jax.tree.map(lambda a: a.reshape(a.shape[:-1] + alpha.shape), res)
+    n = problem.state_dim
+
+    def nudged_cost(z):
+        u = z[n:]
+        excess = u - jnp.clip(u, low, high)
+        return _cost_z(problem, z) + config.action_penalty * jnp.sum(excess**2)
+
+    return bl.nudge(nudged_cost, z, alpha, config.cost_rule)
+
+
+def _forward(problem: Problem, config: I2CConfig, ctrl: TVLGC, s0: Gaussian, alpha, low, high):
+    """The optimisation's filter, policy -> nudge -> dynamics, as a :class:`_Filtered`."""
+
+    def step(s, ctrl_t):
+        z = _joint(ctrl_t, s)
+        res = _nudge(problem, config, z, alpha, low, high)
+        zf = res.posterior
+        # check_finite=False: a non-finite prediction reaches the next step's nudge,
+        # whose ok is False for non-finite costs (log Z), and the evaluation's costs
+        pr = bl.propagate(
+            partial(_dynamics_z, problem), zf, config.dynamics_rule, check_finite=False
         )
-        return Gaussian(mean, cov)
+        pred = _predicted(config, pr.output)
+        return pred, _Filtered(z, zf, pred, pr.cross_cov, res.ess, res.ok & pr.ok)
 
-    def predicted(out: Gaussian) -> Gaussian:
-        eye = bl.eye(n, out.mean.ndim - 1, out.mean.dtype)
-        return Gaussian(out.mean, out.cov + config.dynamics_jitter * eye)
+    _, out = jax.lax.scan(step, s0, ctrl)
+    return out
 
-    def forward(ctrl: TVLGC, s0: Gaussian, alpha, low, high) -> _Filtered:
-        """The optimisation's filter: policy -> nudge -> dynamics."""
 
-        def nudged_cost(z):
-            u = z[n:]
-            excess = u - jnp.clip(u, low, high)
-            return cost_z(z) + config.action_penalty * jnp.sum(excess**2)
+def _smooth(n: int, filt: _Filtered) -> Gaussian:
+    """RTS smoother over the joint state-action trajectories (``mean [T, n+m, *B]``)."""
+    last = jax.tree.map(lambda a: a[-1], filt.predicted)
 
-        def step(s, ctrl_t):
-            z = joint_of(ctrl_t, s)
-            if config.cost_rule is None:
-                W, target = problem.quadratic_cost
-                exact = jax.vmap(nudge_quadratic, in_axes=(-1, -1, None, None), out_axes=-1)
-                flat = jax.tree.map(lambda a: a.reshape(a.shape[: a.ndim - alpha.ndim] + (-1,)), z)
-                res = exact(flat, alpha.reshape(-1), W, target)
-                res = jax.tree.map(lambda a: a.reshape(a.shape[:-1] + alpha.shape), res)
-            else:
-                res = bl.nudge(nudged_cost, z, alpha, config.cost_rule)
-            zf = res.posterior
-            # check_finite=False: a non-finite prediction reaches the next step's nudge,
-            # whose ok is False for non-finite costs (log Z), and the evaluation's costs
-            pr = bl.propagate(dyn_z, zf, config.dynamics_rule, check_finite=False)
-            pred = predicted(pr.output)
-            ok = res.ok & pr.ok
-            return pred, _Filtered(z, zf, pred, pr.cross_cov, res.ess, ok)
+    def step(s_post, inp):
+        zf, pred, cross = inp
+        gain = bl.transpose(bl.psd_solve(pred.cov, bl.transpose(cross)))  # C S'^-1
+        mean = zf.mean + bl.matvec(gain, s_post.mean - pred.mean)
+        dcov = bl.matmul(bl.matmul(gain, s_post.cov - pred.cov), bl.transpose(gain))
+        cov = bl.symmetrize(zf.cov + dcov)
+        return Gaussian(mean[:n], cov[:n, :n]), Gaussian(mean, cov)
 
-        _, out = jax.lax.scan(step, s0, ctrl)
-        return out
+    _, post = jax.lax.scan(step, last, (filt.nudged, filt.predicted, filt.cross), reverse=True)
+    return post
 
-    def smooth(filt: _Filtered) -> Gaussian:
-        """RTS smoother over the joint state-action trajectories."""
-        last = jax.tree.map(lambda a: a[-1], filt.predicted)
 
-        def step(s_post, inp):
-            zf, pred, cross = inp
-            gain = bl.transpose(bl.psd_solve(pred.cov, bl.transpose(cross)))  # C S'^-1
-            mean = zf.mean + bl.matvec(gain, s_post.mean - pred.mean)
-            dcov = bl.matmul(bl.matmul(gain, s_post.cov - pred.cov), bl.transpose(gain))
-            cov = bl.symmetrize(zf.cov + dcov)
-            return Gaussian(mean[:n], cov[:n, :n]), Gaussian(mean, cov)
+def _update_controller(n: int, action_cov: str, post: Gaussian, low, high):
+    """Closed- and open-loop :class:`TVLGC` from the joint posteriors ``[T, n+m, *B]``."""
+    # matrix axes first for the batch-last kernels: [n+m, T, *B], [n+m, n+m, T, *B]
+    z = Gaussian(jnp.moveaxis(post.mean, 0, 1), jnp.moveaxis(post.cov, 0, 2))
+    lin = bl.linear_conditional(z, tuple(range(n)))
+    mu_s, mu_u = z.mean[:n], z.mean[n:]
+    unit = (1,) * (mu_u.ndim - 1)
+    low_b = jnp.broadcast_to(low.reshape(-1, *unit), mu_u.shape)
+    high_b = jnp.broadcast_to(high.reshape(-1, *unit), mu_u.shape)
+    mu_u = jnp.clip(mu_u, low_b, high_b)
+    marginal = z.cov[n:, n:]
+    cov = marginal if action_cov == "marginal" else lin.cov
+    closed = TVLGC(lin.gain, mu_u - bl.matvec(lin.gain, mu_s), cov, low_b, high_b)
+    opened = TVLGC(jnp.zeros_like(lin.gain), mu_u, marginal, low_b, high_b)
+    time_first = (2, 1, 2, 1, 1)  # the T axis of each field, back to the front
+    return tuple(
+        TVLGC(*(jnp.moveaxis(a, ax, 0) for a, ax in zip(c, time_first))) for c in (closed, opened)
+    )
 
-        _, post = jax.lax.scan(step, last, (filt.nudged, filt.predicted, filt.cross), reverse=True)
-        return post
 
-    def update_controller(post: Gaussian, low, high) -> tuple[TVLGC, TVLGC]:
-        """Closed- and open-loop controllers from the joint posteriors ``[T, n+m, *B]``."""
-        # matrix axes first for the batch-last kernels: [n+m, T, *B], [n+m, n+m, T, *B]
-        z = Gaussian(jnp.moveaxis(post.mean, 0, 1), jnp.moveaxis(post.cov, 0, 2))
-        lin = bl.linear_conditional(z, tuple(range(n)))
-        mu_s, mu_u = z.mean[:n], z.mean[n:]
-        unit = (1,) * (mu_u.ndim - 1)
-        low_b = jnp.broadcast_to(low.reshape(-1, *unit), mu_u.shape)
-        high_b = jnp.broadcast_to(high.reshape(-1, *unit), mu_u.shape)
-        mu_u = jnp.clip(mu_u, low_b, high_b)
-        marginal = z.cov[n:, n:]
-        cov = marginal if config.action_cov == "marginal" else lin.cov
-        closed = TVLGC(lin.gain, mu_u - bl.matvec(lin.gain, mu_s), cov, low_b, high_b)
-        opened = TVLGC(jnp.zeros_like(lin.gain), mu_u, marginal, low_b, high_b)
-        time_first = (2, 1, 2, 1, 1)  # the T axis of each field, back to the front
-        return tuple(
-            TVLGC(*(jnp.moveaxis(a, ax, 0) for a, ax in zip(c, time_first)))
-            for c in (closed, opened)
-        )
+def _evaluate(problem: Problem, config: I2CConfig, ctrl: TVLGC, s0: Gaussian):
+    """Closed-loop pass without the nudge: joints, cost of means, node costs, node weights,
+    ok (shapes of :class:`I2CPasses`'s ``evaluate`` with the batch axes last)."""
+    cost = partial(_cost_z, problem)
 
-    def evaluate(ctrl: TVLGC, s0: Gaussian):
-        """Closed-loop pass without the nudge: joints, cost of means, node costs."""
-        d = n + problem.action_dim
+    def step(s, ctrl_t):
+        z = _joint(ctrl_t, s)
+        # one factorisation (and one set of nodes when the rules agree) for both uses
+        chol = bl.cholesky(z.cov)
+        sp = bl.sigma_points(z, config.temperature_rule, chol=chol)
+        if isinstance(config.dynamics_rule, Linearization):
+            dyn_points = None
+        elif config.dynamics_rule == config.temperature_rule:
+            dyn_points = sp
+        else:
+            dyn_points = bl.sigma_points(z, config.dynamics_rule, chol=chol)
+        pr = bl.propagate(
+            partial(_dynamics_z, problem), z, config.dynamics_rule, points=dyn_points,
+            check_finite=False,
+        )  # fmt: skip
+        pred = _predicted(config, pr.output)
+        node_costs = bl.map_points(cost, sp.points)
+        return pred, (z, bl.map_batch(cost, z.mean), node_costs, pr.ok & sp.ok)
 
-        def step(s, ctrl_t):
-            z = joint_of(ctrl_t, s)
-            # one factorisation (and one set of nodes when the rules agree) for both uses
-            chol = bl.cholesky(z.cov)
-            sp = bl.sigma_points(z, config.temperature_rule, chol=chol)
-            if isinstance(config.dynamics_rule, Linearization):
-                dyn_points = None
-            elif config.dynamics_rule == config.temperature_rule:
-                dyn_points = sp
-            else:
-                dyn_points = bl.sigma_points(z, config.dynamics_rule, chol=chol)
-            pr = bl.propagate(dyn_z, z, config.dynamics_rule, points=dyn_points, check_finite=False)
-            pred = predicted(pr.output)
-            node_costs = bl.map_points(cost_z, sp.points)
-            return pred, (z, bl.map_batch(cost_z, z.mean), node_costs, pr.ok & sp.ok)
-
-        _, (joints, mean_costs, node_costs, ok) = jax.lax.scan(step, s0, ctrl)
-        weights = np.asarray(unit_nodes(config.temperature_rule, d).mean_weights, s0.mean.dtype)
-        return joints, jnp.sum(mean_costs, axis=0), node_costs, weights, jnp.all(ok, axis=0)
-
-    return forward, smooth, update_controller, evaluate
+    _, (joints, mean_costs, node_costs, ok) = jax.lax.scan(step, s0, ctrl)
+    d = problem.state_dim + problem.action_dim
+    weights = np.asarray(unit_nodes(config.temperature_rule, d).mean_weights, s0.mean.dtype)
+    return joints, jnp.sum(mean_costs, axis=0), node_costs, weights, jnp.all(ok, axis=0)
 
 
 class I2CState(NamedTuple):
@@ -604,6 +648,24 @@ def _iteration_metrics(
     )
 
 
+# the temperature strategies are written for one state: vmap them over the last axis
+_STATS_AXES = TemperatureStats(-1, None, 0, 0, 0, 0)
+
+
+class _Iterate(NamedTuple):
+    """One iteration's new values for every state (batch-last), before the stopping rule."""
+
+    closed: TVLGC
+    opened: TVLGC
+    posterior: Gaussian
+    policy: Gaussian
+    policy_cost: jax.Array
+    posterior_cost: jax.Array
+    alpha: jax.Array
+    ok: jax.Array
+    metrics: I2CMetrics
+
+
 def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSolver:
     """I2C for ``problem`` as an :class:`I2CSolver` of pure ``init``/``update``/``result``/
     ``solve`` functions, to step the optimisation and look at it between iterations::
@@ -617,119 +679,157 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         posterior = solver.result(state).posterior      # mean [N, T, n+m]
     """
     config = I2CConfig() if config is None else config
-    n, limit = problem.state_dim, config.max_iterations
-    strategy = config.temperature
-    forward, smooth, update_controller, evaluate = _make_batched_passes(problem, config)
-    # the temperature strategies are written for one state: vmap over the last axis
-    stats_axes = TemperatureStats(-1, None, 0, 0, 0, 0)
-    v_initial = jax.vmap(strategy.initial, in_axes=(stats_axes,))
-    v_strategy = jax.vmap(strategy.update, in_axes=(0, stats_axes))
-    v_open_loop = jax.vmap(TVLGC.open_loop, in_axes=-1, out_axes=-1)
+    passes = _make_batched_passes(problem, config)
 
-    def cost_z(z):
-        return problem.cost(z[:n], z[n:])
-
-    def cost_of_means(mean):  # [T, n+m, N] -> [T, N]
-        return jax.vmap(lambda z: bl.map_batch(cost_z, z))(mean)
-
+    # plain functions (not partials), so that inspect, chex's trace counter and help() see them
     def init(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CState:
-        s0, controller = _batch_last_inputs(problem, config, x0_mean, x0_cov, controller)
-        N, dtype = s0.mean.shape[-1], s0.mean.dtype
-        # Temperature from the initial controller's own trajectory (no wasted iteration 0).
-        joints0, pc0, nc0, w0, ok0 = evaluate(controller, s0)
-        stats0 = TemperatureStats(nc0, w0, pc0, pc0, pc0, jnp.zeros((N,), jnp.int32))
-        opened0 = v_open_loop(controller, joints0.mean[:, :n])
-        nan = jnp.full((limit, N), jnp.nan, dtype)
-        return I2CState(
-            iteration=jnp.zeros((), jnp.int32),
-            active=jnp.ones((N,), bool),
-            converged=jnp.zeros((N,), bool),
-            iterations=jnp.zeros((N,), jnp.int32),
-            alpha=v_initial(stats0).astype(dtype),
-            s0=s0,
-            optimised=controller if config.closed_loop else opened0,
-            controller=controller,
-            open_loop=opened0,
-            posterior=joints0,
-            policy=joints0,
-            policy_cost=pc0,
-            posterior_cost=pc0,
-            below=jnp.zeros((N,), jnp.int32),
-            ok=ok0,
-            metrics=I2CMetrics(nan, nan, nan, nan, nan, nan),
-        )
+        """The checked inputs and the initial controller's evaluation, as an :class:`I2CState`."""
+        return _init(problem, config, passes, x0_mean, x0_cov, controller)
 
     def update(state: I2CState) -> I2CState:
-        active, dtype = state.active, state.alpha.dtype
-        N = active.shape[0]
-        low, high = _bounds(problem, dtype)
-        filt = forward(state.optimised, state.s0, state.alpha, low, high)
-        post = smooth(filt)
-        closed, opened = update_controller(post, low, high)
-        joints, pcost, ncosts, weights, ok_eval = evaluate(closed, state.s0)
-        post_cost = cost_of_means(post.mean).sum(0)
-        iteration = jnp.full((N,), state.iteration)
-        stats = TemperatureStats(ncosts, weights, pcost, post_cost, state.policy_cost, iteration)
-        alpha_next = v_strategy(state.alpha, stats).astype(dtype)
-        optimised = closed if config.closed_loop else opened
-        ok = jnp.all(filt.ok, axis=0) & ok_eval
-
-        def keep(new, old):  # active [N] broadcasts against the last axis
-            return jnp.where(active, new, old)
-
-        small = (jnp.abs(pcost - state.policy_cost) < config.threshold) & (
-            jnp.abs(post_cost - state.posterior_cost) < config.threshold
-        )
-        below = jnp.where(small, state.below + 1, 0)
-        stop = below >= config.window
-        row = _iteration_metrics(
-            n, closed, joints, post_cost, pcost, ncosts, weights, state.alpha, filt.ess
-        )
-        metrics = jax.tree.map(
-            lambda h, r: h.at[state.iteration].set(jnp.where(active, r.astype(dtype), jnp.nan)),
-            state.metrics,
-            row,
-        )
-        return I2CState(
-            iteration=state.iteration + 1,
-            active=active & ~stop,
-            converged=state.converged | (active & stop),
-            iterations=state.iterations + active.astype(jnp.int32),
-            alpha=keep(alpha_next, state.alpha),
-            s0=state.s0,
-            optimised=jax.tree.map(keep, optimised, state.optimised),
-            controller=jax.tree.map(keep, closed, state.controller),
-            open_loop=jax.tree.map(keep, opened, state.open_loop),
-            posterior=jax.tree.map(keep, post, state.posterior),
-            policy=jax.tree.map(keep, joints, state.policy),
-            policy_cost=keep(pcost, state.policy_cost),
-            posterior_cost=keep(post_cost, state.posterior_cost),
-            below=keep(below, state.below),
-            ok=keep(ok & state.ok, state.ok),
-            metrics=metrics,
-        )
-
-    def result(state: I2CState) -> I2CResult:
-        def batch_first(tree):
-            return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
-
-        return I2CResult(
-            controller=batch_first(state.controller),
-            open_loop=batch_first(state.open_loop),
-            posterior=batch_first(state.posterior),
-            policy=batch_first(state.policy),
-            metrics=state.metrics,
-            iterations=state.iterations,
-            converged=state.converged,
-            alpha=state.alpha,
-            ok=state.ok,
-        )
+        """One I2C iteration of the states still active."""
+        return _update(problem, config, passes, state)
 
     def solve(x0_mean, x0_cov=None, controller: TVLGC | None = None) -> I2CResult:
-        def running(state: I2CState):
-            return (state.iteration < limit) & jnp.any(state.active)
+        """``init``, then ``update`` while a state is active (at most ``max_iterations``)."""
+        return _solve(init, update, config.max_iterations, x0_mean, x0_cov, controller)
 
-        state = jax.lax.while_loop(running, update, init(x0_mean, x0_cov, controller))
-        return result(state)
+    return I2CSolver(init, update, _result, solve)
 
-    return I2CSolver(init, update, result, solve)
+
+def _init(
+    problem: Problem, config: I2CConfig, passes: _BatchedPasses, x0_mean, x0_cov=None,
+    controller: TVLGC | None = None,
+) -> I2CState:  # fmt: skip
+    """:attr:`I2CSolver.init`: the checked inputs and the initial controller's evaluation."""
+    n = problem.state_dim
+    s0, controller = _batch_last_inputs(problem, config, x0_mean, x0_cov, controller)
+    N, dtype = s0.mean.shape[-1], s0.mean.dtype
+    # Temperature from the initial controller's own trajectory (no wasted iteration 0).
+    joints0, pc0, nc0, w0, ok0 = passes.evaluate(controller, s0)
+    stats0 = TemperatureStats(nc0, w0, pc0, pc0, pc0, jnp.zeros((N,), jnp.int32))
+    alpha0 = jax.vmap(config.temperature.initial, in_axes=(_STATS_AXES,))(stats0)
+    opened0 = jax.vmap(TVLGC.open_loop, in_axes=-1, out_axes=-1)(controller, joints0.mean[:, :n])
+    nan = jnp.full((config.max_iterations, N), jnp.nan, dtype)
+    return I2CState(
+        iteration=jnp.zeros((), jnp.int32),
+        active=jnp.ones((N,), bool),
+        converged=jnp.zeros((N,), bool),
+        iterations=jnp.zeros((N,), jnp.int32),
+        alpha=alpha0.astype(dtype),
+        s0=s0,
+        optimised=controller if config.closed_loop else opened0,
+        controller=controller,
+        open_loop=opened0,
+        posterior=joints0,
+        policy=joints0,
+        policy_cost=pc0,
+        posterior_cost=pc0,
+        below=jnp.zeros((N,), jnp.int32),
+        ok=ok0,
+        metrics=I2CMetrics(nan, nan, nan, nan, nan, nan),
+    )
+
+
+def _iterate(
+    problem: Problem, config: I2CConfig, passes: _BatchedPasses, state: I2CState
+) -> _Iterate:
+    """Filter, smooth, update the controllers and evaluate them, for every state."""
+    n, dtype = problem.state_dim, state.alpha.dtype
+    low, high = _bounds(problem, dtype)
+    filt = passes.forward(state.optimised, state.s0, state.alpha, low, high)
+    post = passes.smooth(filt)
+    closed, opened = passes.update_controller(post, low, high)
+    joints, policy_cost, node_costs, weights, ok_eval = passes.evaluate(closed, state.s0)
+    cost = partial(_cost_z, problem)
+    post_cost = jax.vmap(lambda z: bl.map_batch(cost, z))(post.mean).sum(0)  # [N]
+    iteration = jnp.full(state.active.shape, state.iteration)
+    stats = TemperatureStats(
+        node_costs, weights, policy_cost, post_cost, state.policy_cost, iteration
+    )
+    alpha = jax.vmap(config.temperature.update, in_axes=(0, _STATS_AXES))(state.alpha, stats)
+    row = _iteration_metrics(
+        n, closed, joints, post_cost, policy_cost, node_costs, weights, state.alpha, filt.ess
+    )
+    return _Iterate(
+        closed, opened, post, joints, policy_cost, post_cost, alpha.astype(dtype),
+        jnp.all(filt.ok, axis=0) & ok_eval, row,
+    )  # fmt: skip
+
+
+def _advance(config: I2CConfig, state: I2CState, new: _Iterate) -> I2CState:
+    """The stopping rule: the active states take the iteration's values, the others keep
+    theirs; the metrics row is recorded where a state was active (NaN elsewhere)."""
+    active, dtype = state.active, state.alpha.dtype
+
+    def keep(new, old):  # active [N] broadcasts against the last axis
+        return jax.tree.map(lambda a, b: jnp.where(active, a, b), new, old)
+
+    small = (jnp.abs(new.policy_cost - state.policy_cost) < config.threshold) & (
+        jnp.abs(new.posterior_cost - state.posterior_cost) < config.threshold
+    )
+    below = jnp.where(small, state.below + 1, 0)
+    stop = below >= config.window
+    metrics = jax.tree.map(
+        lambda h, r: h.at[state.iteration].set(jnp.where(active, r.astype(dtype), jnp.nan)),
+        state.metrics,
+        new.metrics,
+    )
+    optimised = new.closed if config.closed_loop else new.opened
+    return I2CState(
+        iteration=state.iteration + 1,
+        active=active & ~stop,
+        converged=state.converged | (active & stop),
+        iterations=state.iterations + active.astype(jnp.int32),
+        alpha=keep(new.alpha, state.alpha),
+        s0=state.s0,
+        optimised=keep(optimised, state.optimised),
+        controller=keep(new.closed, state.controller),
+        open_loop=keep(new.opened, state.open_loop),
+        posterior=keep(new.posterior, state.posterior),
+        policy=keep(new.policy, state.policy),
+        policy_cost=keep(new.policy_cost, state.policy_cost),
+        posterior_cost=keep(new.posterior_cost, state.posterior_cost),
+        below=keep(below, state.below),
+        ok=keep(new.ok & state.ok, state.ok),
+        metrics=metrics,
+    )
+
+
+def _update(
+    problem: Problem, config: I2CConfig, passes: _BatchedPasses, state: I2CState
+) -> I2CState:
+    """:attr:`I2CSolver.update`: one iteration of the states still active."""
+    return _advance(config, state, _iterate(problem, config, passes, state))
+
+
+def _result(state: I2CState) -> I2CResult:
+    """:attr:`I2CSolver.result`: the state's controllers and trajectories, batch axis first."""
+
+    def batch_first(tree):
+        return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), tree)
+
+    return I2CResult(
+        controller=batch_first(state.controller),
+        open_loop=batch_first(state.open_loop),
+        posterior=batch_first(state.posterior),
+        policy=batch_first(state.policy),
+        metrics=state.metrics,
+        iterations=state.iterations,
+        converged=state.converged,
+        alpha=state.alpha,
+        ok=state.ok,
+    )
+
+
+def _solve(
+    init: Callable, update: Callable, limit: int, x0_mean, x0_cov=None,
+    controller: TVLGC | None = None,
+) -> I2CResult:  # fmt: skip
+    """:attr:`I2CSolver.solve`: ``update`` while a state is active and fewer than ``limit``
+    iterations ran, in one ``lax.while_loop``."""
+
+    def running(state: I2CState):
+        return (state.iteration < limit) & jnp.any(state.active)
+
+    return _result(jax.lax.while_loop(running, update, init(x0_mean, x0_cov, controller)))
