@@ -112,8 +112,29 @@ class _Schedule:
         return cls(prefill, epochs, steps)
 
 
-def _pieces(env: Env, config: SACConfig, episode_length: int):
-    """The wrapped envs, networks, buffer, update functions and the pure epoch programs."""
+class _Pieces(NamedTuple):
+    """The static parts of a run: the wrapped envs, brax's networks, the optimisers, the
+    replay queue and the gradient steps (:func:`_build`)."""
+
+    config: SACConfig
+    episode_length: int
+    schedule: _Schedule
+    train_env: Env
+    eval_env: Env
+    obs_size: int
+    network: Any  # brax's SACNetworks
+    make_policy: Callable[..., Any]
+    policy_optimizer: optax.GradientTransformation
+    q_optimizer: optax.GradientTransformation
+    alpha_optimizer: optax.GradientTransformation
+    replay_buffer: replay_buffers.UniformSamplingQueue
+    alpha_update: Callable
+    critic_update: Callable
+    actor_update: Callable
+
+
+def _build(env: Env, config: SACConfig, episode_length: int) -> _Pieces:
+    """brax's pieces for ``env`` and ``config`` (the same calls as ``sac.train`` makes)."""
     train_env = brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=1)
     eval_env = brax_envs.training.EvalWrapper(
         brax_envs.training.wrap(env, episode_length=episode_length, action_repeat=1)
@@ -126,11 +147,9 @@ def _pieces(env: Env, config: SACConfig, episode_length: int):
         preprocess_observations_fn=normalize,
         hidden_layer_sizes=tuple(config.hidden_layer_sizes),
     )
-    make_policy = sac_networks.make_inference_fn(network)
     alpha_optimizer = optax.adam(learning_rate=config.alpha_learning_rate)
     policy_optimizer = optax.adam(learning_rate=config.learning_rate)
     q_optimizer = optax.adam(learning_rate=config.learning_rate)
-
     dummy_obs = jnp.zeros((obs_size,))
     replay_buffer = replay_buffers.UniformSamplingQueue(
         max_replay_size=min(config.max_replay_size, config.num_timesteps),
@@ -154,159 +173,197 @@ def _pieces(env: Env, config: SACConfig, episode_length: int):
         discounting=config.discounting,
         action_size=entropy_size,
     )
-    alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_optimizer, pmap_axis_name=None)
-    critic_update = gradients.gradient_update_fn(critic_loss, q_optimizer, pmap_axis_name=None)
-    actor_update = gradients.gradient_update_fn(actor_loss, policy_optimizer, pmap_axis_name=None)
-    schedule = _Schedule.of(config)
-    tau = config.tau
 
-    def init(seed: int) -> Carry:
-        # brax: rng -> (rng, randomisation key); rng -> (global, local); local folded with
-        # the process index; global -> (policy, q); local -> (local, buffer, env, eval).
-        rng, _ = jax.random.split(jax.random.PRNGKey(seed))
-        global_key, local_key = jax.random.split(rng)
-        local_key = jax.random.fold_in(local_key, 0)
-        key_policy, key_q = jax.random.split(global_key)
-        log_alpha = jnp.asarray(0.0, dtype=jnp.float32)
-        policy_params = network.policy_network.init(key_policy)
-        q_params = network.q_network.init(key_q)
-        learner = TrainState(
-            policy_params=policy_params,
-            policy_optimizer_state=policy_optimizer.init(policy_params),
-            q_params=q_params,
-            q_optimizer_state=q_optimizer.init(q_params),
-            target_q_params=q_params,
-            log_alpha=log_alpha,
-            alpha_optimizer_state=alpha_optimizer.init(log_alpha),
-            normalizer_params=running_statistics.init_state(
-                specs.Array((obs_size,), jnp.dtype("float32"))
-            ),
-            env_steps=jnp.zeros((), jnp.int32),
-            gradient_steps=jnp.zeros((), jnp.int32),
-        )
-        local_key, rb_key, env_key, eval_key = jax.random.split(local_key, 4)
-        env_state = train_env.reset(jax.random.split(env_key, config.num_envs))
-        buffer = replay_buffer.init(jax.random.split(rb_key, 1)[0])
-        return Carry(learner, env_state, buffer, local_key, eval_key)
+    def update(loss, optimizer):
+        return gradients.gradient_update_fn(loss, optimizer, pmap_axis_name=None)
 
-    def sgd_step(carry, transitions):
-        s, key = carry
-        key, key_alpha, key_critic, key_actor = jax.random.split(key, 4)
-        a_loss, log_alpha, alpha_opt = alpha_update(
-            s.log_alpha,
-            s.policy_params,
-            s.normalizer_params,
-            transitions,
-            key_alpha,
-            optimizer_state=s.alpha_optimizer_state,
-        )
-        alpha = jnp.exp(s.log_alpha)
-        c_loss, q_params, q_opt = critic_update(
-            s.q_params,
-            s.policy_params,
-            s.normalizer_params,
-            s.target_q_params,
-            alpha,
-            transitions,
-            key_critic,
-            optimizer_state=s.q_optimizer_state,
-        )
-        p_loss, policy_params, policy_opt = actor_update(
-            s.policy_params,
-            s.normalizer_params,
-            s.q_params,
-            alpha,
-            transitions,
-            key_actor,
-            optimizer_state=s.policy_optimizer_state,
-        )
-        target = jax.tree.map(lambda x, y: x * (1 - tau) + y * tau, s.target_q_params, q_params)
-        s = s._replace(
-            policy_params=policy_params,
-            policy_optimizer_state=policy_opt,
-            q_params=q_params,
-            q_optimizer_state=q_opt,
-            target_q_params=target,
-            log_alpha=log_alpha,
-            alpha_optimizer_state=alpha_opt,
-            gradient_steps=s.gradient_steps + 1,
-        )
-        metrics = {
-            "critic_loss": c_loss,
-            "actor_loss": p_loss,
-            "alpha_loss": a_loss,
-            "alpha": jnp.exp(log_alpha),
-        }
-        return (s, key), metrics
+    return _Pieces(
+        config=config,
+        episode_length=episode_length,
+        schedule=_Schedule.of(config),
+        train_env=train_env,
+        eval_env=eval_env,
+        obs_size=obs_size,
+        network=network,
+        make_policy=sac_networks.make_inference_fn(network),
+        policy_optimizer=policy_optimizer,
+        q_optimizer=q_optimizer,
+        alpha_optimizer=alpha_optimizer,
+        replay_buffer=replay_buffer,
+        alpha_update=update(alpha_loss, alpha_optimizer),
+        critic_update=update(critic_loss, q_optimizer),
+        actor_update=update(actor_loss, policy_optimizer),
+    )
 
-    def experience(s: TrainState, env_state, buffer, key):
-        policy = make_policy((s.normalizer_params, s.policy_params))
-        env_state, transitions = acting.actor_step(
-            train_env, env_state, policy, key, extra_fields=("truncation",)
-        )
-        normalizer = running_statistics.update(s.normalizer_params, transitions.observation)
-        s = s._replace(normalizer_params=normalizer, env_steps=s.env_steps + config.num_envs)
-        return s, env_state, replay_buffer.insert(buffer, transitions)
 
-    def prefill(carry: Carry) -> Carry:
-        prefill_key, local_key = jax.random.split(carry.key)
+def _pieces(env: Env, config: SACConfig, episode_length: int):
+    """The run's pure programs: ``init(seed)``, then jitted ``prefill``, ``epoch`` and
+    ``evaluate``, with the schedule and brax's ``make_policy``."""
+    p = _build(env, config, episode_length)
+    return (
+        functools.partial(_init, p),
+        jax.jit(functools.partial(_prefill, p)),
+        jax.jit(functools.partial(_epoch, p)),
+        jax.jit(functools.partial(_evaluate, p)),
+        p.schedule,
+        p.make_policy,
+    )
 
-        def step(c, _):
-            s, env_state, buffer, key = c
-            key, next_key = jax.random.split(key)
-            s, env_state, buffer = experience(s, env_state, buffer, key)
-            return (s, env_state, buffer, next_key), None
 
-        start = (carry.learner, carry.env_state, carry.buffer, jax.random.split(prefill_key, 1)[0])
-        (s, env_state, buffer, _), _ = jax.lax.scan(
-            step, start, None, length=schedule.prefill_actor_steps
-        )
-        return carry._replace(learner=s, env_state=env_state, buffer=buffer, key=local_key)
+def _init(p: _Pieces, seed: int) -> Carry:
+    """The carry of a new run, with brax's key splits: rng -> (rng, randomisation key);
+    rng -> (global, local); local folded with the process index; global -> (policy, q);
+    local -> (local, buffer, env, eval)."""
+    rng, _ = jax.random.split(jax.random.PRNGKey(seed))
+    global_key, local_key = jax.random.split(rng)
+    local_key = jax.random.fold_in(local_key, 0)
+    key_policy, key_q = jax.random.split(global_key)
+    log_alpha = jnp.asarray(0.0, dtype=jnp.float32)
+    policy_params = p.network.policy_network.init(key_policy)
+    q_params = p.network.q_network.init(key_q)
+    learner = TrainState(
+        policy_params=policy_params,
+        policy_optimizer_state=p.policy_optimizer.init(policy_params),
+        q_params=q_params,
+        q_optimizer_state=p.q_optimizer.init(q_params),
+        target_q_params=q_params,
+        log_alpha=log_alpha,
+        alpha_optimizer_state=p.alpha_optimizer.init(log_alpha),
+        normalizer_params=running_statistics.init_state(
+            specs.Array((p.obs_size,), jnp.dtype("float32"))
+        ),
+        env_steps=jnp.zeros((), jnp.int32),
+        gradient_steps=jnp.zeros((), jnp.int32),
+    )
+    local_key, rb_key, env_key, eval_key = jax.random.split(local_key, 4)
+    env_state = p.train_env.reset(jax.random.split(env_key, p.config.num_envs))
+    buffer = p.replay_buffer.init(jax.random.split(rb_key, 1)[0])
+    return Carry(learner, env_state, buffer, local_key, eval_key)
 
-    def training_step(s, env_state, buffer, key):
-        experience_key, training_key = jax.random.split(key)
-        s, env_state, buffer = experience(s, env_state, buffer, experience_key)
-        buffer, transitions = replay_buffer.sample(buffer)
-        transitions = jax.tree.map(
-            lambda x: x.reshape((config.grad_updates_per_step, -1) + x.shape[1:]), transitions
-        )
-        (s, _), metrics = jax.lax.scan(sgd_step, (s, training_key), transitions)
-        metrics["buffer_current_size"] = replay_buffer.size(buffer)
-        return s, env_state, buffer, metrics
 
-    def epoch(carry: Carry) -> tuple[Carry, dict[str, jax.Array]]:
-        epoch_key, local_key = jax.random.split(carry.key)
+def _sgd_step(p: _Pieces, carry, transitions):
+    """One gradient step of the temperature, the critic and the actor, then the target."""
+    s, key = carry
+    key, key_alpha, key_critic, key_actor = jax.random.split(key, 4)
+    a_loss, log_alpha, alpha_opt = p.alpha_update(
+        s.log_alpha,
+        s.policy_params,
+        s.normalizer_params,
+        transitions,
+        key_alpha,
+        optimizer_state=s.alpha_optimizer_state,
+    )
+    alpha = jnp.exp(s.log_alpha)
+    c_loss, q_params, q_opt = p.critic_update(
+        s.q_params,
+        s.policy_params,
+        s.normalizer_params,
+        s.target_q_params,
+        alpha,
+        transitions,
+        key_critic,
+        optimizer_state=s.q_optimizer_state,
+    )
+    p_loss, policy_params, policy_opt = p.actor_update(
+        s.policy_params,
+        s.normalizer_params,
+        s.q_params,
+        alpha,
+        transitions,
+        key_actor,
+        optimizer_state=s.policy_optimizer_state,
+    )
+    tau = p.config.tau
+    target = jax.tree.map(lambda x, y: x * (1 - tau) + y * tau, s.target_q_params, q_params)
+    s = s._replace(
+        policy_params=policy_params,
+        policy_optimizer_state=policy_opt,
+        q_params=q_params,
+        q_optimizer_state=q_opt,
+        target_q_params=target,
+        log_alpha=log_alpha,
+        alpha_optimizer_state=alpha_opt,
+        gradient_steps=s.gradient_steps + 1,
+    )
+    metrics = {
+        "critic_loss": c_loss,
+        "actor_loss": p_loss,
+        "alpha_loss": a_loss,
+        "alpha": jnp.exp(log_alpha),
+    }
+    return (s, key), metrics
 
-        def step(c, _):
-            s, env_state, buffer, key = c
-            key, next_key = jax.random.split(key)
-            s, env_state, buffer, metrics = training_step(s, env_state, buffer, key)
-            return (s, env_state, buffer, next_key), metrics
 
-        start = (carry.learner, carry.env_state, carry.buffer, jax.random.split(epoch_key, 1)[0])
-        (s, env_state, buffer, _), metrics = jax.lax.scan(
-            step, start, None, length=schedule.steps_per_epoch
-        )
-        carry = carry._replace(learner=s, env_state=env_state, buffer=buffer, key=local_key)
-        return carry, jax.tree.map(jnp.mean, metrics)
+def _experience(p: _Pieces, s: TrainState, env_state, buffer, key):
+    """One step of every training env with the current policy, into the buffer."""
+    policy = p.make_policy((s.normalizer_params, s.policy_params))
+    env_state, transitions = acting.actor_step(
+        p.train_env, env_state, policy, key, extra_fields=("truncation",)
+    )
+    normalizer = running_statistics.update(s.normalizer_params, transitions.observation)
+    s = s._replace(normalizer_params=normalizer, env_steps=s.env_steps + p.config.num_envs)
+    return s, env_state, p.replay_buffer.insert(buffer, transitions)
 
-    eval_policy = functools.partial(make_policy, deterministic=config.deterministic_eval)
 
-    def evaluate(learner: TrainState, eval_key: jax.Array):
-        """brax's ``Evaluator.run_evaluation`` with its key passed in and returned."""
-        eval_key, unroll_key = jax.random.split(eval_key)
-        first = eval_env.reset(jax.random.split(unroll_key, config.num_eval_envs))
-        final, _ = acting.generate_unroll(
-            eval_env,
-            first,
-            eval_policy((learner.normalizer_params, learner.policy_params)),
-            unroll_key,
-            unroll_length=episode_length,
-        )
-        stats = final.info["eval_metrics"]
-        return eval_key, stats.episode_metrics, stats.episode_steps
+def _scan_steps(carry: Carry, step, length: int):
+    """brax's key discipline around ``length`` calls of ``step(s, env_state, buffer, key)``
+    (returning ``(s, env_state, buffer, metrics)``): one key for the scan, split per step."""
+    scan_key, local_key = jax.random.split(carry.key)
 
-    return init, jax.jit(prefill), jax.jit(epoch), jax.jit(evaluate), schedule, make_policy
+    def body(c, _):
+        s, env_state, buffer, key = c
+        key, next_key = jax.random.split(key)
+        s, env_state, buffer, metrics = step(s, env_state, buffer, key)
+        return (s, env_state, buffer, next_key), metrics
+
+    start = (carry.learner, carry.env_state, carry.buffer, jax.random.split(scan_key, 1)[0])
+    (s, env_state, buffer, _), metrics = jax.lax.scan(body, start, None, length=length)
+    return carry._replace(learner=s, env_state=env_state, buffer=buffer, key=local_key), metrics
+
+
+def _prefill(p: _Pieces, carry: Carry) -> Carry:
+    """The buffer's pre-fill: ``prefill_actor_steps`` env steps, no gradient step."""
+
+    def step(s, env_state, buffer, key):
+        return (*_experience(p, s, env_state, buffer, key), None)
+
+    carry, _ = _scan_steps(carry, step, p.schedule.prefill_actor_steps)
+    return carry
+
+
+def _training_step(p: _Pieces, s, env_state, buffer, key):
+    """One env step, then ``grad_updates_per_step`` gradient steps on a sampled batch."""
+    experience_key, training_key = jax.random.split(key)
+    s, env_state, buffer = _experience(p, s, env_state, buffer, experience_key)
+    buffer, transitions = p.replay_buffer.sample(buffer)
+    transitions = jax.tree.map(
+        lambda x: x.reshape((p.config.grad_updates_per_step, -1) + x.shape[1:]), transitions
+    )
+    (s, _), metrics = jax.lax.scan(functools.partial(_sgd_step, p), (s, training_key), transitions)
+    metrics["buffer_current_size"] = p.replay_buffer.size(buffer)
+    return s, env_state, buffer, metrics
+
+
+def _epoch(p: _Pieces, carry: Carry) -> tuple[Carry, dict[str, jax.Array]]:
+    """``steps_per_epoch`` training steps; the metrics are their means."""
+    step = functools.partial(_training_step, p)
+    carry, metrics = _scan_steps(carry, step, p.schedule.steps_per_epoch)
+    return carry, jax.tree.map(jnp.mean, metrics)
+
+
+def _evaluate(p: _Pieces, learner: TrainState, eval_key: jax.Array):
+    """brax's ``Evaluator.run_evaluation`` with its key passed in and returned."""
+    eval_key, unroll_key = jax.random.split(eval_key)
+    first = p.eval_env.reset(jax.random.split(unroll_key, p.config.num_eval_envs))
+    policy = p.make_policy(
+        (learner.normalizer_params, learner.policy_params),
+        deterministic=p.config.deterministic_eval,
+    )
+    final, _ = acting.generate_unroll(
+        p.eval_env, first, policy, unroll_key, unroll_length=p.episode_length
+    )
+    stats = final.info["eval_metrics"]
+    return eval_key, stats.episode_metrics, stats.episode_steps
 
 
 def _eval_metrics(episode_metrics, episode_steps) -> dict[str, float]:
