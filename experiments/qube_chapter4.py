@@ -189,20 +189,31 @@ def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
     (Fig. 4.1), its point-wise fit on a data episode (4.2), the SAC actions replayed open loop
     in the model (4.3), DAgger's statistics (4.4) and the SNGP policy's point-wise fit on a
     SAC episode with its own roll-out beside it (4.5)."""
-    import jax
-    import jax.numpy as jnp
+    from experiments.figures import dagger_figure, loss_figure
 
-    from experiments.figures import Column, dagger_figure, fit_figure, loss_figure, state_names
-    from jmbrl.agents.sngp_policy import predict_action
-    from jmbrl.models.dynamics import predict, replay_actions
-
-    dt, names = float(env.dt), state_names(env.state_size)
     figs = {}
     if dyn_fit is not None:  # None: a stored model (--dynamics)
         figs["dynamics_loss.png"] = loss_figure(
             dyn_fit.train_loss, dyn_fit.eval_loss, "SNGP dynamics: ELBO loss"
         )
-    # 4.2: data episode 0 up to its first done
+    figs["dynamics_fit.png"] = _dynamics_fit_figure(env, dm, data_traj)
+    # 4.3 and 4.5: the first evaluation episode of SAC in the environment
+    sac_traj, sngp_traj = evs["sac/env"].trajectory, evs["sngp/env"].trajectory
+    figs["dynamics_replay.png"] = _replay_figure(env, dm, sac_traj)
+    figs["dagger_stats.png"] = dagger_figure(history, title="SNGP policy by DAgger from SAC")
+    figs["policy_fit.png"] = _policy_fit_figure(env, pm, sac_traj, sngp_traj)
+    return figs
+
+
+def _dynamics_fit_figure(env, dm, data_traj):
+    """Fig. 4.2: the dynamics' point-wise fit on data episode 0, up to its first done."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.figures import Column, fit_figure, state_names
+    from jmbrl.models.dynamics import predict
+
+    dt, names = float(env.dt), state_names(env.state_size)
     dones = np.asarray(data_traj.dones[0])
     steps = int(np.argmax(dones)) + 1 if dones.any() else dones.size
     xs, us = np.asarray(data_traj.states[0]), np.asarray(data_traj.actions[0, :steps])
@@ -210,7 +221,7 @@ def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
     delta_pred = np.asarray(mean) - xs[:steps]
     std = np.sqrt(np.asarray(jnp.diagonal(cov, axis1=-2, axis2=-1)))
     t = np.arange(1, steps + 1) * dt
-    figs["dynamics_fit.png"] = fit_figure(
+    return fit_figure(
         [
             Column("state deltas", names, t, xs[1 : steps + 1] - xs[:steps], delta_pred, std),
             Column(
@@ -223,18 +234,26 @@ def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
         ],
         "SNGP dynamics: point-wise fit on a training episode",
     )
-    # 4.3 and 4.5: the first evaluation episode of SAC in the environment
-    sac_traj, sngp_traj = evs["sac/env"].trajectory, evs["sngp/env"].trajectory
+
+
+def _replay_figure(env, dm, sac_traj):
+    """Fig. 4.3: SAC's actions of its first evaluation episode replayed open loop in the
+    model, against the environment's states."""
+    import jax
+
+    from experiments.figures import Column, fit_figure, state_names
+    from jmbrl.models.dynamics import replay_actions
+
     xs, us = np.asarray(sac_traj.states[0]), np.asarray(sac_traj.actions[0])
-    t = np.arange(1, us.shape[0] + 1) * dt
+    t = np.arange(1, us.shape[0] + 1) * float(env.dt)
     means, stds = jax.tree.map(
         np.asarray, jax.jit(lambda x0, u: replay_actions(dm, x0, u))(xs[0], us)
     )
-    figs["dynamics_replay.png"] = fit_figure(
+    return fit_figure(
         [
             Column(
                 "open loop, mean (band: each step's ±2σ)",
-                names,
+                state_names(env.state_size),
                 t,
                 xs[1:],
                 means,
@@ -245,11 +264,23 @@ def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
         ],
         "SAC's actions replayed open loop in the SNGP dynamics",
     )
-    figs["dagger_stats.png"] = dagger_figure(history, title="SNGP policy by DAgger from SAC")
+
+
+def _policy_fit_figure(env, pm, sac_traj, sngp_traj):
+    """Fig. 4.5: the SNGP policy's actions at SAC's states of its first evaluation episode,
+    and the policy's own roll-out from the same initial state."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.figures import Column, fit_figure, state_names
+    from jmbrl.agents.sngp_policy import predict_action
+
+    names = state_names(env.state_size)
+    xs, us = np.asarray(sac_traj.states[0]), np.asarray(sac_traj.actions[0])
+    t0 = np.arange(us.shape[0]) * float(env.dt)
     mean, cov = jax.jit(jax.vmap(lambda x: predict_action(pm, x)))(xs[:-1])
     std = np.sqrt(np.asarray(jnp.diagonal(cov, axis1=-2, axis2=-1)))
-    t0 = t - dt
-    figs["policy_fit.png"] = fit_figure(
+    return fit_figure(
         [
             Column(
                 "point-wise: action at SAC's states",
@@ -277,7 +308,6 @@ def _fit_figures(env, dm, dyn_fit, data_traj, evs, pm, history) -> dict:
         ],
         "SNGP policy (DAgger) against the SAC expert",
     )
-    return figs
 
 
 def _summary_markdown(table: dict, quality: float, env_id: str, episodes: int) -> str:

@@ -19,6 +19,7 @@ results exactly when it has ``metrics.json``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import gc
@@ -29,6 +30,8 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
+from typing import Any, NamedTuple
 
 from experiments import REGISTRY  # noqa: F401  (imports register every experiment)
 from experiments.core import (
@@ -147,9 +150,19 @@ def _split_global(argv: list[str]) -> tuple[dict, list[str]]:
     return opts, rest
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (0 ok, 2 bad usage)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+class _Invocation(NamedTuple):
+    """What a command line asks to run."""
+
+    name: str
+    experiment: Any  # the registry's entry
+    config: Any  # the experiment's config dataclass
+    out_dir: Path
+    quiet: bool
+
+
+def _parse(argv: list[str]) -> _Invocation | int:
+    """The run ``argv`` asks for, or the exit code of a command that only printed
+    (``--list``, ``--help``: 0) or was refused (2, the error and the usage on stderr)."""
     try:
         opts, rest = _split_global(argv)
         if opts["list"]:
@@ -174,30 +187,35 @@ def main(argv: list[str] | None = None) -> int:
             print("  --out DIR (default runs/<name>/<timestamp>)  --quiet")
             return 0
         config = config_from_args(experiment.config_cls, rest)
-        out_dir = new_run_dir(name, opts["out"])
+        return _Invocation(name, experiment, config, new_run_dir(name, opts["out"]), opts["quiet"])
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
         return 2
 
+
+def _write_config(ctx: RunContext, run: _Invocation, argv: list[str]) -> None:
+    """``config.json``, the first file of a run: the config, the argv and the versions."""
     import jax
 
-    ctx = RunContext(name=name, out_dir=out_dir, quiet=opts["quiet"])
     ctx.write_json(
         "config.json",
         {
-            "experiment": name,
-            "config": dataclasses.asdict(config),
+            "experiment": run.name,
+            "config": dataclasses.asdict(run.config),
             "started": _dt.datetime.now().isoformat(timespec="seconds"),
             "argv": argv,
             "versions": {"jax": jax.__version__, "python": platform.python_version()},
             "backend": jax.default_backend(),
         },
     )
-    ctx.log(f"writing to {out_dir}")
-    t0 = time.perf_counter()
-    # handlers can only be set from the main thread (a notebook's run() from another
-    # thread keeps Python's default behaviour)
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """SIGINT and SIGTERM raise :class:`Interrupted` inside the block (only from the main
+    thread: a notebook's ``main()`` from another thread keeps Python's default behaviour);
+    on leaving it the resending stops and the previous handlers are back."""
     main_thread = threading.current_thread() is threading.main_thread()
     signals = (signal.SIGINT, signal.SIGTERM) if main_thread else ()
     previous = {sig: signal.getsignal(sig) for sig in signals}
@@ -205,38 +223,63 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for sig in previous:
             signal.signal(sig, _raise_interrupted)
-        metrics = experiment.run(config, ctx)
-    except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
-        print(f"error: {err}", file=sys.stderr)
-        # the run wrote nothing but its config: remove the directory it just created
-        if sorted(p.name for p in out_dir.iterdir()) == ["config.json"]:
-            (out_dir / "config.json").unlink()
-            out_dir.rmdir()
-        else:
-            _mark_failed(ctx, err, t0)
-        return 2
-    except Interrupted as err:
-        _stop_resending()
-        _mark_failed(ctx, err, t0)
-        print(f"interrupted ({err}); the run directory {out_dir} is marked failed", file=sys.stderr)
-        return 128 + err.signum
-    except Exception as err:
-        _mark_failed(ctx, err, t0)
-        traceback.print_exc()
-        print(
-            f"error: {name} failed: {type(err).__name__}: {err}\n"
-            f"(the run directory {out_dir} is marked failed: failed.json)",
-            file=sys.stderr,
-        )
-        return 1
+        yield
     finally:
         _stop_resending()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _run_experiment(run: _Invocation, ctx: RunContext, started: float) -> dict | int:
+    """The experiment's metrics, or the exit code of a run that did not finish: 2 for a
+    config error found while running (a run directory holding only its config is removed),
+    128 + the signal for an interrupt, 1 for any other error (``failed.json`` written)."""
+    try:
+        with _interruptible():
+            return run.experiment.run(run.config, ctx)
+    except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
+        print(f"error: {err}", file=sys.stderr)
+        if sorted(p.name for p in run.out_dir.iterdir()) == ["config.json"]:
+            (run.out_dir / "config.json").unlink()
+            run.out_dir.rmdir()
+        else:
+            _mark_failed(ctx, err, started)
+        return 2
+    except Interrupted as err:
+        _mark_failed(ctx, err, started)
+        print(
+            f"interrupted ({err}); the run directory {run.out_dir} is marked failed",
+            file=sys.stderr,
+        )
+        return 128 + err.signum
+    except Exception as err:
+        _mark_failed(ctx, err, started)
+        traceback.print_exc()
+        print(
+            f"error: {run.name} failed: {type(err).__name__}: {err}\n"
+            f"(the run directory {run.out_dir} is marked failed: failed.json)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (0 ok, 1 failed, 2 bad usage, 128 + signal)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    run = _parse(argv)
+    if isinstance(run, int):
+        return run
+    ctx = RunContext(name=run.name, out_dir=run.out_dir, quiet=run.quiet)
+    _write_config(ctx, run, argv)
+    ctx.log(f"writing to {run.out_dir}")
+    t0 = time.perf_counter()
+    metrics = _run_experiment(run, ctx, t0)
+    if isinstance(metrics, int):
+        return metrics
     metrics = dict(metrics)
     metrics.setdefault("wall_s", time.perf_counter() - t0)
     ctx.write_json("metrics.json", metrics)
-    ctx.log(f"done; metrics in {out_dir / 'metrics.json'}")
+    ctx.log(f"done; metrics in {run.out_dir / 'metrics.json'}")
     return 0
 
 
