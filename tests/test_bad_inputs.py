@@ -33,7 +33,7 @@ from jmbrl.inference.nudge import nudge, nudge_quadratic
 from jmbrl.inference.propagate import expectation, propagate
 from jmbrl.inference.rules import GaussHermite, Linearization, cubature
 from jmbrl.models import SNGP
-from jmbrl.models.dynamics import DynamicsModel, predict
+from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, fit_dynamics, predict
 from jmbrl.models.sngp import predictive_distribution
 from jmbrl.models.train import TrainConfig, fit
 
@@ -255,6 +255,28 @@ LIBRARY_CASES = {
         ),
         ValueError,
         "dynamics predict: x must have 1 dimension(s), got shape (4, 2)",
+    ),
+    "a repeated angle dimension in a dynamics spec": (
+        lambda: DynamicsSpec(angle_dims=(0, 0)),
+        ValueError,
+        "DynamicsSpec.angle_dims must be distinct state indices >= 0, got (0, 0)",
+    ),
+    "a non-integer angle dimension": (
+        lambda: DynamicsSpec(angle_dims=(0.5,)),
+        ValueError,
+        "DynamicsSpec.angle_dims must be integers, got (0.5,)",
+    ),
+    "a NaN action bound in a dynamics spec": (
+        lambda: DynamicsSpec(action_bound=float("nan")),
+        ValueError,
+        "DynamicsSpec.action_bound must be > 0, got nan",
+    ),
+    "an angle dimension past the state": (
+        lambda: fit_dynamics(
+            SNGP(out_dim=2), DynamicsSpec((2,), 2.0), _x(d=2), _x(d=1), _x(d=2), log=None
+        ),
+        ValueError,
+        "spec.angle_dims (2,) name a dimension past the state's 2",
     ),
     "a batch of states in one policy action": (
         lambda: predict_action(PolicyModel(None, None, (0,), -2.0, 2.0), jnp.zeros((4, 2))),

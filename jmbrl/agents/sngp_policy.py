@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from jmbrl.agents.dagger import Learner
+from jmbrl.inference import Gaussian
 from jmbrl.models.transforms import (
     Whitening,
     encode_angles,
@@ -74,15 +75,16 @@ class PolicyModel(NamedTuple):
     high: float
 
 
-def predict_action(pm: PolicyModel, x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The model's action Gaussian at ``x [n]``: ``(mean [m] clipped, cov [m, m])``."""
+def predict_action(pm: PolicyModel, x: jax.Array) -> Gaussian:
+    """The model's action :class:`~jmbrl.inference.Gaussian` at ``x [n]``: ``(mean [m]
+    clipped to the bounds, cov [m, m])`` (it unpacks as ``mean, cov``)."""
     p = pm.params
     x = check_array(x, "x", who="SNGP policy predict_action", rank=1)
     z = p.input_whitening.apply(encode_angles(x, pm.angle_dims))
     mean_w, cov_w = pm.model.apply(p.variables, z[None])
     mean = p.output_whitening.invert_mean(mean_w[0])
     cov = p.output_whitening.invert_cov(cov_w[0])
-    return jnp.clip(mean, pm.low, pm.high), cov
+    return Gaussian(jnp.clip(mean, pm.low, pm.high), cov)
 
 
 def as_policy(pm: PolicyModel):

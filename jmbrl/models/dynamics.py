@@ -22,12 +22,14 @@ Usage::
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jmbrl.inference import Gaussian, Propagated, Rule, propagate
 from jmbrl.models.train import FitResult, TrainConfig, fit
@@ -59,16 +61,35 @@ __all__ = [
 DYNAMICS_KIND = "jmbrl-dynamics"
 
 
-class DynamicsSpec(NamedTuple):
-    """Static description of the state and action layout (hashable).
+@dataclasses.dataclass(frozen=True)
+class DynamicsSpec:
+    """Static description of the state and action layout (hashable), checked at
+    construction.
 
     Attributes:
-        angle_dims: state dimensions that are angles (encoded as sin/cos).
-        action_bound: actions are clipped to ``+-action_bound`` before the model sees them.
+        angle_dims: state dimensions that are angles (encoded as sin/cos): distinct integers
+            ``>= 0`` (any sequence; stored as a tuple).
+        action_bound: actions are clipped to ``+-action_bound`` before the model sees them
+            (``> 0``; ``inf``: no clipping).
     """
 
     angle_dims: tuple[int, ...] = ()
     action_bound: float = float("inf")
+
+    def __post_init__(self):
+        dims = tuple(self.angle_dims)
+        if any(isinstance(d, bool) or not isinstance(d, (int, np.integer)) for d in dims):
+            raise ValueError(f"DynamicsSpec.angle_dims must be integers, got {dims!r}")
+        dims = tuple(int(d) for d in dims)
+        if any(d < 0 for d in dims) or len(set(dims)) != len(dims):
+            raise ValueError(
+                f"DynamicsSpec.angle_dims must be distinct state indices >= 0, got {dims}"
+            )
+        bound = float(self.action_bound)
+        if not bound > 0:  # also refuses NaN
+            raise ValueError(f"DynamicsSpec.action_bound must be > 0, got {self.action_bound!r}")
+        object.__setattr__(self, "angle_dims", dims)
+        object.__setattr__(self, "action_bound", bound)
 
 
 class DynamicsModel(NamedTuple):
@@ -145,6 +166,10 @@ def fit_dynamics(
         raise ValueError(
             f"actions must have shape [{states.shape[0]}, m], got {tuple(actions.shape)}"
         )
+    if any(d >= states.shape[1] for d in spec.angle_dims):
+        raise ValueError(
+            f"spec.angle_dims {spec.angle_dims} name a dimension past the state's {states.shape[1]}"
+        )
     inputs = encode_inputs(spec, jnp.asarray(states), actions)
     targets = jnp.asarray(next_states) - jnp.asarray(states)
     validate_regression_data(inputs, targets)
@@ -154,16 +179,16 @@ def fit_dynamics(
     return DynamicsFit(DynamicsModel(model, result.variables, spec, x_white, y_white), result)
 
 
-def predict(dm: DynamicsModel, x: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Next-state predictive ``(mean [n], cov [n, n])`` for one ``x [n]``, ``u [m]``
-    (``vmap`` it for a batch)."""
+def predict(dm: DynamicsModel, x: jax.Array, u: jax.Array) -> Gaussian:
+    """Next-state predictive :class:`~jmbrl.inference.Gaussian` ``(mean [n], cov [n, n])``
+    for one ``x [n]``, ``u [m]`` (``vmap`` it for a batch; it unpacks as ``mean, cov``)."""
     x = check_array(x, "x", who="dynamics predict", rank=1)
     u = check_array(u, "u", who="dynamics predict", rank=1)
     z = dm.input_whitening.apply(encode_inputs(dm.spec, x, u))
     mean_w, cov_w = dm.model.apply(dm.variables, z)
     mean = x + dm.target_whitening.invert_mean(mean_w)
     cov = dm.target_whitening.invert_cov(cov_w)
-    return mean, cov
+    return Gaussian(mean, cov)
 
 
 def replay_actions(dm: DynamicsModel, x0: jax.Array, actions: jax.Array) -> ReplayedActions:
@@ -186,7 +211,7 @@ def as_stochastic_dynamics(dm: DynamicsModel):
     (:class:`jmbrl.control.Problem`), whose predictive covariance the propagation adds."""
 
     def f(x, u):
-        return Gaussian(*predict(dm, x, u))
+        return predict(dm, x, u)
 
     return f
 
