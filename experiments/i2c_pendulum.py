@@ -38,7 +38,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import time
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -286,30 +286,38 @@ def _solve(problem, i2c_config, x0, ctx, label: str):
     return result, compile_s, run_s
 
 
-@register(
-    "i2c-pendulum",
-    I2CPendulumConfig,
-    "I2C swing-up of the thesis pendulum from N initial states (true dynamics or an SNGP model)",
-)
-def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
-    import dataclasses as dc
+class _Plan(NamedTuple):
+    """What ``run``'s steps share: the problems, the I2C settings and the initial states."""
 
+    p: object  # the pendulum's parameters
+    env: object  # the true environment
+    true_problem: object
+    problem: object  # ``true_problem``, or with the learned model's dynamics
+    dm: object  # the learned dynamics model, or None on the true dynamics
+    horizon: int
+    i2c_config: object
+    x0: object  # [N, 2] initial states
+    where: str  # what I2C plans on, for the log
+
+
+def _setup(config: I2CPendulumConfig) -> _Plan:
+    """The problem I2C plans on (true dynamics or the learned model), the I2C settings and the
+    initial states drawn with ``jax.random.key(config.seed)``."""
     import jax
 
     from experiments.pendulum_common import initial_states, pendulum_problem
     from jmbrl.control import I2CConfig
     from jmbrl.envs import make
-    from jmbrl.loop import Evaluation, PerState, evaluate, mean_dynamics, model_step
+    from jmbrl.loop import mean_dynamics
     from jmbrl.models.dynamics import as_stochastic_dynamics
 
     p, true_problem = pendulum_problem()
     env = make("Pendulum-v0")
-    bound = float(env.action_bound)
     dm = None
     if config.dynamics == "sngp":
         dm, _ = _load_model(config.model, env)
         f = mean_dynamics(dm) if config.model_mode == "mean" else as_stochastic_dynamics(dm)
-        problem = dc.replace(true_problem, dynamics=f)
+        problem = dataclasses.replace(true_problem, dynamics=f)
     else:
         problem = true_problem
     horizon = config.horizon or config.episode + (PLAN_MARGIN if dm is not None else 0)
@@ -326,41 +334,54 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
     )
     x0 = initial_states(p, jax.random.key(config.seed), config.initial_states)
     where = "the true dynamics" if dm is None else f"the SNGP model ({config.model_mode})"
-    ctx.log(
-        f"i2c-pendulum: {config.initial_states} initial states, T = {horizon}, "
-        f"temperature {config.temperature}, up to {config.max_iterations} iterations, on {where}"
+    return _Plan(p, env, true_problem, problem, dm, horizon, i2c_config, x0, where)
+
+
+def _receding(plan: _Plan, problem, label: str, config: I2CPendulumConfig, ctx: RunContext):
+    """Receding-horizon I2C on ``problem`` in the true env, re-planned every
+    ``config.replan_every`` steps: ``(Evaluation, MPC result)``, in NumPy."""
+    import jax
+
+    from jmbrl.loop import Evaluation
+    from jmbrl.loop.mpc import make_receding_horizon
+
+    t0 = time.perf_counter()
+    run_mpc = jax.jit(
+        make_receding_horizon(
+            problem, plan.i2c_config, plan.env, config.episode, config.replan_every
+        )
     )
-    result, compile_s, run_s = _solve(problem, i2c_config, x0, ctx, where)
-    iterations = np.asarray(result.iterations)
+    out = jax.tree.map(np.asarray, run_mpc(plan.x0))
+    ctx.log(
+        f"  receding horizon on {label}, re-planned every {config.replan_every} steps: "
+        f"{time.perf_counter() - t0:.1f} s, plans converged {int(out.converged.sum())}/"
+        f"{out.converged.size}, env cost {-out.returns.mean():.2f}, upright "
+        f"{int(out.success.sum())}/{out.success.size}"
+    )
+    return Evaluation(out.returns, out.success, out.trajectory), out
 
-    def in_env(res):
-        ev = evaluate(env, PerState.controllers(res.controller), x0, horizon=config.episode)
-        return jax.tree.map(np.asarray, ev)
 
-    def receding(prob, label):
-        from jmbrl.loop.mpc import make_receding_horizon
+def _closed_loop(
+    plan: _Plan, problem, result, label: str, config: I2CPendulumConfig, ctx: RunContext
+):
+    """``result``'s controllers rolled out in the true env or, with ``--replan_every``, the
+    receding-horizon run on ``problem``: ``(Evaluation, MPC result or None)``, in NumPy."""
+    import jax
 
-        t0 = time.perf_counter()
-        run_mpc = jax.jit(
-            make_receding_horizon(prob, i2c_config, env, config.episode, config.replan_every)
-        )
-        out = jax.tree.map(np.asarray, run_mpc(x0))
-        ctx.log(
-            f"  receding horizon on {label}, re-planned every {config.replan_every} steps: "
-            f"{time.perf_counter() - t0:.1f} s, plans converged {int(out.converged.sum())}/"
-            f"{out.converged.size}, env cost {-out.returns.mean():.2f}, upright "
-            f"{int(out.success.sum())}/{out.success.size}"
-        )
-        return Evaluation(out.returns, out.success, out.trajectory), out
+    from jmbrl.loop import PerState, evaluate
 
-    ev = in_env(result)
-    mpc = None
+    controllers = PerState.controllers(result.controller)
+    ev = jax.tree.map(np.asarray, evaluate(plan.env, controllers, plan.x0, horizon=config.episode))
     if config.replan_every:
-        ev, mpc = receding(problem, where)
-    env_cost, states, actions = ev.costs, ev.trajectory.states, ev.trajectory.actions
-    check_finite("environment roll-outs", states)
-    upright = ev.success
+        return _receding(plan, problem, label, config, ctx)
+    return ev, None
 
+
+def _metrics(config: I2CPendulumConfig, plan: _Plan, result, ev, compile_s, run_s):
+    """The run's metrics from the solve and its closed-loop evaluation ``ev``, and the
+    per-iteration histories: ``(metrics, history)``."""
+    iterations = np.asarray(result.iterations)
+    env_cost, upright, actions = ev.costs, ev.success, ev.trajectory.actions
     hist = {k: np.asarray(v) for k, v in result.metrics._asdict().items()}
     last = np.maximum(iterations - 1, 0)
     cols = np.arange(config.initial_states)
@@ -381,50 +402,101 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         "compile_s": compile_s,
         "run_s": run_s,
         "per_iteration_s": run_s / max(int(iterations.max()), 1),
-        "initial_states": np.asarray(x0),
+        "initial_states": np.asarray(plan.x0),
         "history": {k: v[: int(iterations.max())] for k, v in hist.items()},
     }
+    return metrics, hist
+
+
+def _log_env_cost(ev, bound: float, ctx: RunContext) -> None:
+    """Log the closed-loop environment cost, the upright count and the largest action."""
+    env_cost, upright, actions = ev.costs, ev.success, ev.trajectory.actions
     ctx.log(
         f"  environment cost: mean {env_cost.mean():.2f} (original {ORIGINAL_MEAN_ENV_COST}), "
         f"min {env_cost.min():.2f}, max {env_cost.max():.2f}; upright {int(upright.sum())}/"
         f"{upright.size}; max |u| {np.abs(actions).max():.3f} (bound {bound})"
     )
-    if dm is not None:
-        in_model = jax.tree.map(
-            np.asarray,
-            evaluate(
-                env,
-                PerState.controllers(result.controller),
-                x0,
-                horizon=config.episode,
-                step=model_step(dm, "mean"),
-            ),
-        )
-        metrics["model_cost"] = in_model.costs
-        metrics["mean_model_cost"] = float(in_model.costs.mean())
-        ctx.log(f"  the same controllers in the model: mean cost {in_model.costs.mean():.2f}")
-        ctx.save_figure(
-            plot_model_vs_env(in_model.trajectory, ev.trajectory, env),
-            "model_vs_env.png",
-        )
+
+
+def _model_metrics(config: I2CPendulumConfig, plan: _Plan, result, ev, ctx: RunContext) -> dict:
+    """The controllers rolled out in the learned model: their cost and ``model_vs_env.png``
+    (against their roll-outs ``ev`` in the true env)."""
+    import jax
+
+    from jmbrl.loop import PerState, evaluate, model_step
+
+    in_model = jax.tree.map(
+        np.asarray,
+        evaluate(
+            plan.env,
+            PerState.controllers(result.controller),
+            plan.x0,
+            horizon=config.episode,
+            step=model_step(plan.dm, "mean"),
+        ),
+    )
+    metrics = {"model_cost": in_model.costs, "mean_model_cost": float(in_model.costs.mean())}
+    ctx.log(f"  the same controllers in the model: mean cost {in_model.costs.mean():.2f}")
+    ctx.save_figure(
+        plot_model_vs_env(in_model.trajectory, ev.trajectory, plan.env),
+        "model_vs_env.png",
+    )
+    return metrics
+
+
+def _true_dynamics_metrics(config: I2CPendulumConfig, plan: _Plan, ev, ctx: RunContext) -> dict:
+    """The same I2C on the true dynamics from the same initial states, and the ratio of the
+    model-based env cost (``ev``) to its env cost."""
+    label = "the true dynamics"
+    ref, _, _ = _solve(plan.true_problem, plan.i2c_config, plan.x0, ctx, label)
+    ref_ev, _ = _closed_loop(plan, plan.true_problem, ref, label, config, ctx)
+    metrics = {
+        "true_dynamics_env_cost": ref_ev.costs,
+        "mean_true_dynamics_env_cost": float(ref_ev.costs.mean()),
+        "true_dynamics_upright": ref_ev.success,
+        "cost_ratio": float(ev.costs.mean() / ref_ev.costs.mean()),
+    }
+    ctx.log(
+        f"  same I2C on the true dynamics: env cost {ref_ev.costs.mean():.2f}, upright "
+        f"{int(ref_ev.success.sum())}/{ref_ev.success.size}; model-based / true "
+        f"{metrics['cost_ratio']:.3f}"
+    )
+    return metrics
+
+
+def _save_outputs(plan: _Plan, result, hist: dict, ev, ctx: RunContext) -> None:
+    """Write ``i2c_metrics.png``, ``i2c_rollouts.png`` and ``controllers.npz``."""
+    states, actions = ev.trajectory.states, ev.trajectory.actions
+    bound = float(plan.env.action_bound)
+    ctx.save_figure(_plot_metrics(hist, np.asarray(result.iterations)), "i2c_metrics.png")
+    ctx.save_figure(_plot_rollouts(states, actions, float(plan.p.dt), bound), "i2c_rollouts.png")
+    save_controllers(ctx.out_dir / "controllers.npz", result, plan.x0, ev.costs)
+
+
+@register(
+    "i2c-pendulum",
+    I2CPendulumConfig,
+    "I2C swing-up of the thesis pendulum from N initial states (true dynamics or an SNGP model)",
+)
+def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
+    """Plan, evaluate in the true env (and the model), compare, and write the outputs."""
+    plan = _setup(config)
+    ctx.log(
+        f"i2c-pendulum: {config.initial_states} initial states, T = {plan.horizon}, "
+        f"temperature {config.temperature}, up to {config.max_iterations} iterations, on "
+        f"{plan.where}"
+    )
+    result, compile_s, run_s = _solve(plan.problem, plan.i2c_config, plan.x0, ctx, plan.where)
+    ev, mpc = _closed_loop(plan, plan.problem, result, plan.where, config, ctx)
+    check_finite("environment roll-outs", ev.trajectory.states)
+    metrics, hist = _metrics(config, plan, result, ev, compile_s, run_s)
+    _log_env_cost(ev, float(plan.env.action_bound), ctx)
+    if plan.dm is not None:
+        metrics.update(_model_metrics(config, plan, result, ev, ctx))
         if config.compare:
-            ref, _, _ = _solve(true_problem, i2c_config, x0, ctx, "the true dynamics")
-            ref_ev = in_env(ref)
-            if config.replan_every:
-                ref_ev, _ = receding(true_problem, "the true dynamics")
-            metrics["true_dynamics_env_cost"] = ref_ev.costs
-            metrics["mean_true_dynamics_env_cost"] = float(ref_ev.costs.mean())
-            metrics["true_dynamics_upright"] = ref_ev.success
-            metrics["cost_ratio"] = float(env_cost.mean() / ref_ev.costs.mean())
-            ctx.log(
-                f"  same I2C on the true dynamics: env cost {ref_ev.costs.mean():.2f}, upright "
-                f"{int(ref_ev.success.sum())}/{ref_ev.success.size}; model-based / true "
-                f"{metrics['cost_ratio']:.3f}"
-            )
+            metrics.update(_true_dynamics_metrics(config, plan, ev, ctx))
     if mpc is not None:
         metrics["replan_converged"] = mpc.converged
         metrics["replan_iterations"] = mpc.iterations
-    ctx.save_figure(_plot_metrics(hist, iterations), "i2c_metrics.png")
-    ctx.save_figure(_plot_rollouts(states, actions, float(p.dt), bound), "i2c_rollouts.png")
-    save_controllers(ctx.out_dir / "controllers.npz", result, x0, env_cost)
+    _save_outputs(plan, result, hist, ev, ctx)
     return metrics

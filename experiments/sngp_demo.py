@@ -21,7 +21,7 @@ from the same actions (Fig. 4.2/4.3/5.3). The model is saved in ``model/`` (a ch
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -271,48 +271,24 @@ def _collect(config, env, env_id: str, key, num: int, horizon: int):
     return jax.tree.map(np.asarray, traj), label
 
 
-@register(
-    "sngp-dynamics",
-    SNGPDynamicsConfig,
-    "train an SNGP dynamics model on pendulum or Qube roll-outs; fit and roll-out plots",
-)
-def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    from jmbrl.envs import make
-    from jmbrl.loop.mbrl import state_error
-    from jmbrl.models.dynamics import (
-        DynamicsSpec,
-        fit_dynamics,
-        predict,
-        replay_actions,
-        save_dynamics,
-    )
-
-    config = config.resolved()
-    from jmbrl.models.train import TrainConfig
-
-    env_id = config.env
-    env = make(env_id)
-    horizon = config.horizon or env.horizon
-    bound = env.action_bound
-    key_train, key_eval, key_fit = jax.random.split(jax.random.key(config.seed), 3)
-    train, label = _collect(config, env, env_id, key_train, config.num_rollouts, horizon)
-    evals, _ = _collect(config, env, env_id, key_eval, config.eval_rollouts, horizon)
-    ctx.log(
-        f"collected {config.num_rollouts} + {config.eval_rollouts} roll-outs x {horizon} "
-        f"steps ({label}, starts: {config.starts if config.data != 'policy' else 'policy'})"
-    )
-    check_finite("training roll-outs", train.states)
+def _transitions(train):
+    """The roll-outs ``train`` as flat transitions ``(x [M, n], u [M, m], x_next [M, n])``."""
     n = train.states.shape[-1]
     xs = train.states[:, :-1].reshape(-1, n)
     us = train.actions.reshape(-1, train.actions.shape[-1])
     xs_next = train.states[:, 1:].reshape(-1, n)
+    return xs, us, xs_next
 
-    spec = DynamicsSpec(angle_dims=env.angle_dims, action_bound=float(bound))
+
+def _train_model(config: SNGPDynamicsConfig, env, transitions, key, ctx: RunContext):
+    """Fit the delta-state model on ``transitions``: ``(DynamicsModel, TrainResult)``."""
+    from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics
+    from jmbrl.models.train import TrainConfig
+
+    xs, us, xs_next = transitions
+    spec = DynamicsSpec(angle_dims=env.angle_dims, action_bound=float(env.action_bound))
     layers = config.layers
-    model = _make_model(config.model, n, (config.hidden,) * layers, config.num_features)
+    model = _make_model(config.model, xs.shape[-1], (config.hidden,) * layers, config.num_features)
     train_config = TrainConfig(
         learning_rate=config.learning_rate,
         batch_size=config.batch_size,
@@ -324,62 +300,134 @@ def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
         f"training {config.model} ({layers}x{config.hidden}, {config.num_features} features) "
         f"on {xs.shape[0]} transitions"
     )
-    dm, result = fit_dynamics(model, spec, xs, us, xs_next, train_config, key_fit, log=ctx.log)
-    save_dynamics(ctx.out_dir / "model", dm, env_id=env_id, data=config.data)
+    return fit_dynamics(model, spec, xs, us, xs_next, train_config, key, log=ctx.log)
 
-    # one-step predictions on the evaluation roll-outs
+
+class _ModelFit(NamedTuple):
+    """The model on the evaluation roll-outs: one-step predictions and the open-loop replay of
+    their actions from their initial states (each ``[E, T, n]``), with the RMSE per state
+    dimension."""
+
+    one_step_mean: np.ndarray
+    one_step_std: np.ndarray
+    one_step_rmse: np.ndarray
+    coverage: float  # share of the one-step errors inside ±2σ
+    open_loop_mean: np.ndarray
+    open_loop_std: np.ndarray
+    open_loop_rmse: np.ndarray
+
+
+def _evaluate_fit(dm, evals) -> _ModelFit:
+    """One-step predictions and the open-loop replay of the evaluation roll-outs ``evals``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jmbrl.loop.mbrl import state_error
+    from jmbrl.models.dynamics import predict, replay_actions
+
+    angle_dims = dm.spec.angle_dims
     one_step = jax.jit(jax.vmap(jax.vmap(lambda x, u: predict(dm, x, u))))
     ex, eu = jnp.asarray(evals.states[:, :-1]), jnp.asarray(evals.actions)
     mean1, cov1 = one_step(ex, eu)
     mean1, std1 = np.asarray(mean1), np.sqrt(np.asarray(jnp.diagonal(cov1, axis1=-2, axis2=-1)))
     check_finite("one-step predictions", mean1)
-    err1 = state_error(mean1, evals.states[:, 1:], spec.angle_dims)
+    err1 = state_error(mean1, evals.states[:, 1:], angle_dims)
     eval_rmse = np.sqrt(np.mean(err1**2, axis=(0, 1)))
     coverage = float(np.mean(np.abs(err1) <= 2 * std1))
-    # open-loop model roll-outs from the same initial states and actions
     roll = jax.jit(jax.vmap(lambda x0, us: replay_actions(dm, x0, us)))
     means_ol, stds_ol = roll(jnp.asarray(evals.states[:, 0]), eu)
     means_ol, stds_ol = np.asarray(means_ol), np.asarray(stds_ol)
-    err_ol = state_error(means_ol, evals.states[:, 1:], spec.angle_dims)
+    err_ol = state_error(means_ol, evals.states[:, 1:], angle_dims)
     rollout_rmse = np.sqrt(np.mean(err_ol**2, axis=(0, 1)))
+    return _ModelFit(mean1, std1, eval_rmse, coverage, means_ol, stds_ol, rollout_rmse)
+
+
+def _dynamics_metrics(config: SNGPDynamicsConfig, result, fit: _ModelFit, num_transitions: int):
+    """The metrics of ``sngp-dynamics``: losses, the fit's RMSE per state and the settings."""
+    n = fit.one_step_rmse.size
     names = ["theta", "theta_dot"] if n == 2 else ["theta", "alpha", "theta_dot", "alpha_dot"]
-    metrics = {
+    return {
         "env": config.env,
         "train_loss": result.train_loss,
         "eval_loss": result.eval_loss,
         "final_train_loss": float(result.train_loss[-1]),
         "final_eval_loss": float(result.eval_loss[-1]),
-        "eval_rmse": dict(zip(names, eval_rmse.tolist())),
-        "eval_coverage_2sigma": coverage,
-        "rollout_rmse": dict(zip(names, rollout_rmse.tolist())),
+        "eval_rmse": dict(zip(names, fit.one_step_rmse.tolist())),
+        "eval_coverage_2sigma": fit.coverage,
+        "rollout_rmse": dict(zip(names, fit.open_loop_rmse.tolist())),
         "epochs": result.epochs,
         "train_s": result.train_s,
-        "num_transitions": int(xs.shape[0]),
+        "num_transitions": int(num_transitions),
         "settings": dataclasses.asdict(config),
     }
-    ctx.log(
-        f"one-step RMSE {np.round(eval_rmse, 4).tolist()}, ±2σ coverage {coverage:.1%}, "
-        f"open-loop RMSE {np.round(rollout_rmse, 3).tolist()}"
-    )
 
+
+def _save_dynamics_figures(
+    result, fit: _ModelFit, evals, horizon: int, dt: float, ctx: RunContext
+) -> None:
+    """``loss_curves.png``, and the one-step fit and the open-loop roll-out of the first
+    evaluation episode (``one_step_fit.png``, ``open_loop_rollout.png``)."""
     ctx.save_figure(loss_figure(result.train_loss, result.eval_loss), "loss_curves.png")
-    t = np.arange(1, horizon + 1) * env.dt
-    names = state_names(n)
-    fit = Column(
-        "one-step prediction", names, t, evals.states[0, 1:], mean1[0], std1[0], "environment"
+    reference = evals.states[0, 1:]
+    t = np.arange(1, horizon + 1) * dt
+    names = state_names(reference.shape[-1])
+    fit_col = Column(
+        "one-step prediction",
+        names,
+        t,
+        reference,
+        fit.one_step_mean[0],
+        fit.one_step_std[0],
+        "environment",
     )
-    fig = fit_figure([fit], "one-step fit on an evaluation episode")
+    fig = fit_figure([fit_col], "one-step fit on an evaluation episode")
     ctx.save_figure(fig, "one_step_fit.png")
     replay = Column(
         "open loop, mean (band: each step's ±2σ)",
         names,
         t,
-        evals.states[0, 1:],
-        means_ol[0],
-        stds_ol[0],
+        reference,
+        fit.open_loop_mean[0],
+        fit.open_loop_std[0],
         "environment",
         "model",
     )
     fig = fit_figure([replay], "open-loop roll-out from the same actions")
     ctx.save_figure(fig, "open_loop_rollout.png")
+
+
+@register(
+    "sngp-dynamics",
+    SNGPDynamicsConfig,
+    "train an SNGP dynamics model on pendulum or Qube roll-outs; fit and roll-out plots",
+)
+def run_dynamics(config: SNGPDynamicsConfig, ctx: RunContext) -> dict:
+    """Collect roll-outs, train and save the model, evaluate its fit, and plot it."""
+    import jax
+
+    from jmbrl.envs import make
+    from jmbrl.models.dynamics import save_dynamics
+
+    config = config.resolved()
+    env_id = config.env
+    env = make(env_id)
+    horizon = config.horizon or env.horizon
+    key_train, key_eval, key_fit = jax.random.split(jax.random.key(config.seed), 3)
+    train, label = _collect(config, env, env_id, key_train, config.num_rollouts, horizon)
+    evals, _ = _collect(config, env, env_id, key_eval, config.eval_rollouts, horizon)
+    ctx.log(
+        f"collected {config.num_rollouts} + {config.eval_rollouts} roll-outs x {horizon} "
+        f"steps ({label}, starts: {config.starts if config.data != 'policy' else 'policy'})"
+    )
+    check_finite("training roll-outs", train.states)
+    transitions = _transitions(train)
+    dm, result = _train_model(config, env, transitions, key_fit, ctx)
+    save_dynamics(ctx.out_dir / "model", dm, env_id=env_id, data=config.data)
+    fit = _evaluate_fit(dm, evals)
+    metrics = _dynamics_metrics(config, result, fit, transitions[0].shape[0])
+    ctx.log(
+        f"one-step RMSE {np.round(fit.one_step_rmse, 4).tolist()}, ±2σ coverage "
+        f"{fit.coverage:.1%}, open-loop RMSE {np.round(fit.open_loop_rmse, 3).tolist()}"
+    )
+    _save_dynamics_figures(result, fit, evals, horizon, env.dt, ctx)
     return metrics
