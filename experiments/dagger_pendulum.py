@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, check_resume, option, register
+from experiments.core import RunContext, check_resume, option, register
 
 __all__ = ["DaggerPendulumConfig", "run"]
 
@@ -73,82 +73,61 @@ class DaggerPendulumConfig:
                 )
 
 
-@register(
-    "dagger-pendulum",
-    DaggerPendulumConfig,
-    "I2C controllers of the pendulum distilled into an SNGP policy by DAgger (mixture expert)",
-)
-def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
+def _mixture_expert(experts, bandwidth: float, log):
+    """The importance-weighted mixture of the I2C controllers as the DAgger expert, and its env
+    cost from the I2C initial states (logged beside the controllers')."""
     import jax
 
-    from experiments.figures import dagger_figure
-    from experiments.pendulum_common import (
-        closed_loop,
-        far_initial_states,
-        far_rollouts,
-        far_states_figure,
-        initial_states,
-        pendulum_problem,
-        plot_policy_rollouts,
-        policy_fit_figure,
-    )
-    from jmbrl.agents.dagger import (
-        DAggerConfig,
-        dagger,
-        load_dagger_state,
-        mixture_from_i2c,
-        mixture_policy,
-        save_dagger_state,
-    )
-    from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy, sngp_learner
-    from jmbrl.control import I2CConfig, make_i2c, temperature
-    from jmbrl.envs import PendulumEnv, pendulum
-    from jmbrl.models import SNGP
-    from jmbrl.models.train import TrainConfig
+    from experiments.pendulum_common import closed_loop
+    from jmbrl.agents.dagger import mixture_from_i2c, mixture_policy
 
-    if config.resume:  # the same experiment and settings, checked before any work
-        check_resume(Path(config.resume), config, ctx.name, config.RESUME_FREE)
-    p, problem = pendulum_problem()
-    bound, horizon = float(p.max_torque), int(p.horizon)
-    key_x0, key_dagger = jax.random.split(jax.random.key(config.seed))
-    x0 = initial_states(p, key_x0, config.initial_states)
-    ctx.log(f"I2C on {config.initial_states} initial states (alpha {config.alpha}) ...")
-    i2c = jax.jit(make_i2c(problem, I2CConfig(temperature=temperature.Constant(config.alpha))))
-    result = jax.block_until_ready(i2c(x0))
-
-    def costs(policy, xs):
-        return jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)[0]))(xs)
-
-    i2c_cost = jax.jit(jax.vmap(lambda c, x: closed_loop(p, problem, c.as_policy(), x)[0]))(
-        result.controller, x0
-    )
-    mix = mixture_from_i2c(result, bandwidth=config.bandwidth)
-    expert = mixture_policy(mix)
-    mix_cost = costs(expert, x0)
-    ctx.log(
-        f"  I2C controllers: mean env cost {float(i2c_cost.mean()):.1f}; "
+    p, problem = experts.p, experts.problem
+    expert = mixture_policy(mixture_from_i2c(experts.result, bandwidth=bandwidth))
+    mix_cost = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, expert, x)[0]))(experts.x0)
+    log(
+        f"  I2C controllers: mean env cost {float(experts.cost.mean()):.1f}; "
         f"their mixture: {float(mix_cost.mean()):.1f}"
     )
-    model = SNGP(
-        out_dim=1,
-        hidden=(config.hidden,) * config.layers,
-        num_features=config.num_features,
-    )
+    return expert, mix_cost
+
+
+def _learner_and_config(config: DaggerPendulumConfig, p):
+    """The SNGP policy learner (trained ``epochs_per_round`` epochs a round) and the DAgger
+    settings of the run."""
+    from experiments.pendulum_common import policy_network
+    from jmbrl.agents.dagger import DAggerConfig
+    from jmbrl.agents.sngp_policy import sngp_learner
+    from jmbrl.envs import PendulumEnv
+    from jmbrl.models.train import TrainConfig
+
+    model = policy_network(config.hidden, config.layers, config.num_features)
     train = TrainConfig(
         learning_rate=config.learning_rate,
         batch_size=256,
         max_epochs=config.epochs_per_round,
         log_every=0,
     )
-    learner = sngp_learner(model, 2, train, angle_dims=PendulumEnv().angle_dims, action_bound=bound)
+    angle_dims, bound = PendulumEnv().angle_dims, float(p.max_torque)
+    learner = sngp_learner(model, 2, train, angle_dims=angle_dims, action_bound=bound)
     dcfg = DAggerConfig(
         rounds=config.rounds,
         episodes_per_round=config.episodes_per_round,
-        horizon=horizon,
+        horizon=int(p.horizon),
         buffer_size=config.buffer_size,
         beta0=config.beta0,
         keep_best=config.keep_best,
     )
+    return learner, dcfg
+
+
+def _run_dagger(config: DaggerPendulumConfig, ctx: RunContext, experts, expert, learner, dcfg):
+    """DAgger from ``expert`` in the true environment (continuing ``--resume``'s saved state
+    where given), saving its state after every round: ``(DAgger result, train seconds)``."""
+    from experiments.pendulum_common import initial_states
+    from jmbrl.agents.dagger import dagger, load_dagger_state, save_dagger_state
+    from jmbrl.envs import pendulum
+
+    p = experts.p
     state = None
     if config.resume:
         state = load_dagger_state(Path(config.resume) / config.STATE_DIR, learner, dcfg)
@@ -157,23 +136,70 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
     out = dagger(
         expert,
         learner,
-        step=problem.dynamics,
+        step=experts.problem.dynamics,
         reward=lambda x, u: -pendulum.cost(p, x, u),
         initial_states=lambda k, n: initial_states(p, k, n),
         config=dcfg,
-        key=key_dagger,
+        key=experts.key,
         log=ctx.log,
         state=state,
         on_round=lambda s: save_dagger_state(ctx.out_dir / config.STATE_DIR, s, dcfg),
     )
-    train_s = time.perf_counter() - t0
-    policy = learner.policy(out.params)
-    pol_cost, states, actions = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)))(x0)
-    far = far_initial_states()
-    far_out = far_rollouts(p, problem, policy, result.controller, far)
-    far_cost = far_out[0]
-    states, actions = np.asarray(states), np.asarray(actions)
-    check_finite("policy roll-outs", states)
+    return out, time.perf_counter() - t0
+
+
+def _save_figures(ctx: RunContext, experts, expert, pm, history, rollouts) -> None:
+    """``dagger_rounds.png``, ``dagger_rollouts.png``, ``policy_fit.png`` (Fig. 5.18, on the
+    expert's episode from the first initial state) and ``far_states.png`` (Figs. 5.19-5.20)."""
+    from experiments.figures import dagger_figure
+    from experiments.pendulum_common import (
+        far_states_figure,
+        plot_policy_rollouts,
+        policy_fit_figure,
+    )
+
+    dt = float(experts.p.dt)
+    fig = dagger_figure(history, as_cost=True, title="DAgger from the I2C mixture")
+    ctx.save_figure(fig, "dagger_rounds.png")
+    fig = plot_policy_rollouts(rollouts.states, rollouts.actions, dt, "SNGP policy")
+    ctx.save_figure(fig, "dagger_rollouts.png")
+    fig = policy_fit_figure(
+        experts.p,
+        experts.problem,
+        expert,
+        pm,
+        experts.x0[0],
+        "I2C mixture (expert)",
+        "SNGP policy by DAgger on an episode of its expert",
+    )
+    ctx.save_figure(fig, "policy_fit.png")
+    fig = far_states_figure(rollouts.far, dt, rollouts.far_out, "SNGP policy (DAgger)")
+    ctx.save_figure(fig, "far_states.png")
+
+
+@register(
+    "dagger-pendulum",
+    DaggerPendulumConfig,
+    "I2C controllers of the pendulum distilled into an SNGP policy by DAgger (mixture expert)",
+)
+def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
+    from experiments.pendulum_common import policy_rollouts, solve_i2c_experts
+    from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy
+
+    if config.resume:  # the same experiment and settings, checked before any work
+        check_resume(Path(config.resume), config, ctx.name, config.RESUME_FREE)
+    experts = solve_i2c_experts(config.seed, config.initial_states, config.alpha, ctx.log)
+    expert, mix_cost = _mixture_expert(experts, config.bandwidth, ctx.log)
+    learner, dcfg = _learner_and_config(config, experts.p)
+    out, train_s = _run_dagger(config, ctx, experts, expert, learner, dcfg)
+    ro = policy_rollouts(
+        experts.p,
+        experts.problem,
+        learner.policy(out.params),
+        experts.result.controller,
+        experts.x0,
+    )
+    pol_cost, i2c_cost, far_cost = ro.cost, experts.cost, ro.far_out[0]
     ctx.log(
         f"  SNGP policy: mean env cost {float(pol_cost.mean()):.1f} "
         f"(mixture {float(mix_cost.mean()):.1f}, I2C {float(i2c_cost.mean()):.1f}); "
@@ -181,30 +207,15 @@ def run(config: DaggerPendulumConfig, ctx: RunContext) -> dict:
     )
     pm = policy_model(learner, out.params)
     save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="dagger-pendulum")
-    fig = dagger_figure(out.history, as_cost=True, title="DAgger from the I2C mixture")
-    ctx.save_figure(fig, "dagger_rounds.png")
-    fig = plot_policy_rollouts(states, actions, float(p.dt), "SNGP policy")
-    ctx.save_figure(fig, "dagger_rollouts.png")
-    fig = policy_fit_figure(  # Fig. 5.18, on the expert's episode from the first x0
-        p,
-        problem,
-        expert,
-        pm,
-        x0[0],
-        "I2C mixture (expert)",
-        "SNGP policy by DAgger on an episode of its expert",
-    )
-    ctx.save_figure(fig, "policy_fit.png")
-    fig = far_states_figure(far, float(p.dt), far_out, "SNGP policy (DAgger)")
-    ctx.save_figure(fig, "far_states.png")  # Figs. 5.19-5.20
+    _save_figures(ctx, experts, expert, pm, out.history, ro)
     return {
         "policy_env_cost": np.asarray(pol_cost),
         "mean_policy_env_cost": float(pol_cost.mean()),
         "mixture_env_cost": np.asarray(mix_cost),
         "i2c_env_cost": np.asarray(i2c_cost),
-        "far_initial_states": np.asarray(far),
+        "far_initial_states": np.asarray(ro.far),
         "far_policy_env_cost": np.asarray(far_cost),
-        "far_controller_env_cost": far_out[2],
+        "far_controller_env_cost": ro.far_out[2],
         "rounds": out.history,
         "train_s": train_s,
     }

@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from experiments.core import RunContext, check_finite, option, register
+from experiments.core import RunContext, option, register
 
 __all__ = ["MMPendulumConfig", "run"]
 
@@ -54,54 +54,13 @@ class MMPendulumConfig:
             raise ValueError(f"--eval_fraction must be in (0, 1), got {self.eval_fraction}")
 
 
-@register(
-    "mm-pendulum",
-    MMPendulumConfig,
-    "I2C controllers of the pendulum distilled into an SNGP policy by moment matching",
-)
-def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
-    import jax
+def _fit_policy(config: MMPendulumConfig, data, bound: float, key, log):
+    """The SNGP policy fitted to ``data`` with the moment-matching loss (controllers held out
+    for evaluation): ``(fit result, PolicyModel)``."""
+    from experiments.pendulum_common import policy_network
+    from jmbrl.agents.distill import DistillConfig, distilled_policy, fit_moment_matching
 
-    from experiments.figures import loss_figure
-    from experiments.pendulum_common import (
-        closed_loop,
-        encode_angle,
-        far_initial_states,
-        far_rollouts,
-        far_states_figure,
-        initial_states,
-        pendulum_problem,
-        plot_policy_rollouts,
-        policy_fit_figure,
-    )
-    from jmbrl.agents.distill import (
-        DistillConfig,
-        distillation_data,
-        distilled_policy,
-        fit_moment_matching,
-    )
-    from jmbrl.agents.sngp_policy import as_policy, save_sngp_policy
-    from jmbrl.control import I2CConfig, make_i2c, temperature
-    from jmbrl.models import SNGP
-
-    p, problem = pendulum_problem()
-    bound = float(p.max_torque)
-    key_x0, key_fit = jax.random.split(jax.random.key(config.seed))
-    x0 = initial_states(p, key_x0, config.initial_states)
-    ctx.log(f"I2C on {config.initial_states} initial states (alpha {config.alpha}) ...")
-    i2c = jax.jit(make_i2c(problem, I2CConfig(temperature=temperature.Constant(config.alpha))))
-    result = jax.block_until_ready(i2c(x0))
-    i2c_cost = jax.jit(jax.vmap(lambda c, x: closed_loop(p, problem, c.as_policy(), x)[0]))(
-        result.controller, x0
-    )
-    data = distillation_data(result, encode=encode_angle)
-    ctx.log(
-        f"  I2C mean env cost {float(i2c_cost.mean()):.1f}; {data.inputs.shape[0]} "
-        "training rows (state means and their cubature points)"
-    )
-    model = SNGP(
-        out_dim=1, hidden=(config.hidden,) * config.layers, num_features=config.num_features
-    )
+    model = policy_network(config.hidden, config.layers, config.num_features)
     fit_config = DistillConfig(
         learning_rate=config.learning_rate,
         max_epochs=config.epochs,
@@ -110,21 +69,24 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         stop_loss=config.stop_loss,
         log_every=max(config.epochs // 10, 1),
     )
-    fitted = fit_moment_matching(model, data, fit_config, key_fit, log=ctx.log)
+    fitted = fit_moment_matching(model, data, fit_config, key, log=log)
     # the data's inputs are encode_angle(states): the policy records that encoding, angle 0
-    pm = distilled_policy(model, fitted.variables, 2, (0,), -bound, bound)
-    policy = as_policy(pm)
-    cost, states, actions = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)))(x0)
-    far = far_initial_states()
-    far_out = far_rollouts(p, problem, policy, result.controller, far)
-    far_cost = far_out[0]
-    states, actions = np.asarray(states), np.asarray(actions)
-    check_finite("policy roll-outs", states)
-    ctx.log(
-        f"  policy: mean env cost {float(cost.mean()):.1f} (I2C {float(i2c_cost.mean()):.1f}); "
-        f"from far states {np.round(np.asarray(far_cost), 1).tolist()}"
+    return fitted, distilled_policy(model, fitted.variables, 2, (0,), -bound, bound)
+
+
+def _save_figures(ctx: RunContext, experts, data, fitted, pm, rollouts) -> None:
+    """``mm_loss.png`` (Fig. 5.13), ``mm_rollouts.png``, ``policy_fit.png`` (Fig. 5.14, on the
+    first held-out controller's episode) and ``far_states.png`` (Figs. 5.15-5.16)."""
+    import jax
+
+    from experiments.figures import loss_figure
+    from experiments.pendulum_common import (
+        far_states_figure,
+        plot_policy_rollouts,
+        policy_fit_figure,
     )
-    save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="mm-pendulum")
+
+    dt = float(experts.p.dt)
     fig = loss_figure(
         fitted.train_loss,
         fitted.eval_loss,
@@ -133,30 +95,60 @@ def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
         linthresh=1e-3,
     )
     ctx.save_figure(fig, "mm_loss.png")
-    fig = plot_policy_rollouts(states, actions, float(p.dt), "moment-matched SNGP policy")
+    fig = plot_policy_rollouts(rollouts.states, rollouts.actions, dt, "moment-matched SNGP policy")
     ctx.save_figure(fig, "mm_rollouts.png")
-    # Fig. 5.14 on the first held-out controller's episode; Figs. 5.15-5.16
     shown = int(np.asarray(data.groups)[fitted.eval_index][0])
-    controller = jax.tree.map(lambda a: a[shown], result.controller)
+    controller = jax.tree.map(lambda a: a[shown], experts.result.controller)
     fig = policy_fit_figure(
-        p,
-        problem,
+        experts.p,
+        experts.problem,
         controller.as_policy(),
         pm,
-        x0[shown],
+        experts.x0[shown],
         f"I2C controller {shown} (held out)",
         "moment-matched SNGP policy on a held-out controller's episode",
     )
     ctx.save_figure(fig, "policy_fit.png")
-    fig = far_states_figure(far, float(p.dt), far_out, "moment-matched SNGP policy")
+    fig = far_states_figure(rollouts.far, dt, rollouts.far_out, "moment-matched SNGP policy")
     ctx.save_figure(fig, "far_states.png")
+
+
+@register(
+    "mm-pendulum",
+    MMPendulumConfig,
+    "I2C controllers of the pendulum distilled into an SNGP policy by moment matching",
+)
+def run(config: MMPendulumConfig, ctx: RunContext) -> dict:
+    from experiments.pendulum_common import encode_angle, policy_rollouts, solve_i2c_experts
+    from jmbrl.agents.distill import distillation_data
+    from jmbrl.agents.sngp_policy import as_policy, save_sngp_policy
+
+    experts = solve_i2c_experts(config.seed, config.initial_states, config.alpha, ctx.log)
+    i2c_cost = experts.cost
+    data = distillation_data(experts.result, encode=encode_angle)
+    ctx.log(
+        f"  I2C mean env cost {float(i2c_cost.mean()):.1f}; {data.inputs.shape[0]} "
+        "training rows (state means and their cubature points)"
+    )
+    bound = float(experts.p.max_torque)
+    fitted, pm = _fit_policy(config, data, bound, experts.key, ctx.log)
+    ro = policy_rollouts(
+        experts.p, experts.problem, as_policy(pm), experts.result.controller, experts.x0
+    )
+    cost, far_cost = ro.cost, ro.far_out[0]
+    ctx.log(
+        f"  policy: mean env cost {float(cost.mean()):.1f} (I2C {float(i2c_cost.mean()):.1f}); "
+        f"from far states {np.round(np.asarray(far_cost), 1).tolist()}"
+    )
+    save_sngp_policy(ctx.out_dir / "policy", pm, env_id="Pendulum-v0", trained_by="mm-pendulum")
+    _save_figures(ctx, experts, data, fitted, pm, ro)
     return {
         "policy_env_cost": np.asarray(cost),
         "mean_policy_env_cost": float(cost.mean()),
         "i2c_env_cost": np.asarray(i2c_cost),
-        "far_initial_states": np.asarray(far),
+        "far_initial_states": np.asarray(ro.far),
         "far_policy_env_cost": np.asarray(far_cost),
-        "far_controller_env_cost": far_out[2],
+        "far_controller_env_cost": ro.far_out[2],
         "train_loss": fitted.train_loss,
         "eval_loss": fitted.eval_loss,
         "held_out_controllers": sorted(set(np.asarray(data.groups)[fitted.eval_index].tolist())),

@@ -1,8 +1,10 @@
-"""Pieces shared by the pendulum experiments: the I2C problem, closed-loop costs, encodings."""
+"""Pieces shared by the pendulum experiments: the I2C problem, closed-loop costs, encodings,
+and the steps both distillation experiments (``dagger-pendulum``, ``mm-pendulum``) take."""
 
 from __future__ import annotations
 
 import functools
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -55,6 +57,37 @@ def closed_loop(p, problem, policy, x0, horizon: int | None = None):
     return -traj.rewards.sum(), traj.states, traj.actions
 
 
+class I2CExperts(NamedTuple):
+    """The I2C controllers a distillation experiment starts from (:func:`solve_i2c_experts`)."""
+
+    p: Any  #: the thesis pendulum's parameters
+    problem: Any  #: its I2C :class:`jmbrl.control.Problem` (true dynamics)
+    x0: Any  #: ``[N, 2]`` the initial states
+    result: Any  #: the I2C result, one controller per initial state
+    cost: Any  #: ``[N]`` each controller's env cost from its own initial state
+    key: Any  #: the seed's second key, left for the distillation
+
+
+def solve_i2c_experts(seed: int, num_states: int, alpha: float, log) -> I2CExperts:
+    """I2C (constant temperature ``alpha``) on ``num_states`` draws from the thesis's
+    initial-state distribution, keyed by the first half of ``seed``'s split, and each
+    controller's closed-loop env cost from its initial state."""
+    import jax
+
+    from jmbrl.control import I2CConfig, make_i2c, temperature
+
+    p, problem = pendulum_problem()
+    key_x0, key = jax.random.split(jax.random.key(seed))
+    x0 = initial_states(p, key_x0, num_states)
+    log(f"I2C on {num_states} initial states (alpha {alpha}) ...")
+    i2c = jax.jit(make_i2c(problem, I2CConfig(temperature=temperature.Constant(alpha))))
+    result = jax.block_until_ready(i2c(x0))
+    cost = jax.jit(jax.vmap(lambda c, x: closed_loop(p, problem, c.as_policy(), x)[0]))(
+        result.controller, x0
+    )
+    return I2CExperts(p, problem, x0, result, cost, key)
+
+
 def encode_angle(obs):
     """``(theta, theta_dot) [..., 2] -> (theta_dot, sin, cos) [..., 3]`` for the policies
     (:func:`jmbrl.models.transforms.encode_angles` with ``angle_dims = (0,)``, the encoding
@@ -62,6 +95,14 @@ def encode_angle(obs):
     from jmbrl.models.transforms import encode_angles
 
     return encode_angles(obs, (0,))
+
+
+def policy_network(hidden: int, layers: int, num_features: int):
+    """The SNGP network of a distilled policy: one output (the torque), ``layers`` residual
+    layers of width ``hidden``, ``num_features`` random Fourier features."""
+    from jmbrl.models import SNGP
+
+    return SNGP(out_dim=1, hidden=(hidden,) * layers, num_features=num_features)
 
 
 def plot_policy_rollouts(states, actions, dt: float, title: str):
@@ -120,6 +161,31 @@ def far_rollouts(p, problem, policy, controllers, far, horizon: int | None = Non
     for part, name in zip(out, ("policy cost", "policy", "controller cost", "controller")):
         check_finite(f"{name} roll-outs from the far initial states", part)
     return out
+
+
+class PolicyRollouts(NamedTuple):
+    """A distilled policy's closed-loop roll-outs (:func:`policy_rollouts`)."""
+
+    cost: Any  #: ``[N]`` env cost from each initial state
+    states: np.ndarray  #: ``[N, T+1, 2]``
+    actions: np.ndarray  #: ``[N, T, 1]``
+    far: Any  #: ``[F, 2]`` the far initial states (:func:`far_initial_states`)
+    far_out: tuple  #: the policy and the controllers from them (:func:`far_rollouts`)
+
+
+def policy_rollouts(p, problem, policy, controllers, x0) -> PolicyRollouts:
+    """``policy`` in the true environment from each row of ``x0 [N, 2]`` (its states checked
+    finite), and it and every I2C controller (``controllers``) from the far initial states."""
+    import jax
+
+    from experiments.core import check_finite
+
+    cost, states, actions = jax.jit(jax.vmap(lambda x: closed_loop(p, problem, policy, x)))(x0)
+    far = far_initial_states()
+    far_out = far_rollouts(p, problem, policy, controllers, far)
+    states, actions = np.asarray(states), np.asarray(actions)
+    check_finite("policy roll-outs", states)
+    return PolicyRollouts(cost, states, actions, far, far_out)
 
 
 def far_states_figure(far, dt: float, rollouts, policy_label: str):
