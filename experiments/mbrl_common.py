@@ -14,7 +14,7 @@ import io
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -261,30 +261,55 @@ def _explore(config: MBRLConfig, task: Task, key):
     return real_transitions(traj)
 
 
+class _LoopState(NamedTuple):
+    """What one iteration hands the next (and ``state.npz`` restores on a resume).
+
+    Attributes:
+        iteration: the last finished iteration (0: the exploration only).
+        buffer: the :class:`jmbrl.loop.TransitionBuffer` of every real transition so far.
+        controller: the last iteration's acting controllers (``None`` after iteration 0).
+        history: the metrics rows of the finished iterations (appended to in place).
+    """
+
+    iteration: int
+    buffer: Any
+    controller: Any
+    history: list
+
+
 def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     """Run (or resume) the closed loop of ``task``; returns the metrics."""
-    import time
-
     import jax
-    import jax.numpy as jnp
 
-    from experiments.i2c_pendulum import plot_model_vs_env, save_controllers
-    from jmbrl.control import I2CConfig, make_i2c, temperature
-    from jmbrl.loop import PerState, TransitionBuffer, evaluate
-    from jmbrl.loop.mbrl import LoopSpec, iterate
+    spec = _loop_spec(config, task)
+    root = jax.random.key(config.seed)
+    resumed = _resumed_state(config, task)  # checked before any work
+    ref_score = _reference_score(config, ctx, task, spec.i2c)
+    state = _resume_or_explore(config, ctx, task, root, resumed)
+    state, params, solved_at = _iterate_until_done(config, ctx, task, spec, root, state, ref_score)
+    _final_figures(ctx, task, spec.dynamics, state, params)
+    ctx.log(
+        f"solved: {solved_at is not None}" + (f" at {solved_at} real steps" if solved_at else "")
+    )
+    return _run_metrics(task, state.history, solved_at, ref_score)
 
-    env, x0 = task.env, jnp.asarray(task.x0)
-    label, score = task.score
-    episode = int(env.horizon)
+
+def _loop_spec(config: MBRLConfig, task: Task):
+    """The :class:`jmbrl.loop.mbrl.LoopSpec` of ``task``: I2C planning one episode plus
+    ``--plan_margin`` steps on the SNGP model."""
+    from jmbrl.control import I2CConfig, temperature
+    from jmbrl.loop.mbrl import LoopSpec
+
+    env = task.env
     i2c = I2CConfig(
-        horizon=episode + config.plan_margin,
+        horizon=int(env.horizon) + config.plan_margin,
         temperature=temperature.Constant(value=config.alpha),
         max_iterations=config.max_iterations,
         threshold=1.0,
         dynamics_jitter=config.dynamics_jitter,
     )
     fit, dynamics = sngp_model(config, env, task.command)
-    spec = LoopSpec(
+    return LoopSpec(
         env,
         task.problem,
         i2c,
@@ -294,114 +319,217 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
         dither_std=config.dither_std,
         warm_start=config.warm_start,
     )
-    root = jax.random.key(config.seed)
-    buffer = TransitionBuffer.create(config.budget, env.state_size, env.action_size)
 
-    if config.resume:  # checked before any work
-        check_resume(Path(config.resume), config, task.name, config.RESUME_FREE)
-        start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
-        buffer = buffer.add(jax.tree.map(jnp.asarray, _as_transitions(data)))
 
-    # the reference: the same I2C on the true dynamics from the same states (not data);
-    # None with --reference false
-    ref_score = None
-    if config.reference:
-        reference = jax.jit(make_i2c(task.problem, i2c))(x0)
-        ref_eval = evaluate(env, PerState.controllers(reference.controller), x0, horizon=episode)
-        ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
-        ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
-    if config.resume:
-        ctx.log(f"resumed {config.resume} after iteration {start} ({len(data[0])} transitions)")
-    else:
-        t0 = time.perf_counter()
-        buffer = buffer.add(_explore(config, task, jax.random.fold_in(root, 0)))
-        start, controller, history = 0, None, []
+def _empty_buffer(config: MBRLConfig, env):
+    """A transition buffer of ``--budget`` real steps."""
+    from jmbrl.loop import TransitionBuffer
+
+    return TransitionBuffer.create(config.budget, env.state_size, env.action_size)
+
+
+def _resumed_state(config: MBRLConfig, task: Task) -> tuple[_LoopState, int] | None:
+    """With ``--resume``: the killed run's settings checked and its state restored, with the
+    number of transitions read; ``None`` without."""
+    import jax
+    import jax.numpy as jnp
+
+    if not config.resume:
+        return None
+    check_resume(Path(config.resume), config, task.name, config.RESUME_FREE)
+    start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
+    buffer = _empty_buffer(config, task.env).add(jax.tree.map(jnp.asarray, _as_transitions(data)))
+    return _LoopState(start, buffer, controller, history), len(data[0])
+
+
+def _reference_score(config: MBRLConfig, ctx: RunContext, task: Task, i2c) -> float | None:
+    """The reference: the same I2C on the true dynamics from the same states (not data),
+    its mean score logged; ``None`` with ``--reference false``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jmbrl.control import make_i2c
+    from jmbrl.loop import PerState, evaluate
+
+    if not config.reference:
+        return None
+    label, score = task.score
+    x0 = jnp.asarray(task.x0)
+    reference = jax.jit(make_i2c(task.problem, i2c))(x0)
+    ref_eval = evaluate(
+        task.env, PerState.controllers(reference.controller), x0, horizon=int(task.env.horizon)
+    )
+    ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
+    ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
+    return ref_score
+
+
+def _resume_or_explore(
+    config: MBRLConfig, ctx: RunContext, task: Task, root, resumed
+) -> _LoopState:
+    """The state the iterations start from: the resumed one, or iteration 0's exploration
+    (from ``fold_in(root, 0)``) in an empty buffer; either logged."""
+    import time
+
+    import jax
+
+    if resumed is not None:
+        state, transitions = resumed
         ctx.log(
-            f"iteration 0: {int(buffer.size)} exploration steps (smooth random actions) in "
-            f"{time.perf_counter() - t0:.1f} s"
+            f"resumed {config.resume} after iteration {state.iteration} ({transitions} transitions)"
         )
-    solved_at = next((h["env_steps"] for h in history if h["solved"]), None)
-    params, k = None, start
-    while k < config.iterations and solved_at is None:
-        if int(buffer.size) + config.episodes * episode > config.budget:
+        return state
+    buffer = _empty_buffer(config, task.env)
+    t0 = time.perf_counter()
+    buffer = buffer.add(_explore(config, task, jax.random.fold_in(root, 0)))
+    ctx.log(
+        f"iteration 0: {int(buffer.size)} exploration steps (smooth random actions) in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return _LoopState(0, buffer, None, [])
+
+
+def _iterate_until_done(config: MBRLConfig, ctx, task: Task, spec, root, state, ref_score):
+    """Iterations after ``state.iteration`` until ``--iterations``, the budget or solved.
+
+    Returns:
+        ``(state, params, solved_at)``: the last state, the last iteration's model
+        parameters (``None`` when none ran) and the real steps at which the loop was solved
+        (``None``: not solved, counting the resumed history too).
+    """
+    episode = int(task.env.horizon)
+    solved_at = next((h["env_steps"] for h in state.history if h["solved"]), None)
+    params = None
+    while state.iteration < config.iterations and solved_at is None:
+        if int(state.buffer.size) + config.episodes * episode > config.budget:
             ctx.log(f"stop: another iteration would pass the budget of {config.budget} steps")
             break
-        k += 1
-        before = int(buffer.size)
-        buffer, it = iterate(spec, jax.random.fold_in(root, k), k, buffer, x0, controller)
-        params, controller = it.params, it.controller
-        ev = it.evaluation
-        scores = score(ev.returns)
-        solved = bool(task.solved(ev.returns, ev.success))
-        row = {
-            "iteration": k,
-            "env_steps": int(buffer.size),
-            "new_steps": int(buffer.size) - before,
-            f"eval_{label}": float(np.mean(scores)),
-            f"eval_{label}s": np.asarray(scores).tolist(),
-            "eval_returns": ev.returns.tolist(),
-            "n_success": int(ev.success.sum()),
-            "solved": solved,
-            "acting_rows": it.rows.tolist(),
-            "model_rmse_new_data": it.model_error.tolist(),
-            "i2c_converged": int(np.asarray(it.plan.converged).sum()),
-            "i2c_failed": int((~np.asarray(it.plan.ok)).sum()),
-            "i2c_iterations": np.asarray(it.plan.iterations).tolist(),
-            "final_train_loss": float(it.info.train_loss[-1]),
-            f"true_dynamics_{label}": ref_score,
-            **it.times,
-        }
-        history.append(row)
-        it_dir = ctx.out_dir / f"iter_{k}"
-        it_dir.mkdir(exist_ok=True)
-        save_controllers(
-            it_dir / "controllers.npz",
-            it.plan._replace(controller=it.controller),
-            x0,
-            scores,
-            task.env_id,
-            task.reward,
-        )
-        _save_state(ctx.out_dir / "state.npz", task.name, k, buffer.ordered(), controller, history)
-        times = it.times
-        ctx.log(
-            f"iteration {k}: {row['env_steps']} real steps, eval {label} "
-            f"{row[f'eval_{label}']:.1f} ({row['n_success']}/{x0.shape[0]} up; per state "
-            f"{np.round(scores, 0).astype(int).tolist()}), model error on the new data "
-            f"{np.round(it.model_error, 4).tolist()}, I2C converged {row['i2c_converged']}/"
-            f"{x0.shape[0]} (failed {row['i2c_failed']}); fit {times['fit_s']:.1f} s, "
-            f"I2C {times['plan_s']:.1f} s, act {times['act_s']:.1f} s, eval {times['eval_s']:.1f} s"
-        )
-        if solved:
+        state, it, row = _one_iteration(ctx, task, spec, root, state, ref_score)
+        params = it.params
+        if row["solved"]:
             solved_at = row["env_steps"]
-    if history:
-        ctx.save_figure(_learning_curve(history, task), "learning_curve.png")
-    if params is not None:
-        policy = PerState.controllers(controller)
-        in_env = evaluate(env, policy, x0, horizon=episode)
+    return state, params, solved_at
 
-        def model_step(key, x, u, params=params):
-            return dynamics(params, x, u)
 
-        in_model = evaluate(env, policy, x0, horizon=episode, step=model_step)
-        ctx.save_figure(
-            plot_model_vs_env(
-                jax.tree.map(np.asarray, in_model.trajectory),
-                jax.tree.map(np.asarray, in_env.trajectory),
-                env,
-            ),
-            "model_vs_env.png",
-        )
-    ctx.log(
-        f"solved: {solved_at is not None}" + (f" at {solved_at} real steps" if solved_at else "")
+def _one_iteration(ctx: RunContext, task: Task, spec, root, state: _LoopState, ref_score):
+    """Iteration ``k = state.iteration + 1`` from ``fold_in(root, k)``: its metrics row
+    appended to the history, its acting policy and the loop's state saved, its log line.
+
+    Returns:
+        ``(state, it, row)``: the new state, the :func:`jmbrl.loop.mbrl.iterate` result and
+        the row.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.i2c_pendulum import save_controllers
+    from jmbrl.loop.mbrl import iterate
+
+    x0 = jnp.asarray(task.x0)
+    k = state.iteration + 1
+    before = int(state.buffer.size)
+    buffer, it = iterate(spec, jax.random.fold_in(root, k), k, state.buffer, x0, state.controller)
+    scores = task.score[1](it.evaluation.returns)
+    row = _iteration_row(task, k, int(buffer.size) - before, buffer, it, scores, ref_score)
+    state.history.append(row)
+    state = _LoopState(k, buffer, it.controller, state.history)
+    it_dir = ctx.out_dir / f"iter_{k}"
+    it_dir.mkdir(exist_ok=True)
+    save_controllers(
+        it_dir / "controllers.npz",
+        it.plan._replace(controller=it.controller),
+        x0,
+        scores,
+        task.env_id,
+        task.reward,
     )
+    _save_state(
+        ctx.out_dir / "state.npz", task.name, k, buffer.ordered(), state.controller, state.history
+    )
+    _log_iteration(ctx, task.score[0], row, it, scores, x0.shape[0])
+    return state, it, row
+
+
+def _iteration_row(task: Task, k: int, new_steps: int, buffer, it, scores, ref_score) -> dict:
+    """Iteration ``k``'s metrics row (the history's and ``metrics.json``'s)."""
+    label = task.score[0]
+    ev = it.evaluation
+    return {
+        "iteration": k,
+        "env_steps": int(buffer.size),
+        "new_steps": new_steps,
+        f"eval_{label}": float(np.mean(scores)),
+        f"eval_{label}s": np.asarray(scores).tolist(),
+        "eval_returns": ev.returns.tolist(),
+        "n_success": int(ev.success.sum()),
+        "solved": bool(task.solved(ev.returns, ev.success)),
+        "acting_rows": it.rows.tolist(),
+        "model_rmse_new_data": it.model_error.tolist(),
+        "i2c_converged": int(np.asarray(it.plan.converged).sum()),
+        "i2c_failed": int((~np.asarray(it.plan.ok)).sum()),
+        "i2c_iterations": np.asarray(it.plan.iterations).tolist(),
+        "final_train_loss": float(it.info.train_loss[-1]),
+        f"true_dynamics_{label}": ref_score,
+        **it.times,
+    }
+
+
+def _log_iteration(ctx: RunContext, label: str, row: dict, it, scores, num_states: int) -> None:
+    """The log line of one iteration: real steps, evaluation, model error, I2C, times."""
+    times = it.times
+    ctx.log(
+        f"iteration {row['iteration']}: {row['env_steps']} real steps, eval {label} "
+        f"{row[f'eval_{label}']:.1f} ({row['n_success']}/{num_states} up; per state "
+        f"{np.round(scores, 0).astype(int).tolist()}), model error on the new data "
+        f"{np.round(it.model_error, 4).tolist()}, I2C converged {row['i2c_converged']}/"
+        f"{num_states} (failed {row['i2c_failed']}); fit {times['fit_s']:.1f} s, "
+        f"I2C {times['plan_s']:.1f} s, act {times['act_s']:.1f} s, eval {times['eval_s']:.1f} s"
+    )
+
+
+def _final_figures(ctx: RunContext, task: Task, dynamics, state: _LoopState, params) -> None:
+    """The learning curve (with any history) and, when this run fitted a model (``params``),
+    the last acting policy's roll-outs in the env and in the model."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.i2c_pendulum import plot_model_vs_env
+    from jmbrl.loop import PerState, evaluate
+
+    if state.history:
+        ctx.save_figure(_learning_curve(state.history, task), "learning_curve.png")
+    if params is None:
+        return
+    env, x0, episode = task.env, jnp.asarray(task.x0), int(task.env.horizon)
+    policy = PerState.controllers(state.controller)
+    in_env = evaluate(env, policy, x0, horizon=episode)
+
+    def model_step(key, x, u, params=params):
+        return dynamics(params, x, u)
+
+    in_model = evaluate(env, policy, x0, horizon=episode, step=model_step)
+    ctx.save_figure(
+        plot_model_vs_env(
+            jax.tree.map(np.asarray, in_model.trajectory),
+            jax.tree.map(np.asarray, in_env.trajectory),
+            env,
+        ),
+        "model_vs_env.png",
+    )
+
+
+def _run_metrics(task: Task, history: list, solved_at, ref_score) -> dict:
+    """What :func:`run_loop` returns (``metrics.json``): the curve, solved, the history."""
+    import jax.numpy as jnp
+
+    label = task.score[0]
     return {
         "env_steps": [h["env_steps"] for h in history],
         f"eval_{label}": [h[f"eval_{label}"] for h in history],
         "solved": solved_at is not None,
         "solved_at_env_steps": solved_at,
         f"true_dynamics_{label}": ref_score,
-        "initial_states": np.asarray(x0),
+        "initial_states": np.asarray(jnp.asarray(task.x0)),
         "history": history,
     }
 
