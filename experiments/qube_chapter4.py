@@ -522,6 +522,7 @@ def _dagger_from(config: QubeChapter4Config, ctx: RunContext, env, sac_state, ke
         config=dcfg,
         key=key,
         log=ctx.log,
+        terminated=lambda x: env.terminated(env.params, x),
     )
     return out, policy_model(learner, out.params)
 

@@ -231,25 +231,36 @@ class DAggerState(NamedTuple):
     best: tuple[float, int, Any] | None = None
 
 
-def _episodes(expert: Callable, learner: Learner, step: Callable, reward: Callable, T: int):
+def _episodes(
+    expert: Callable, learner: Learner, step: Callable, reward: Callable, T: int,
+    terminated: Callable | None = None,
+):  # fmt: skip
     """``episodes(params, beta, x0 [E, o], keys [E]) -> (xs [E, T, o], labels [E, T, m],
     returns [E])`` (jitted): ``T``-step roll-outs that execute the expert with probability
-    ``beta`` at each step and the learner otherwise, labelled with the expert's actions."""
+    ``beta`` at each step and the learner otherwise, labelled with the expert's actions.
+
+    The returns follow gym's ``done`` (as :func:`jmbrl.envs.rollout.episode_returns`): with
+    ``terminated(x_t)`` true at step ``t``, that step's reward counts and later ones do not.
+    The roll-outs themselves run the whole horizon."""
 
     def run_episode(params, beta, x0, key):
         policy = learner.policy(params)
 
-        def body(x, inp):
+        def body(carry, inp):
+            x, running = carry  # running: no done before this step
             t, k = inp
             k_mix, k_pol = jax.random.split(k)
             use_expert = jax.random.bernoulli(k_mix, beta)
             u = jnp.where(use_expert, expert(k_pol, x, t), policy(k_pol, x, t))
             label = expert(jax.random.key(0), x, t)
-            x_next = step(x, u)
-            return x_next, (x, label, reward(x, u))
+            r = jnp.where(running, reward(x, u), 0.0)
+            if terminated is not None:
+                running = running & ~jnp.asarray(terminated(x), bool)
+            return (step(x, u), running), (x, label, r)
 
         keys = jax.random.split(key, T)
-        _, (xs, labels, r) = jax.lax.scan(body, x0, (jnp.arange(T), keys))
+        start = (x0, jnp.ones((), bool))
+        _, (xs, labels, r) = jax.lax.scan(body, start, (jnp.arange(T), keys))
         return xs, labels, jnp.sum(r)
 
     return jax.jit(jax.vmap(run_episode, in_axes=(None, None, 0, 0)))
@@ -276,6 +287,7 @@ def dagger(
     log: Callable[[str], None] | None = print,
     state: DAggerState | None = None,
     on_round: Callable[[DAggerState], None] | None = None,
+    terminated: Callable[[jax.Array], jax.Array] | None = None,
 ) -> DAggerResult:
     """Distil ``expert`` into ``learner`` by DAgger.
 
@@ -293,6 +305,10 @@ def dagger(
             :func:`load_dagger_state`): the run continues with its ``next_round``.
         on_round: called with the :class:`DAggerState` after every round (e.g. to save it);
             an exception raised in it stops the run and propagates.
+        terminated: the env's ``terminated(obs) -> bool []`` (default: never): the returns
+            in the history (and so ``keep_best``'s choice) count the rewards up to the first
+            step that reports ``done``, as gym and :func:`jmbrl.loop.evaluate` do. The
+            roll-outs, and the pairs the buffer takes from them, still run the whole horizon.
     """
     T, E = config.horizon, config.episodes_per_round
     if state is None:
@@ -306,7 +322,7 @@ def dagger(
     params, key, (buf_x, buf_u) = state.params, state.key, state.buffer
     history, best = list(state.history), state.best  # best: (learner return, round, params)
     visited = list(state.visited) if state.next_round else []
-    episodes = _episodes(expert, learner, step, reward, T)
+    episodes = _episodes(expert, learner, step, reward, T, terminated)
     for r in range(state.next_round, config.rounds):
         beta = config.beta0 * config.beta_decay**r
         key, k_x0, k_ep, k_fit = jax.random.split(key, 4)

@@ -188,6 +188,40 @@ def test_beta_one_executes_the_expert():
 
 
 @pytest.mark.x64
+def test_returns_stop_counting_after_the_first_done():
+    """Reference: a NumPy loop with gym's ``done`` (the step whose pre-step state is
+    terminal counts, later ones do not) over the closed-form roll-out of the learner's first
+    round, which starts at zero gains (``x_t = A^t x0``), and the same roll-out's return
+    without ``terminated``; the visited states run the whole horizon either way."""
+    unstable = np.array([[1.3, 0.1], [0.0, 1.2]])
+    x0s = jnp.array([[1.0, 0.5], [0.2, 0.1]])
+    horizon, limit = 12, 3.0
+    kwargs = dict(
+        step=lambda x, u: jnp.asarray(unstable) @ x + jnp.asarray(B) @ u,
+        reward=lambda x, u: 1.0 - 0.1 * (x @ x),
+        initial_states=lambda key, n: x0s[:n],
+        config=DAggerConfig(rounds=1, episodes_per_round=2, horizon=horizon, beta0=0.0),
+        key=jax.random.key(0),
+    )
+    expert = lambda key, x, t: jnp.asarray(K_EXPERT) @ x  # noqa: E731
+    stopped = dagger(
+        expert, _linear_learner(), terminated=lambda x: jnp.abs(x[0]) > limit, **kwargs
+    )
+    full = dagger(expert, _linear_learner(), **kwargs)
+    want_gym, want_all = [], []
+    for x0 in np.asarray(x0s):
+        xs = [np.linalg.matrix_power(unstable, t) @ x0 for t in range(horizon)]
+        rewards = [1.0 - 0.1 * (x @ x) for x in xs]
+        first_done = next(t for t, x in enumerate(xs) if abs(x[0]) > limit)
+        assert 0 < first_done < horizon - 1  # the case under test: a done inside the horizon
+        want_gym.append(sum(rewards[: first_done + 1]))
+        want_all.append(sum(rewards))
+        np.testing.assert_allclose(stopped.visited[0][len(want_gym) - 1], np.stack(xs))
+    np.testing.assert_allclose(stopped.history[0]["executed_return"], np.mean(want_gym))
+    np.testing.assert_allclose(full.history[0]["executed_return"], np.mean(want_all))
+
+
+@pytest.mark.x64
 @pytest.mark.slow
 def test_keep_best_returns_the_round_whose_learner_did_best():
     """Reference: a learner whose later fits are spoilt on purpose (destabilising gains);
