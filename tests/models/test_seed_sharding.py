@@ -34,15 +34,20 @@ SCRIPT = textwrap.dedent(
     epoch = make_epoch_fn(model_loss(model, 160), opt, batch_size=40, num_batches=4)
     seeds, epochs = 4, 3
 
-    def init(key):  # one run: its variables, optimiser state and epoch keys
+    # The epoch keys travel between the two sharded programs as raw uint32 key data: passed
+    # as typed key arrays, the second program hung XLA:CPU for good on the 2-core CI machine
+    # (jax 0.9.2, two forced host devices; every thread idle), the raw data never did.
+    def init(key):  # one run: its variables, optimiser state and epoch keys (raw data)
         init_key, epoch_key = jax.random.split(key)
         params, stats, consts = split_variables(model.init(init_key, x[:1]))
-        return params, stats, opt.init(params), consts, jax.random.split(epoch_key, epochs)
+        epoch_keys = jax.random.key_data(jax.random.split(epoch_key, epochs))
+        return params, stats, opt.init(params), consts, epoch_keys
 
     def train(params, stats, opt_state, consts, keys):  # -> final params, losses [epochs]
         losses = []
         for e in range(epochs):
-            params, stats, opt_state, loss = epoch(params, stats, opt_state, consts, x, y, keys[e])
+            key = jax.random.wrap_key_data(keys[e])
+            params, stats, opt_state, loss = epoch(params, stats, opt_state, consts, x, y, key)
             losses.append(loss)
         return params, jnp.stack(losses)
 
