@@ -59,6 +59,7 @@ from jmbrl.loop.mbrl import (
     state_error,
 )
 from jmbrl.loop.policies import PerState, dithered, from_observation, uniform
+from jmbrl.loop.starts import spread_bounds, spread_states
 from jmbrl.loop.steps import check_model_fits_env, env_step, mean_dynamics, model_step
 
 __all__ = [
@@ -85,6 +86,8 @@ __all__ = [
     "model_step",
     "noise_sequence",
     "real_transitions",
+    "spread_bounds",
+    "spread_states",
     "state_error",
     "uniform",
 ]

@@ -1,0 +1,53 @@
+"""Initial-state sets the loop plans and is judged from: the env's own distribution and a
+spread over the state space.
+
+A global policy must work from anywhere it may start, not only from the states its plans
+started from. Two sets cover that:
+
+* :func:`jmbrl.loop.initial_states` — draws from the env's reset distribution (the pendulum
+  hanging, the Qube near rest): how a real system starts;
+* :func:`spread_states` — starts spread over the state space (below), the "from any start"
+  test of thesis Fig. 5.15-5.16.
+
+The spread, per system (``x`` as in each env's docstring):
+
+* pendulum ``(theta, theta_dot)``: ``theta ~ U[-pi, pi)``, ``theta_dot ~ U[-2, 2]`` rad/s;
+* Qube ``(theta, alpha, theta_dot, alpha_dot)``: the arm ``theta ~ U[-0.5, 0.5]`` rad, the
+  pendulum anywhere on the circle ``alpha ~ U[-pi, pi)``, the arm at rest and the pendulum
+  ``alpha_dot ~ U[-2, 2]`` rad/s (well inside the box, so that every start can be caught).
+
+Both are pure functions of a key (``split`` per dimension), so a fixed key gives the same
+set on every machine.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["spread_bounds", "spread_states"]
+
+
+def spread_bounds(env) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``(low [n], high [n])`` of :func:`spread_states` for ``env`` (a jmbrl env).
+
+    Raises:
+        ValueError: an env with no spread defined.
+    """
+    from jmbrl.envs import PendulumEnv, QubeEnv
+
+    if isinstance(env, PendulumEnv):
+        return (-math.pi, -2.0), (math.pi, 2.0)
+    if isinstance(env, QubeEnv):
+        return (-0.5, -math.pi, 0.0, -2.0), (0.5, math.pi, 0.0, 2.0)
+    raise ValueError(f"no spread of initial states is defined for {type(env).__name__}")
+
+
+def spread_states(env, key: jax.Array, num: int) -> jax.Array:
+    """``[num, n]`` starts drawn uniformly from :func:`spread_bounds` (see the module)."""
+    low, high = (jnp.asarray(b, jnp.float32) for b in spread_bounds(env))
+    if int(num) < 1:
+        raise ValueError(f"num must be >= 1, got {num}")
+    return jax.random.uniform(key, (int(num), low.shape[0]), minval=low, maxval=high)
