@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -44,20 +45,36 @@ def _gone(pid: int) -> bool:
         return True
 
 
+def _make_command(target: str, args: list[str]) -> str:
+    """The command line ``make <target> ARGS=...`` runs (from ``make -n``), with the venv's
+    interpreter replaced by this one (the steps that set up the venv left out)."""
+    dry = subprocess.run(
+        ["make", "-n", target, "ARGS=" + " ".join(args)],
+        cwd=ROOT, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    lines = [line for line in dry.stdout.splitlines() if "experiments.run" in line]
+    assert len(lines) == 1, dry.stdout
+    interpreter, rest = lines[0].split(" ", 1)
+    assert interpreter == ".venv/bin/python", lines[0]
+    return f"{shlex.quote(sys.executable)} {rest}"
+
+
 @pytest.mark.compiled
 def test_two_processes_equal_one(tmp_path):
     """Reference: the one-process solve, roll-outs and ``fit``. Two processes launched by
-    ``experiments.run multihost-demo`` give the same env costs (to 1e-5), controllers,
-    returns and loss curves (float32 rounding)."""
-    out = tmp_path / "run"
+    ``make multihost-demo``'s own command line (its relative ``--out runs/multihost/<ts>``,
+    run from another directory than the processes' own, the repository's root) give the
+    same env costs (to 1e-5), controllers, returns and loss curves (float32 rounding), and
+    the orbax checkpoint under that relative path is written and read back."""
     env = dict(os.environ)
     env.pop("JAX_DISABLE_JIT", None)
-    cmd = [sys.executable, "-m", "experiments.run", "multihost-demo", *TINY]
-    cmd += ["--timeout", str(LAUNCH_TIMEOUT_S), "--out", str(out), "--quiet"]
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    cmd = _make_command("multihost-demo", [*TINY, "--timeout", str(LAUNCH_TIMEOUT_S), "--quiet"])
+    assert " --out runs/multihost/" in cmd, cmd
     # a session of its own: on a timeout the launcher and both processes die together
     proc = subprocess.Popen(
-        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        start_new_session=True,
+        cmd, shell=True, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
     try:
         log, _ = proc.communicate(timeout=LAUNCH_TIMEOUT_S + 60)
@@ -65,9 +82,13 @@ def test_two_processes_equal_one(tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
         pytest.fail("multihost-demo did not finish in time (the processes were killed)")
+    runs = list((tmp_path / "runs" / "multihost").iterdir())
+    assert len(runs) == 1, runs
+    out = runs[0]
     assert proc.returncode == 0, log[-3000:] + "".join(
         p.read_text()[-2000:] for p in sorted(out.glob("process_*.log"))
     )
+    assert not (out / "failed.json").exists()
     m = json.loads((out / "metrics.json").read_text())
     assert json.loads((out / "spmd" / "metrics.json").read_text())["env_cost"] == m["env_cost"]
     assert (out / "process_0.log").exists() and (out / "process_1.log").exists()
@@ -89,6 +110,7 @@ def test_two_processes_equal_one(tmp_path):
     assert m["checkpoint_roundtrip_max_abs_diff"] == 0.0, m
     assert m["checkpoint_replicated_max_abs_diff"] == 0.0, m
     assert m["checkpoint_sharded_leaves"] == ["gain", "offset", "x", "x0", "y"]
+    assert Path(m["checkpoint"]) == out.resolve() / "checkpoint"
     state = Path(m["checkpoint"]) / "0" / "state"
     assert (state / "ocdbt.process_0").is_dir() and (state / "ocdbt.process_1").is_dir()
     _check_checkpoint_in_one_process(m)
@@ -213,3 +235,17 @@ def test_distributed_helpers_in_one_process():
     np.testing.assert_array_equal(dist.gather(g), x)
     key = dist.replicate(jax.random.key(3), mesh)
     np.testing.assert_array_equal(jax.random.key_data(key), jax.random.key_data(jax.random.key(3)))
+
+
+def test_sharded_checkpoint_takes_a_relative_path(tmp_path, monkeypatch):
+    """Reference: the array saved. orbax refuses relative paths; ``save``, ``steps`` and
+    ``load`` take one from the current directory (as ``make multihost-demo``'s ``--out``)."""
+    import numpy as np
+
+    from jmbrl.utils import sharded_checkpoint as sc
+
+    monkeypatch.chdir(tmp_path)
+    x = np.arange(6, dtype=np.float32).reshape(3, 2)
+    assert sc.save("runs/ckpt", 0, {"x": x}) == tmp_path / "runs" / "ckpt" / "0"
+    assert sc.steps("runs/ckpt") == [0]
+    np.testing.assert_array_equal(np.asarray(sc.load("runs/ckpt", {"x": x}).tree["x"]), x)

@@ -288,7 +288,7 @@ def _checkpoint_part(config: MultihostConfig, ctx: RunContext, arrays: dict) -> 
     if not config.checkpoint_dir:
         ctx.log("checkpoint: skipped (no --checkpoint_dir)")
         return {}
-    path = Path(config.checkpoint_dir)
+    path = Path(os.path.abspath(config.checkpoint_dir))  # a relative one: from this directory
     step = max(sc.steps(path), default=-1) + 1  # a rerun into the same directory appends
     t0 = time.perf_counter()
     sc.save(path, step, arrays, metadata={"what": "multihost-demo arrays", "seed": config.seed})
@@ -546,9 +546,14 @@ def run_processes(config: MultihostConfig, out: Path, timeout: float | None = No
     """Start ``config.num_processes`` processes of the program on this machine (process 0
     coordinates on a free local port), wait for them and return process 0's metrics.
 
-    Writes ``out/process_<i>.log`` and process 0's ``out/spmd/``."""
+    Writes ``out/process_<i>.log`` and process 0's ``out/spmd/``. A relative ``out`` (and
+    ``checkpoint_dir``) is taken from this process's current directory: the processes get
+    absolute paths, as they run in the repository's root and orbax takes only absolute ones."""
     import json
 
+    out = Path(os.path.abspath(out))
+    if config.checkpoint_dir:
+        config = dataclasses.replace(config, checkpoint_dir=os.path.abspath(config.checkpoint_dir))
     port = _free_port()
     n = config.num_processes
     if not config.checkpoint_dir:

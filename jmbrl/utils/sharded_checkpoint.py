@@ -14,7 +14,9 @@ this, lets every process write its own shards into one checkpoint and read back 
     restored.tree, restored.metadata, restored.step
 
 Every process calls :func:`save` and :func:`load` with the same arguments (in one process
-they are plain calls).
+they are plain calls). A relative ``directory`` is taken from the calling process's current
+directory (orbax itself takes only absolute paths); on a cluster give an absolute path on the
+shared file system, as each process resolves a relative one against its own directory.
 
 * **Atomic, nothing overwritten.** A step is one directory ``<directory>/<step>``; orbax writes
   it under a temporary name and renames it when every process has finished, so a killed run
@@ -113,6 +115,11 @@ def fingerprint(tree: Any) -> dict[str, int]:
     return out
 
 
+def _absolute(directory: str | os.PathLike) -> Path:
+    """``directory`` as an absolute path (orbax refuses relative ones), ``..`` collapsed."""
+    return Path(os.path.abspath(os.fspath(directory)))
+
+
 def _manager(directory: Path, create: bool):
     ocp = _ocp()
     options = ocp.CheckpointManagerOptions(
@@ -123,7 +130,7 @@ def _manager(directory: Path, create: bool):
 
 def steps(directory: str | os.PathLike) -> list[int]:
     """The committed steps of the checkpoint ``directory`` (``[]`` if it does not exist)."""
-    path = Path(directory)
+    path = _absolute(directory)
     if not path.is_dir():
         return []
     manager = _manager(path, create=False)
@@ -145,7 +152,8 @@ def save(directory: str | os.PathLike, step: int, tree: Any, metadata: Any = Non
     """Write ``tree`` as step ``step`` of the checkpoint ``directory`` (every process calls it).
 
     Args:
-        directory: the checkpoint's directory (created if needed); steps are subdirectories.
+        directory: the checkpoint's directory (created if needed; a relative path is taken
+            from the current directory); steps are subdirectories.
         step: a non-negative integer not yet saved there.
         tree: a pytree of arrays: global ``jax.Array`` s with any sharding (each process
             writes the shards it holds), single-device arrays or NumPy arrays (written by
@@ -153,13 +161,13 @@ def save(directory: str | os.PathLike, step: int, tree: Any, metadata: Any = Non
         metadata: anything JSON can hold (configs, counters), returned by :func:`load`.
 
     Returns:
-        The step's directory ``directory/step``.
+        The step's directory ``directory/step`` (absolute).
 
     Raises:
         ValueError: for a negative or existing step (nothing is overwritten), or a leaf that
             is not an array.
     """
-    path = Path(directory)
+    path = _absolute(directory)
     if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
         raise ValueError(f"{path}: step must be an integer >= 0, got {step!r}")
     tree = jax.tree.map(lambda leaf: _as_array(leaf, os.fspath(path)), tree)
@@ -258,7 +266,8 @@ def load(directory: str | os.PathLike, target: Any, step: int | None = None) -> 
     """Read a step of the checkpoint ``directory`` into the shape of ``target``.
 
     Args:
-        directory: the checkpoint's directory.
+        directory: the checkpoint's directory (a relative path is taken from the current
+            directory).
         target: a pytree like the saved one whose leaves are arrays (their shardings are
             used) or ``jax.ShapeDtypeStruct`` s (with a sharding, or none: replicated).
         step: the step to read (default: the latest).
@@ -271,7 +280,7 @@ def load(directory: str | os.PathLike, target: Any, step: int | None = None) -> 
         ValueError: another format or version, a target whose structure, shapes or dtypes
             differ from the saved tree (the leaves are named), or a fingerprint mismatch.
     """
-    path = Path(directory)
+    path = _absolute(directory)
     if not path.is_dir():
         raise FileNotFoundError(f"no sharded checkpoint at {path} (no such directory)")
     manager = _manager(path, create=False)
