@@ -1,12 +1,21 @@
 """The README's code runs as written: every ``python`` block is executed (jit on, in a fresh
 namespace), and every ``python -m experiments.run`` / ``make run ARGS=...`` command of the
 ``bash`` blocks names an experiment and keys that exist, with values the experiment accepts
-(parsed and validated as the CLI does, not run: they take minutes)."""
+(parsed and validated as the CLI does, not run: they take minutes).
+
+Every ``make <target>`` that the README and ``docs/`` show (in ``bash`` blocks and inline
+code) is a target of the Makefile whose command lines (``make -n``) are well formed: each
+runs in bash with the interpreter replaced by ``printf``, each ``python -m MODULE`` names a
+module that exists, and each ``experiments.run`` line passes the CLI's parser and validation.
+``make multihost-demo``'s own command line (a relative ``--out``) is run for real in
+``tests/test_multihost.py``."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import shlex
+import subprocess
 import warnings
 from pathlib import Path
 
@@ -16,8 +25,10 @@ import pytest
 import experiments.run as cli
 from experiments.core import REGISTRY, config_from_args
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 BLOCKS = re.findall(r"```(\w*)\n(.*?)```", README.read_text(), re.S)
+DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]
 PYTHON = [code for lang, code in BLOCKS if lang == "python"]
 
 
@@ -41,8 +52,57 @@ def _commands() -> list[list[str]]:
 COMMANDS = _commands()
 
 
+def _make_commands() -> list[str]:
+    """Every ``make ...`` command line of the README and ``docs/``: the lines of their
+    ``bash`` blocks (comments dropped) and their inline code spans, deduplicated."""
+    found: list[str] = []
+    for doc in DOCS:
+        text = doc.read_text()
+        for lang, code in re.findall(r"```(\w*)\n(.*?)```", text, re.S):
+            if lang == "bash":
+                for line in code.replace("\\\n", " ").splitlines():
+                    tokens = shlex.split(line, comments=True)
+                    if tokens[:1] == ["make"]:
+                        found.append(shlex.join(tokens))
+        prose = re.sub(r"```.*?```", "", text, flags=re.S)
+        found += [shlex.join(shlex.split(m)) for m in re.findall(r"`(make [^`]+)`", prose)]
+    return list(dict.fromkeys(found))
+
+
+MAKE_COMMANDS = _make_commands()
+#: ``[ENV=value ...] .venv/bin/python -m MODULE ARGS``, the Makefile's ``$(PY) -m`` lines
+_PY_LINE = re.compile(r"^((?:\w+=\S*\s+)*)\.venv/bin/python -m (\S+)(.*)$")
+
+
+def _recipe(command: str) -> list[str]:
+    """The command lines ``command`` (``make TARGET [VAR=value ...]``) runs, from
+    ``make -n`` (nothing is run; continuation lines joined)."""
+    argv = shlex.split(command)
+    dry = subprocess.run(["make", "-n", *argv[1:]], cwd=ROOT, capture_output=True, text=True)
+    assert dry.returncode == 0, f"{command}: {dry.stderr.strip()}"
+    lines = [line.strip() for line in dry.stdout.replace("\\\n", " ").splitlines()]
+    return [line for line in lines if line]
+
+
+def _cli_argv(line: str) -> tuple[str, list[str]] | None:
+    """``(module, argv)`` of a ``$(PY) -m MODULE ...`` line, the arguments expanded by bash
+    as make's shell would (``$(date ...)`` included), or ``None`` for another line."""
+    match = _PY_LINE.match(line)
+    if match is None:
+        return None
+    env, module, args = match.groups()
+    expanded = subprocess.run(
+        ["bash", "-c", f"{env}set -- {args}; for a in \"$@\"; do printf '%s\\0' \"$a\"; done"],
+        cwd=ROOT, capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert expanded.returncode == 0, f"{line!r}: {expanded.stderr.strip()}"
+    return module, expanded.stdout.split("\0")[:-1]
+
+
 def test_the_readme_has_code_to_check():
     assert len(PYTHON) >= 5 and len(COMMANDS) >= 10
+    targets = {shlex.split(c)[1] for c in MAKE_COMMANDS}
+    assert {"run", "test", "test-jit", "lint", "multihost-demo"} <= targets, targets
 
 
 @pytest.mark.compiled
@@ -55,12 +115,52 @@ def test_python_block_runs(code, tmp_path, monkeypatch):
         exec(compile(code, str(README), "exec"), {"__name__": "readme"})  # noqa: S102
 
 
+@pytest.mark.parametrize("command", MAKE_COMMANDS)
+def test_make_command_is_a_target_with_well_formed_command_lines(command):
+    """Reference: the Makefile (``make -n``), bash's parser and the CLI's. The target
+    exists; every line of its recipe is valid bash; every ``$(PY) -m MODULE`` names an
+    installed module or one of the repository's; an ``experiments.run`` line's arguments
+    pass the CLI's validation (exit code 2 on any bad key or value)."""
+    lines = _recipe(command)
+    assert lines, f"{command}: the target runs nothing"
+    modules = 0
+    for line in lines:
+        syntax = subprocess.run(["bash", "-n", "-c", line], capture_output=True, text=True)
+        assert syntax.returncode == 0, f"{command}: {line!r}: {syntax.stderr.strip()}"
+        parsed = _cli_argv(line)
+        if parsed is None:
+            continue
+        module, argv = parsed
+        modules += 1
+        assert importlib.util.find_spec(module) is not None, f"{command}: no module {module}"
+        if module == "experiments.run":
+            _check_cli_argv(argv)
+    if shlex.split(command)[1] not in ("lab", "setup", "clean"):
+        assert modules, f"{command}: no $(PY) -m line in {lines}"
+
+
+def test_multihost_demo_writes_under_a_relative_out():
+    """Reference: the Makefile. ``make multihost-demo`` passes a relative ``--out``, the
+    case ``tests/test_multihost.py`` runs for real (orbax takes only absolute paths)."""
+    (line,) = [line for line in _recipe("make multihost-demo") if _PY_LINE.match(line)]
+    module, argv = _cli_argv(line)
+    out = argv[argv.index("--out") + 1]
+    assert module == "experiments.run" and argv[0] == "multihost-demo"
+    assert re.fullmatch(r"runs/multihost/\d{8}-\d{6}", out), out
+
+
 @pytest.mark.parametrize("argv", COMMANDS, ids=[" ".join(c) or "(default)" for c in COMMANDS])
 def test_command_names_a_real_experiment_with_valid_keys(argv):
     """Reference: the CLI's own parser and validation (exit code 2 on any bad key or value).
     A command that reads what an earlier run wrote (a ``runs/...`` path given to
     ``--resume``, ``--model``, ``--sac``, ``--policy``, ...) cannot be validated before that
     run: its keys must still be the experiment's."""
+    _check_cli_argv(argv)
+
+
+def _check_cli_argv(argv: list[str]) -> None:
+    """``argv`` (after ``experiments.run``) names an experiment, and its keys and values
+    pass the CLI's parser and validation (keys only where it reads an earlier run's files)."""
     import dataclasses
 
     opts, rest = cli._split_global(argv)
