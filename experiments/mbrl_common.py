@@ -1,26 +1,32 @@
-"""The driver both closed-loop experiments share (``mbrl-pendulum``, ``mbrl-qube``).
+"""The command-line glue both closed-loop experiments share (``mbrl-pendulum``, ``mbrl-qube``).
 
-The loop itself is :mod:`jmbrl.loop.mbrl` (fit, plan, act, evaluate: one pure iteration at a
-time); this module adds what a run needs around it: iteration 0's exploration, the SNGP model
-as the loop's ``fit``/``dynamics`` pair, the step budget and the stopping rule, per-iteration
-logs, ``state.npz`` after every finished iteration (``--resume``), the acting policy of every
-iteration, the learning curve and the last iteration's roll-outs in the env and the model.
+The loop is the library's (:func:`jmbrl.loop.make_loop`: fit, plan, distil when the policy
+acts, act, evaluate; :func:`jmbrl.loop.run` until solved or out of budget); the SNGP model is
+:func:`jmbrl.models.dynamics.model_pair`. This module only turns the command line into a
+:class:`jmbrl.loop.LoopSpec` and adds what a run writes: per-iteration log lines, the loop's
+checked state after every finished iteration (``loop_state/``, what ``--resume`` continues
+from), ``iter_<k>/model/`` (the fitted model, :func:`jmbrl.models.dynamics.load_dynamics`),
+``iter_<k>/policy/`` (the distilled policy, ``evaluate --policy sngp``) or
+``iter_<k>/controllers.npz`` (the acting controllers, ``evaluate --policy tvlgc``), the
+learning curve and the last acting policy's roll-outs in the env and the model.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import io
-import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import numpy as np
 
 from experiments.core import ConfigError, RunContext, check_resume, option
 
-__all__ = ["MBRLConfig", "Task", "run_loop", "sngp_model"]
+__all__ = ["EVAL_STREAM", "MBRLConfig", "Task", "run_loop", "sngp_model"]
+
+#: ``fold_in(key(seed), EVAL_STREAM)`` draws the evaluation starts: a stream no plan uses
+#: (iteration ``k`` uses ``fold_in(key(seed), k)``).
+EVAL_STREAM = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +34,11 @@ class MBRLConfig:
     """Settings both closed loops share (each experiment sets its own defaults)."""
 
     seed: int = option(0, "PRNG seed of the whole loop")
+    acting: Literal["controllers", "policy"] = option(
+        "controllers",
+        "what acts in the real system: the per-start I2C controllers, or one global SNGP "
+        "policy distilled from each plan by DAgger in the model (thesis Fig. 5.1)",
+    )
     explore_episodes: int = option(5, "iteration 0: exploration episodes")
     explore_horizon: int = option(100, "iteration 0: steps per exploration episode")
     explore_starts: Literal["spread", "env"] = option(
@@ -39,7 +50,13 @@ class MBRLConfig:
     dither_std: float = option(0.0, "white dither on the acting policy's actions")
     iterations: int = option(20, "iteration limit")
     budget: int = option(4_000, "real env steps, exploration included")
-    initial_states: int = option(10, "evaluation initial states N (the thesis's 10)")
+    initial_states: int = option(
+        10, "controllers acting: the planning and evaluation initial states N (thesis: 10)"
+    )
+    plan_states: int = option(
+        20, "policy acting: planning starts drawn afresh each iteration (1/4 env, 3/4 spread)"
+    )
+    eval_states: int = option(20, "policy acting: evaluation starts per set (env, spread)")
     layers: int = option(2, "SNGP hidden layers")
     hidden: int = option(64, "SNGP width")
     num_features: int = option(128, "random Fourier features")
@@ -51,6 +68,12 @@ class MBRLConfig:
     dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
     warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
     plan_margin: int = option(40, "steps I2C plans past the episode")
+    dagger_rounds: int = option(4, "policy acting: DAgger rounds in the model per iteration")
+    dagger_epochs: int = option(60, "policy acting: training epochs per DAgger round")
+    dagger_buffer: int = option(20_000, "policy acting: DAgger's aggregated data set capacity")
+    policy_hidden: int = option(128, "policy acting: the SNGP policy's width")
+    policy_layers: int = option(2, "policy acting: the SNGP policy's hidden layers")
+    policy_features: int = option(256, "policy acting: the SNGP policy's random features")
     reference: bool = option(
         True,
         "also plan on the true dynamics from the same states, for comparison (a real "
@@ -73,11 +96,21 @@ class MBRLConfig:
                 "the exploration alone (--explore_episodes x --explore_horizon = "
                 f"{self.explore_episodes * self.explore_horizon}) exceeds --budget {self.budget}"
             )
-        if self.resume and not (Path(self.resume) / "state.npz").is_file():
-            raise ValueError(
-                f"--resume {self.resume}: no state.npz there (not an mbrl run, or killed "
-                "before its first iteration finished)"
-            )
+        if self.resume:
+            from jmbrl.loop.checkpoint import is_loop_state
+
+            path = Path(self.resume)
+            if not path.is_dir():
+                raise ValueError(f"--resume {self.resume}: no such directory")
+            if not is_loop_state(path / STATE_DIR):
+                raise ValueError(
+                    f"--resume {self.resume}: not an mbrl run directory (no {STATE_DIR}/ "
+                    "there), or killed before its first iteration finished"
+                )
+
+
+#: where a run keeps its loop state (:mod:`jmbrl.loop.checkpoint`)
+STATE_DIR = "loop_state"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,21 +118,20 @@ class Task:
     """What differs between the systems.
 
     Attributes:
-        name: the experiment's name (recorded in ``state.npz``; a resume must match it).
+        name: the experiment's name (recorded with the loop state; a resume must match it).
         env_id, reward: the env (``reward``: the Qube's reward kind, or ``None``).
         env: the jmbrl env.
         problem: the I2C :class:`jmbrl.control.Problem` on the true dynamics (its cost and
             bounds are what the loop plans with; its dynamics gives the reference only).
-        x0: ``[N, n]`` the planning and evaluation initial states.
+        x0: ``[N, n]`` the controllers' fixed planning and evaluation starts.
         spread_states: ``spread_states(key, num) -> [num, n]`` exploration starts spread over
             the state space (``--explore_starts spread``).
-        solved: ``solved(returns [N], success [N]) -> bool``.
+        solved: ``solved(scores: {set: [E]}, success: {set: [E] bool}) -> bool`` over the
+            evaluation sets (controllers: ``"plan"``; policy: ``"env"`` and ``"spread"``).
         score: ``(label, fn)``: what the log and the learning curve show, ``fn(returns) ->``
             a number per episode (the pendulum: its cost; the Qube: its return).
         command: optional ``command(x [n], u [m]) -> u_applied [m]``, a *known* map from the
-            action to what reaches the system (the Qube's safety limiter, our own software):
-            the model learns ``(x, command(x, u)) -> x'`` instead of the discontinuous
-            ``(x, u) -> x'``.
+            action to what reaches the system (the Qube's safety limiter, our own software).
     """
 
     name: str
@@ -109,23 +141,18 @@ class Task:
     problem: Any
     x0: Any
     spread_states: Callable | None
-    solved: Callable[[np.ndarray, np.ndarray], bool]
+    solved: Callable[[dict, dict], bool]
     score: tuple[str, Callable[[np.ndarray], np.ndarray]]
     command: Callable | None = None
 
 
 def sngp_model(config: MBRLConfig, env, command=None):
-    """The SNGP dynamics as the loop's ``(fit, dynamics)`` pair (fit afresh from the
-    iteration's key on all data; ``params = (variables, input, target whitening)``), the
-    actions mapped through the known ``command(x, u)`` first when one is given."""
-    import jax
-    import jax.numpy as jnp
-
+    """The SNGP dynamics of ``config`` as the library's
+    :class:`~jmbrl.models.dynamics.ModelPair` (fit afresh from the iteration's key)."""
     from jmbrl.models import SNGP
-    from jmbrl.models.dynamics import DynamicsModel, DynamicsSpec, fit_dynamics, predict
+    from jmbrl.models.dynamics import DynamicsSpec, model_pair
     from jmbrl.models.train import TrainConfig
 
-    spec = DynamicsSpec(env.angle_dims, env.action_bound)
     train = TrainConfig(
         learning_rate=config.learning_rate,
         batch_size=config.batch_size,
@@ -137,168 +164,76 @@ def sngp_model(config: MBRLConfig, env, command=None):
         hidden=(config.hidden,) * config.layers,
         num_features=config.num_features,
     )
-
-    def as_model(params) -> DynamicsModel:
-        return DynamicsModel(model, params[0], spec, params[1], params[2])
-
-    def applied(x, u):
-        return u if command is None else command(x, u)
-
-    def fit(key, states, actions, next_states):
-        actions = jax.vmap(applied)(jnp.asarray(states), jnp.asarray(actions))
-        dm, result = fit_dynamics(model, spec, states, actions, next_states, train, key, log=None)
-        return (dm.variables, dm.input_whitening, dm.target_whitening), result
-
-    def dynamics(params, x, u):
-        return predict(as_model(params), x, applied(x, u))[0]
-
-    return fit, dynamics
+    return model_pair(model, DynamicsSpec(env.angle_dims, env.action_bound), train, command)
 
 
-def _save_state(path: Path, task: str, iteration: int, data, controller, history) -> None:
+def policy_learner(config: MBRLConfig, env):
+    """The SNGP policy DAgger trains (``--policy_*``), continued from its previous variables
+    for ``--dagger_epochs`` epochs a round."""
+    from jmbrl.agents.sngp_policy import sngp_learner
+    from jmbrl.models import SNGP
+    from jmbrl.models.train import TrainConfig
+
+    model = SNGP(
+        out_dim=env.action_size,
+        hidden=(config.policy_hidden,) * config.policy_layers,
+        num_features=config.policy_features,
+    )
+    train = TrainConfig(
+        learning_rate=config.learning_rate,
+        batch_size=config.batch_size,
+        max_epochs=config.dagger_epochs,
+        log_every=0,
+    )
+    return sngp_learner(
+        model, env.state_size, train, angle_dims=env.angle_dims, action_bound=env.action_bound
+    )
+
+
+def _eval_starts(config: MBRLConfig, task: Task) -> dict:
+    """The policy's fixed evaluation sets, from a stream no plan uses: ``env`` (the env's
+    initial distribution) and ``spread`` (:func:`jmbrl.loop.spread_states`)."""
     import jax
 
-    from jmbrl.utils.io import atomic_write_bytes
+    from jmbrl.loop import initial_states, spread_states
 
-    buf = io.BytesIO()
-    ctrl = jax.tree.map(np.asarray, controller)
-    np.savez(
-        buf,
-        task=np.asarray(task),
-        iteration=np.asarray(iteration),
-        states=data[0],
-        actions=data[1],
-        next_states=data[2],
-        K=ctrl.K,
-        k=ctrl.k,
-        cov=ctrl.cov,
-        low=ctrl.low,
-        high=ctrl.high,
-        history=np.asarray(json.dumps(history)),
-    )
-    atomic_write_bytes(path, buf.getvalue())
+    k_env, k_spread = jax.random.split(jax.random.fold_in(jax.random.key(config.seed), EVAL_STREAM))
+    return {
+        "env": initial_states(task.env, k_env, config.eval_states),
+        "spread": spread_states(task.env, k_spread, config.eval_states),
+    }
 
 
-def _load_state(path: Path, task: str):
+def _plan_starts(config: MBRLConfig, env):
+    """``plan_starts(key) -> [N, n]``: a quarter from the env's initial distribution (where
+    the policy acts), the rest spread (where it is judged), drawn afresh each iteration."""
+    import jax
     import jax.numpy as jnp
 
-    from jmbrl.control import TVLGC
+    from jmbrl.loop import initial_states, spread_states
 
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            z = dict(npz)
-        ctrl = TVLGC(*(jnp.asarray(z[k]) for k in ("K", "k", "cov", "low", "high")))
-        data = (z["states"], z["actions"], z["next_states"])
-        saved_task = str(z["task"]) if "task" in z else "mbrl-pendulum"
-        out = int(z["iteration"]), data, ctrl, json.loads(str(z["history"]))
-    except (OSError, KeyError, ValueError) as err:
-        raise ConfigError(f"{path} is not a readable mbrl state: {err}") from None
-    if saved_task != task:
-        raise ConfigError(f"--resume: {path} is the state of an {saved_task} run, not {task}")
-    return out
+    n_env = max(1, config.plan_states // 4)
+    n_spread = config.plan_states - n_env
 
+    def plan_starts(key):
+        k_env, k_spread = jax.random.split(key)
+        parts = [initial_states(env, k_env, n_env)]
+        if n_spread:
+            parts.append(spread_states(env, k_spread, n_spread))
+        return jnp.concatenate(parts)
 
-def _learning_curve(history: list, task: Task):
-    import matplotlib.pyplot as plt
-
-    label = task.score[0]
-    steps = [h["env_steps"] for h in history]
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    ax.plot(steps, [h[f"eval_{label}"] for h in history], "o-", label=f"mean evaluation {label}")
-    reference = [h.get(f"true_dynamics_{label}") for h in history]
-    if any(r is not None for r in reference):  # --reference false: none
-        ax.plot(
-            steps,
-            [np.nan if r is None else r for r in reference],
-            "k--",
-            lw=0.8,
-            label="I2C on the true dynamics",
-        )
-    for h in history:
-        ax.annotate(
-            f"{h['n_success']}/{len(h['eval_returns'])}",
-            (h["env_steps"], h[f"eval_{label}"]),
-            textcoords="offset points",
-            xytext=(4, 6),
-            fontsize=8,
-        )
-    ax.set(
-        xlabel="real environment steps",
-        ylabel=f"{label} per episode",
-        yscale="log" if label == "cost" else "linear",
-        title=f"{task.name} on {task.env_id} (labels: episodes swung up and held)",
-    )
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
-
-
-def _explore(config: MBRLConfig, task: Task, key):
-    import jax
-
-    from jmbrl.envs import zero_policy
-    from jmbrl.loop import collect
-    from jmbrl.loop.mbrl import real_transitions
-
-    k_x0, k_roll = jax.random.split(key)
-    if config.explore_starts == "spread":
-        if task.spread_states is None:
-            raise ConfigError(f"--explore_starts spread is not defined for {task.env_id}")
-        starts = task.spread_states(k_x0, config.explore_episodes)
-    else:
-        starts = None
-    _, traj = collect(
-        task.env,
-        zero_policy(task.env.action_size),
-        k_roll,
-        config.explore_episodes,
-        config.explore_horizon,
-        x0=starts,
-        dither_std=config.noise_std,
-        dither_correlation=config.noise_correlation,
-    )
-    return real_transitions(traj)
-
-
-class _LoopState(NamedTuple):
-    """What one iteration hands the next (and ``state.npz`` restores on a resume).
-
-    Attributes:
-        iteration: the last finished iteration (0: the exploration only).
-        buffer: the :class:`jmbrl.loop.TransitionBuffer` of every real transition so far.
-        controller: the last iteration's acting controllers (``None`` after iteration 0).
-        history: the metrics rows of the finished iterations (appended to in place).
-    """
-
-    iteration: int
-    buffer: Any
-    controller: Any
-    history: list
-
-
-def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
-    """Run (or resume) the closed loop of ``task``; returns the metrics."""
-    import jax
-
-    spec = _loop_spec(config, task)
-    root = jax.random.key(config.seed)
-    resumed = _resumed_state(config, task)  # checked before any work
-    ref_score = _reference_score(config, ctx, task, spec.i2c)
-    state = _resume_or_explore(config, ctx, task, root, resumed)
-    state, params, solved_at = _iterate_until_done(config, ctx, task, spec, root, state, ref_score)
-    _final_figures(ctx, task, spec.dynamics, state, params)
-    ctx.log(
-        f"solved: {solved_at is not None}" + (f" at {solved_at} real steps" if solved_at else "")
-    )
-    return _run_metrics(task, state.history, solved_at, ref_score)
+    return plan_starts
 
 
 def _loop_spec(config: MBRLConfig, task: Task):
-    """The :class:`jmbrl.loop.mbrl.LoopSpec` of ``task``: I2C planning one episode plus
-    ``--plan_margin`` steps on the SNGP model."""
+    """``(LoopSpec, as_model)`` of ``task``: I2C planning one episode plus ``--plan_margin``
+    steps on the SNGP model (``as_model(params)``: its :class:`DynamicsModel`); with
+    ``--acting policy`` DAgger distils each plan into the SNGP policy."""
+    import jax.numpy as jnp
+
+    from jmbrl.agents.dagger import DAggerConfig
     from jmbrl.control import I2CConfig, temperature
-    from jmbrl.loop.mbrl import LoopSpec
+    from jmbrl.loop import Distill, Exploration, LoopSpec
 
     env = task.env
     i2c = I2CConfig(
@@ -308,43 +243,139 @@ def _loop_spec(config: MBRLConfig, task: Task):
         threshold=1.0,
         dynamics_jitter=config.dynamics_jitter,
     )
-    fit, dynamics = sngp_model(config, env, task.command)
-    return LoopSpec(
+    fit, dynamics, as_model = sngp_model(config, env, task.command)
+    explore = Exploration(
+        config.explore_episodes,
+        config.explore_horizon,
+        config.noise_std,
+        config.noise_correlation,
+        config.explore_starts,
+    )
+    common = dict(
+        episodes=config.episodes,
+        dither_std=config.dither_std,
+        warm_start=config.warm_start,
+        acting=config.acting,
+        explore=explore,
+        capacity=config.budget,
+    )
+    label, score = task.score
+
+    def solved(evaluations):
+        scores = {k: score(np.asarray(ev.returns)) for k, ev in evaluations.items()}
+        return task.solved(scores, {k: np.asarray(ev.success) for k, ev in evaluations.items()})
+
+    if config.acting == "controllers":
+        x0 = jnp.asarray(task.x0)
+        spec = LoopSpec(
+            env, task.problem, i2c, fit, dynamics, plan_starts=x0, solved=solved, **common
+        )
+        return spec, as_model
+    distill = Distill(
+        policy_learner(config, env),
+        DAggerConfig(
+            rounds=config.dagger_rounds,
+            episodes_per_round=config.plan_states,
+            horizon=int(env.horizon),
+            buffer_size=config.dagger_buffer,
+            beta0=1.0,
+            keep_best=True,
+        ),
+    )
+    spec = LoopSpec(
         env,
         task.problem,
         i2c,
         fit,
         dynamics,
-        episodes=config.episodes,
-        dither_std=config.dither_std,
-        warm_start=config.warm_start,
+        plan_starts=_plan_starts(config, env),
+        eval_starts=_eval_starts(config, task),
+        distill=distill,
+        solved=solved,
+        **common,
     )
+    return spec, as_model
 
 
-def _empty_buffer(config: MBRLConfig, env):
-    """A transition buffer of ``--budget`` real steps."""
-    from jmbrl.loop import TransitionBuffer
+def _state_record(config: MBRLConfig, task: Task) -> dict:
+    """What the loop state records of the run (a resume must match it)."""
+    settings = {k: v for k, v in dataclasses.asdict(config).items() if k not in config.RESUME_FREE}
+    return {"experiment": task.name, "env_id": task.env_id, "config": settings}
 
-    return TransitionBuffer.create(config.budget, env.state_size, env.action_size)
 
-
-def _resumed_state(config: MBRLConfig, task: Task) -> tuple[_LoopState, int] | None:
-    """With ``--resume``: the killed run's settings checked and its state restored, with the
-    number of transitions read; ``None`` without."""
+def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
+    """Run (or resume) the closed loop of ``task``; returns the metrics."""
     import jax
-    import jax.numpy as jnp
+
+    from jmbrl.loop import Until, make_loop, run
+
+    spec, as_model = _loop_spec(config, task)
+    loop = make_loop(spec)
+    record = _state_record(config, task)
+    state = _resumed_state(config, task, spec)  # checked before any work
+    ref_score = _reference_score(config, ctx, task, spec.i2c)
+    if state is None:
+        state = _explore(ctx, task, loop, jax.random.key(config.seed))
+
+    def on_iteration(state, info):
+        _record_iteration(ctx, task, spec, (as_model, record), state, info, ref_score)
+
+    result = run(loop, state, Until(config.budget, config.iterations), on_iteration)
+    if result.reason == "budget":
+        ctx.log(f"stop: another iteration would pass the budget of {config.budget} steps")
+    _final_figures(ctx, task, spec, result.state)
+    solved_at = result.solved_at
+    ctx.log(
+        f"solved: {solved_at is not None}" + (f" at {solved_at} real steps" if solved_at else "")
+    )
+    return _run_metrics(task, list(result.state.history), solved_at, ref_score, spec)
+
+
+def _explore(ctx: RunContext, task: Task, loop, root):
+    """Iteration 0: the exploration (from ``fold_in(root, 0)``) in a fresh loop state."""
+    import time
+
+    import jax
+
+    from jmbrl.loop import explore
+
+    spec = loop.spec
+    if spec.explore.starts == "spread" and task.spread_states is None:
+        raise ConfigError(f"--explore_starts spread is not defined for {task.env_id}")
+    t0 = time.perf_counter()
+    data = explore(spec.env, spec.explore, jax.random.fold_in(root, 0), task.spread_states)
+    state = loop.init(root, data)
+    ctx.log(
+        f"iteration 0: {state.env_steps} exploration steps (smooth random actions) in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return state
+
+
+def _resumed_state(config: MBRLConfig, task: Task, spec):
+    """With ``--resume``: the killed run's settings checked and its loop state restored;
+    ``None`` without."""
+    import jax
+
+    from jmbrl.loop.checkpoint import load_loop_state
 
     if not config.resume:
         return None
     check_resume(Path(config.resume), config, task.name, config.RESUME_FREE)
-    start, data, controller, history = _load_state(Path(config.resume) / "state.npz", task.name)
-    buffer = _empty_buffer(config, task.env).add(jax.tree.map(jnp.asarray, _as_transitions(data)))
-    return _LoopState(start, buffer, controller, history), len(data[0])
+    template = None
+    if spec.distill is not None:
+        template = spec.distill.learner.init(jax.random.key(0))
+    try:
+        return load_loop_state(
+            Path(config.resume) / STATE_DIR, _state_record(config, task), template
+        )
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"--resume {config.resume}: {err}") from None
 
 
 def _reference_score(config: MBRLConfig, ctx: RunContext, task: Task, i2c) -> float | None:
-    """The reference: the same I2C on the true dynamics from the same states (not data),
-    its mean score logged; ``None`` with ``--reference false``."""
+    """The reference: the same I2C on the true dynamics from the controllers' starts (not
+    data), its mean score logged; ``None`` with ``--reference false``."""
     import jax
     import jax.numpy as jnp
 
@@ -364,132 +395,144 @@ def _reference_score(config: MBRLConfig, ctx: RunContext, task: Task, i2c) -> fl
     return ref_score
 
 
-def _resume_or_explore(
-    config: MBRLConfig, ctx: RunContext, task: Task, root, resumed
-) -> _LoopState:
-    """The state the iterations start from: the resumed one, or iteration 0's exploration
-    (from ``fold_in(root, 0)``) in an empty buffer; either logged."""
-    import time
+def _record_iteration(ctx: RunContext, task: Task, spec, saving, state, info, ref_score):
+    """One finished iteration: its row completed with the task's score columns, its model
+    (``saving = (as_model, record)``) and acting policy saved, the loop state saved with the
+    run's ``record``, its log line."""
+    from jmbrl.loop.checkpoint import save_loop_state
+    from jmbrl.models.dynamics import save_dynamics
 
-    import jax
-
-    if resumed is not None:
-        state, transitions = resumed
-        ctx.log(
-            f"resumed {config.resume} after iteration {state.iteration} ({transitions} transitions)"
-        )
-        return state
-    buffer = _empty_buffer(config, task.env)
-    t0 = time.perf_counter()
-    buffer = buffer.add(_explore(config, task, jax.random.fold_in(root, 0)))
-    ctx.log(
-        f"iteration 0: {int(buffer.size)} exploration steps (smooth random actions) in "
-        f"{time.perf_counter() - t0:.1f} s"
-    )
-    return _LoopState(0, buffer, None, [])
-
-
-def _iterate_until_done(config: MBRLConfig, ctx, task: Task, spec, root, state, ref_score):
-    """Iterations after ``state.iteration`` until ``--iterations``, the budget or solved.
-
-    Returns:
-        ``(state, params, solved_at)``: the last state, the last iteration's model
-        parameters (``None`` when none ran) and the real steps at which the loop was solved
-        (``None``: not solved, counting the resumed history too).
-    """
-    episode = int(task.env.horizon)
-    solved_at = next((h["env_steps"] for h in state.history if h["solved"]), None)
-    params = None
-    while state.iteration < config.iterations and solved_at is None:
-        if int(state.buffer.size) + config.episodes * episode > config.budget:
-            ctx.log(f"stop: another iteration would pass the budget of {config.budget} steps")
-            break
-        state, it, row = _one_iteration(ctx, task, spec, root, state, ref_score)
-        params = it.params
-        if row["solved"]:
-            solved_at = row["env_steps"]
-    return state, params, solved_at
-
-
-def _one_iteration(ctx: RunContext, task: Task, spec, root, state: _LoopState, ref_score):
-    """Iteration ``k = state.iteration + 1`` from ``fold_in(root, k)``: its metrics row
-    appended to the history, its acting policy and the loop's state saved, its log line.
-
-    Returns:
-        ``(state, it, row)``: the new state, the :func:`jmbrl.loop.mbrl.iterate` result and
-        the row.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from experiments.i2c_pendulum import save_controllers
-    from jmbrl.loop.mbrl import iterate
-
-    x0 = jnp.asarray(task.x0)
-    k = state.iteration + 1
-    before = int(state.buffer.size)
-    buffer, it = iterate(spec, jax.random.fold_in(root, k), k, state.buffer, x0, state.controller)
-    scores = task.score[1](it.evaluation.returns)
-    row = _iteration_row(task, k, int(buffer.size) - before, buffer, it, scores, ref_score)
-    state.history.append(row)
-    state = _LoopState(k, buffer, it.controller, state.history)
+    as_model, record = saving
+    # the row is the history's last row (the same dict): the task's columns complete it
+    info.row.update(_score_columns(task, info, ref_score))
+    k = state.iteration
     it_dir = ctx.out_dir / f"iter_{k}"
     it_dir.mkdir(exist_ok=True)
-    save_controllers(
-        it_dir / "controllers.npz",
-        it.plan._replace(controller=it.controller),
-        x0,
-        scores,
-        task.env_id,
-        task.reward,
+    save_dynamics(
+        it_dir / "model",
+        as_model(state.model_params),
+        env_id=task.env_id,
+        trained_by=task.name,
+        iteration=k,
+        sees_command=task.command is not None,
     )
-    _save_state(
-        ctx.out_dir / "state.npz", task.name, k, buffer.ordered(), state.controller, state.history
-    )
-    _log_iteration(ctx, task.score[0], row, it, scores, x0.shape[0])
-    return state, it, row
+    if spec.acting == "policy":
+        from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy
+
+        pm = policy_model(spec.distill.learner, state.policy_params)
+        save_sngp_policy(it_dir / "policy", pm, env_id=task.env_id, trained_by=task.name)
+    else:
+        from experiments.i2c_pendulum import save_controllers
+
+        save_controllers(
+            it_dir / "controllers.npz",
+            info.plan._replace(controller=state.plan),
+            info.plan_starts,
+            task.score[1](info.evaluations["plan"].returns),
+            task.env_id,
+            task.reward,
+        )
+    save_loop_state(ctx.out_dir / STATE_DIR, state, record)
+    _log_iteration(ctx, task, info)
 
 
-def _iteration_row(task: Task, k: int, new_steps: int, buffer, it, scores, ref_score) -> dict:
-    """Iteration ``k``'s metrics row (the history's and ``metrics.json``'s)."""
-    label = task.score[0]
-    ev = it.evaluation
-    return {
-        "iteration": k,
-        "env_steps": int(buffer.size),
-        "new_steps": new_steps,
-        f"eval_{label}": float(np.mean(scores)),
-        f"eval_{label}s": np.asarray(scores).tolist(),
-        "eval_returns": ev.returns.tolist(),
-        "n_success": int(ev.success.sum()),
-        "solved": bool(task.solved(ev.returns, ev.success)),
-        "acting_rows": it.rows.tolist(),
-        "model_rmse_new_data": it.model_error.tolist(),
-        "i2c_converged": int(np.asarray(it.plan.converged).sum()),
-        "i2c_failed": int((~np.asarray(it.plan.ok)).sum()),
-        "i2c_iterations": np.asarray(it.plan.iterations).tolist(),
-        "final_train_loss": float(it.info.train_loss[-1]),
+def _score_columns(task: Task, info, ref_score) -> dict:
+    """The task's score columns of a row: ``eval_<label>`` (mean over every evaluation
+    episode), per set ``eval_<label>_<set>``; with the controllers also today's per-state
+    ``eval_<label>s``, ``eval_returns`` and ``n_success``."""
+    label, score = task.score
+    evs = info.evaluations
+    scores = {name: np.asarray(score(np.asarray(ev.returns))) for name, ev in evs.items()}
+    row = {
+        f"eval_{label}": float(np.mean(np.concatenate(list(scores.values())))),
+        "n_success": int(sum(int(np.sum(ev.success)) for ev in evs.values())),
         f"true_dynamics_{label}": ref_score,
-        **it.times,
     }
+    for name, s in scores.items():
+        row[f"eval_{label}_{name}"] = float(np.mean(s))
+    if "plan" in evs:
+        row[f"eval_{label}s"] = scores["plan"].tolist()
+        row["eval_returns"] = np.asarray(evs["plan"].returns).tolist()
+    return row
 
 
-def _log_iteration(ctx: RunContext, label: str, row: dict, it, scores, num_states: int) -> None:
-    """The log line of one iteration: real steps, evaluation, model error, I2C, times."""
-    times = it.times
+def _log_iteration(ctx: RunContext, task: Task, info) -> None:
+    """The log line of one iteration: real steps, evaluation per set, model error, I2C,
+    DAgger, times."""
+    row, label = info.row, task.score[0]
+    sets = ", ".join(
+        f"{name} {row[f'eval_{label}_{name}']:.1f} ({row[f'eval_success_{name}']}/"
+        f"{len(ev.returns)} up)"
+        for name, ev in info.evaluations.items()
+    )
+    per_state = ""
+    if f"eval_{label}s" in row:
+        per_state = f"; per state {np.round(row[f'eval_{label}s'], 0).astype(int).tolist()}"
+    dagger = ""
+    if "dagger_model_return" in row:
+        dagger = (
+            f", DAgger kept round {row['dagger_best_round'] + 1} (in the model: return "
+            f"{row['dagger_model_return']:.1f}, action RMSE {row['dagger_train_rmse']:.3f})"
+        )
+    times = " ".join(
+        f"{k[:-2]} {row[k]:.1f} s"
+        for k in ("fit_s", "plan_s", "distil_s", "act_s", "eval_s")
+        if k in row
+    )
+    n_plan = len(row["i2c_iterations"])
     ctx.log(
-        f"iteration {row['iteration']}: {row['env_steps']} real steps, eval {label} "
-        f"{row[f'eval_{label}']:.1f} ({row['n_success']}/{num_states} up; per state "
-        f"{np.round(scores, 0).astype(int).tolist()}), model error on the new data "
-        f"{np.round(it.model_error, 4).tolist()}, I2C converged {row['i2c_converged']}/"
-        f"{num_states} (failed {row['i2c_failed']}); fit {times['fit_s']:.1f} s, "
-        f"I2C {times['plan_s']:.1f} s, act {times['act_s']:.1f} s, eval {times['eval_s']:.1f} s"
+        f"iteration {row['iteration']}: {row['env_steps']} real steps, eval {label} {sets}"
+        f"{per_state}; model error on the new data "
+        f"{np.round(row['model_rmse_new_data'], 4).tolist()}, I2C converged "
+        f"{row['i2c_converged']}/{n_plan} (failed {row['i2c_failed']}){dagger}; {times}"
     )
 
 
-def _final_figures(ctx: RunContext, task: Task, dynamics, state: _LoopState, params) -> None:
-    """The learning curve (with any history) and, when this run fitted a model (``params``),
-    the last acting policy's roll-outs in the env and in the model."""
+def _learning_curve(history: list, task: Task):
+    import matplotlib.pyplot as plt
+
+    label = task.score[0]
+    steps = [h["env_steps"] for h in history]
+    sets = sorted({k[len(f"eval_{label}_") :] for h in history for k in h
+                   if k.startswith(f"eval_{label}_")})  # fmt: skip
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for name in sets:
+        values = [h.get(f"eval_{label}_{name}", np.nan) for h in history]
+        ax.plot(steps, values, "o-", label=f"mean evaluation {label}, {name} starts")
+        for h, v in zip(history, values, strict=True):
+            n = len(h.get(f"eval_returns_{name}", []))
+            ax.annotate(
+                f"{h.get(f'eval_success_{name}', 0)}/{n}",
+                (h["env_steps"], v),
+                textcoords="offset points",
+                xytext=(4, 6),
+                fontsize=7,
+            )
+    reference = [h.get(f"true_dynamics_{label}") for h in history]
+    if any(r is not None for r in reference):  # --reference false: none
+        ax.plot(
+            steps,
+            [np.nan if r is None else r for r in reference],
+            "k--",
+            lw=0.8,
+            label="I2C on the true dynamics (controllers' starts)",
+        )
+    ax.set(
+        xlabel="real environment steps",
+        ylabel=f"{label} per episode",
+        yscale="log" if label == "cost" else "linear",
+        title=f"{task.name} on {task.env_id} (labels: episodes swung up and held)",
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def _final_figures(ctx: RunContext, task: Task, spec, state) -> None:
+    """The learning curve (with any history) and, when this run fitted a model, the last
+    acting policy's roll-outs in the env and in the model (the controllers from their
+    starts; the policy from the env's starts)."""
     import jax
     import jax.numpy as jnp
 
@@ -497,15 +540,19 @@ def _final_figures(ctx: RunContext, task: Task, dynamics, state: _LoopState, par
     from jmbrl.loop import PerState, evaluate
 
     if state.history:
-        ctx.save_figure(_learning_curve(state.history, task), "learning_curve.png")
-    if params is None:
+        ctx.save_figure(_learning_curve(list(state.history), task), "learning_curve.png")
+    if state.model_params is None:
         return
-    env, x0, episode = task.env, jnp.asarray(task.x0), int(task.env.horizon)
-    policy = PerState.controllers(state.controller)
+    env, episode = task.env, int(task.env.horizon)
+    if spec.acting == "policy":
+        policy = spec.distill.learner.policy(state.policy_params)
+        x0 = jnp.asarray(spec.eval_starts["env"])[:10]
+    else:
+        policy, x0 = PerState.controllers(state.plan), jnp.asarray(spec.plan_starts)
     in_env = evaluate(env, policy, x0, horizon=episode)
 
-    def model_step(key, x, u, params=params):
-        return dynamics(params, x, u)
+    def model_step(key, x, u, params=state.model_params):
+        return spec.dynamics(params, x, u)
 
     in_model = evaluate(env, policy, x0, horizon=episode, step=model_step)
     ctx.save_figure(
@@ -518,12 +565,13 @@ def _final_figures(ctx: RunContext, task: Task, dynamics, state: _LoopState, par
     )
 
 
-def _run_metrics(task: Task, history: list, solved_at, ref_score) -> dict:
+def _run_metrics(task: Task, history: list, solved_at, ref_score, spec) -> dict:
     """What :func:`run_loop` returns (``metrics.json``): the curve, solved, the history."""
     import jax.numpy as jnp
 
     label = task.score[0]
-    return {
+    metrics = {
+        "acting": spec.acting,
         "env_steps": [h["env_steps"] for h in history],
         f"eval_{label}": [h[f"eval_{label}"] for h in history],
         "solved": solved_at is not None,
@@ -532,9 +580,6 @@ def _run_metrics(task: Task, history: list, solved_at, ref_score) -> dict:
         "initial_states": np.asarray(jnp.asarray(task.x0)),
         "history": history,
     }
-
-
-def _as_transitions(data):
-    from jmbrl.loop import Transitions
-
-    return Transitions(*data, None, None)
+    if spec.eval_starts is not None:
+        metrics["eval_starts"] = {k: np.asarray(v) for k, v in spec.eval_starts.items()}
+    return metrics

@@ -50,6 +50,9 @@ class MBRLPendulumConfig(MBRLConfig):
     """Settings of ``mbrl-pendulum`` (the shared ones: :class:`MBRLConfig`)."""
 
     solved_cost: float = option(150.0, "solved: all N successful and mean cost at most this")
+    spread_misses: int = option(
+        1, "policy acting, solved: spread evaluation starts allowed to miss (of --eval_states)"
+    )
 
     POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "solved_cost")
 
@@ -63,14 +66,19 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
     import jax
 
     from experiments.pendulum_common import initial_states, pendulum_problem
-    from experiments.sngp_demo import _spread_states
+    from experiments.sngp_demo import spread_states
     from jmbrl.envs import make
 
     p, problem = pendulum_problem()
     x0 = initial_states(p, jax.random.key(config.seed), config.initial_states)
 
-    def solved(returns, success):
-        return bool(np.all(success)) and float(np.mean(-returns)) <= config.solved_cost
+    def solved(costs: dict, success: dict) -> bool:
+        """Controllers: all N up; policy: every env start and at least 19 of 20 spread
+        starts up (``--spread_misses``); either with a mean cost of at most
+        ``--solved_cost`` over every evaluation episode."""
+        allowed = {"spread": config.spread_misses}
+        ups = all(int(np.sum(~s)) <= allowed.get(k, 0) for k, s in success.items())
+        return ups and float(np.mean(np.concatenate(list(costs.values())))) <= config.solved_cost
 
     task = Task(
         name="mbrl-pendulum",
@@ -79,7 +87,7 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
         env=make("Pendulum-v0"),
         problem=problem,
         x0=x0,
-        spread_states=_spread_states,
+        spread_states=spread_states,
         solved=solved,
         score=("cost", lambda returns: -np.asarray(returns)),
     )

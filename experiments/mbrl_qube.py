@@ -134,8 +134,14 @@ def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
     env = make(config.env, reward="modified")
     x0 = initial_states(env, jax.random.key(config.seed), config.initial_states)
 
-    def solved(returns, success):
-        return bool(np.all(success)) and float(np.mean(returns)) >= config.solved_return
+    def solved(returns: dict, success: dict) -> bool:
+        """Every start of the controllers' set (controllers) or of the env's reset set
+        (policy) up, with a mean return of at least ``--solved_return`` there; the far
+        (``spread``) starts are reported, not required."""
+        judged = "plan" if "plan" in returns else "env"
+        return bool(np.all(success[judged])) and float(np.mean(returns[judged])) >= (
+            config.solved_return
+        )
 
     task = Task(
         name="mbrl-qube",

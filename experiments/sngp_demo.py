@@ -211,7 +211,7 @@ class SNGPDynamicsConfig:
             raise ValueError("--starts spread is defined for the pendulum only")
 
 
-def _spread_states(key, num: int):
+def spread_states(key, num: int):
     """Pendulum starts spread over the state space: theta ~ U[-pi, pi), theta_dot ~ U[-6, 6]."""
     import jax
 
@@ -262,7 +262,7 @@ def _collect(config, env, env_id: str, key, num: int, horizon: int):
         x0 = fixed_x0[rows]
         policy = policy.take(rows)
     elif config.starts == "spread":
-        x0 = _spread_states(k_x0, num)
+        x0 = spread_states(k_x0, num)
     if isinstance(policy, PerState) and x0 is None:
         raise ConfigError("a per-state policy needs its initial states")
     _, traj = collect(

@@ -50,6 +50,18 @@ from jmbrl.loop.evaluate import (
     evaluation_keys,
     initial_states,
 )
+from jmbrl.loop.loop import (
+    Distill,
+    Exploration,
+    IterationInfo,
+    Loop,
+    LoopState,
+    RunResult,
+    Until,
+    explore,
+    make_loop,
+    run,
+)
 from jmbrl.loop.mbrl import (
     IterateResult,
     Iteration,
@@ -59,33 +71,44 @@ from jmbrl.loop.mbrl import (
     state_error,
 )
 from jmbrl.loop.policies import PerState, dithered, from_observation, uniform
-from jmbrl.loop.starts import spread_bounds, spread_states
+from jmbrl.loop.starts import nearest_rows, spread_bounds, spread_states
 from jmbrl.loop.steps import check_model_fits_env, env_step, mean_dynamics, model_step
 
 __all__ = [
     "BufferRows",
     "Collected",
+    "Distill",
     "Evaluation",
     "EvaluationKeys",
+    "Exploration",
     "IterateResult",
     "Iteration",
+    "IterationInfo",
+    "Loop",
     "LoopSpec",
+    "LoopState",
     "PerState",
+    "RunResult",
     "TransitionBuffer",
     "Transitions",
+    "Until",
     "check_model_fits_env",
     "collect",
     "dithered",
     "env_step",
     "evaluate",
     "evaluation_keys",
+    "explore",
     "from_observation",
     "initial_states",
     "iterate",
+    "make_loop",
     "mean_dynamics",
     "model_step",
+    "nearest_rows",
     "noise_sequence",
     "real_transitions",
+    "run",
     "spread_bounds",
     "spread_states",
     "state_error",

@@ -80,6 +80,21 @@ class LoopSpec:
         horizon: steps per real and evaluation episode (default: the env's).
         dither_std: white dither on the acting controllers' actions (0: none).
         warm_start: start each plan from the previous iteration's controllers.
+
+    The fields below are :func:`jmbrl.loop.make_loop`'s (:func:`iterate` ignores them):
+
+    Attributes:
+        acting: ``"controllers"`` (the per-start I2C controllers act) or ``"policy"`` (one
+            global policy distilled from each plan by DAgger in the model acts).
+        plan_starts: ``[N, n]`` fixed planning starts (controllers), or ``plan_starts(key)
+            -> [N, n]`` drawn afresh each iteration (policy).
+        eval_starts: ``{name: [E, n]}`` fixed evaluation start sets (default with the
+            controllers: ``{"plan": plan_starts}``).
+        distill: the :class:`jmbrl.loop.Distill` of the policy (policy acting).
+        solved: ``solved({name: Evaluation}) -> bool`` (default: every episode of every set
+            swung up and held).
+        explore: the :class:`jmbrl.loop.Exploration` of iteration 0.
+        capacity: the real-data buffer's capacity (FIFO past it).
     """
 
     env: Any
@@ -91,6 +106,13 @@ class LoopSpec:
     horizon: int | None = None
     dither_std: float = 0.0
     warm_start: bool = False
+    acting: str = "controllers"
+    plan_starts: Any = None
+    eval_starts: Any = None
+    distill: Any = None
+    solved: Callable[[dict], bool] | None = None
+    explore: Any = None
+    capacity: int = 100_000
 
     def __post_init__(self):
         if int(self.episodes) < 1:

@@ -27,7 +27,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-__all__ = ["spread_bounds", "spread_states"]
+__all__ = ["nearest_rows", "spread_bounds", "spread_states"]
 
 
 def spread_bounds(env) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -51,3 +51,13 @@ def spread_states(env, key: jax.Array, num: int) -> jax.Array:
     if int(num) < 1:
         raise ValueError(f"num must be >= 1, got {num}")
     return jax.random.uniform(key, (int(num), low.shape[0]), minval=low, maxval=high)
+
+
+def nearest_rows(stored: jax.Array, x: jax.Array, angle_dims=()) -> jax.Array:
+    """``[E]`` the row of ``stored [N, n]`` nearest to each ``x [E, n]`` (Euclidean, the
+    differences of the ``angle_dims`` wrapped to ``[-pi, pi)``: a full turn is no distance),
+    e.g. the controller planned from the nearest start."""
+    diff = jnp.asarray(x)[:, None, :] - jnp.asarray(stored)[None, :, :]
+    for d in angle_dims:
+        diff = diff.at[..., d].set(jnp.mod(diff[..., d] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+    return jnp.argmin(jnp.sum(diff**2, axis=-1), axis=1)

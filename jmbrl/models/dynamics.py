@@ -47,11 +47,13 @@ __all__ = [
     "DynamicsModel",
     "DynamicsSpec",
     "LoadedDynamics",
+    "ModelPair",
     "ReplayedActions",
     "as_stochastic_dynamics",
     "encode_inputs",
     "fit_dynamics",
     "load_dynamics",
+    "model_pair",
     "predict",
     "predict_gaussian",
     "replay_actions",
@@ -285,3 +287,55 @@ def load_dynamics(path) -> LoadedDynamics:
     spec = DynamicsSpec(tuple(int(d) for d in info["angle_dims"]), float(info["action_bound"]))
     dm = DynamicsModel(model, variables, spec, extra["input_whitening"], extra["target_whitening"])
     return LoadedDynamics(dm, info)
+
+
+class ModelPair(NamedTuple):
+    """A dynamics model as the loop's pure pair (:class:`jmbrl.loop.LoopSpec`); unpacks as
+    ``fit, dynamics, as_model``.
+
+    Attributes:
+        fit: ``fit(key, states [D, n], actions [D, m], next_states [D, n]) -> (params,
+            FitResult)``, trained afresh from ``key`` on all the data.
+        dynamics: ``dynamics(params, x [n], u [m]) -> x_next [n]``, the predictive mean.
+        as_model: ``as_model(params) -> DynamicsModel`` (for :func:`save_dynamics`,
+            :func:`predict` and :func:`jmbrl.loop.model_step`); note that it sees the
+            *applied* action when the pair was built with a ``command``.
+    """
+
+    fit: Callable
+    dynamics: Callable
+    as_model: Callable
+
+
+def model_pair(
+    model: nn.Module, spec: DynamicsSpec, config: TrainConfig, command: Callable | None = None
+) -> ModelPair:
+    """The :class:`ModelPair` of a :mod:`jmbrl.models` regression module (e.g. an SNGP) on
+    state deltas, as :func:`fit_dynamics` trains it; ``params = (variables, input whitening,
+    target whitening)``, a pytree, so a planner compiled on ``dynamics`` takes refitted
+    parameters without recompiling.
+
+    Args:
+        model: e.g. ``SNGP(out_dim=n, hidden=(64, 64), num_features=128)``.
+        spec: the :class:`DynamicsSpec` (angle dimensions, action bound).
+        config: the :class:`~jmbrl.models.train.TrainConfig` of every fit.
+        command: optional ``command(x [n], u [m]) -> u_applied [m]``, a *known* map from the
+            action to what reaches the system (the Qube's safety limiter): the model learns
+            ``(x, command(x, u)) -> x'`` instead of the discontinuous ``(x, u) -> x'``.
+    """
+
+    def as_model(params) -> DynamicsModel:
+        return DynamicsModel(model, params[0], spec, params[1], params[2])
+
+    def applied(x, u):
+        return u if command is None else command(x, u)
+
+    def fit_fn(key, states, actions, next_states):
+        actions = jax.vmap(applied)(jnp.asarray(states), jnp.asarray(actions))
+        dm, result = fit_dynamics(model, spec, states, actions, next_states, config, key, log=None)
+        return (dm.variables, dm.input_whitening, dm.target_whitening), result
+
+    def dynamics(params, x, u):
+        return predict(as_model(params), x, applied(x, u))[0]
+
+    return ModelPair(fit_fn, dynamics, as_model)

@@ -1,0 +1,478 @@
+"""The whole model-based loop of thesis Fig. 5.1 as a library, in optax's shape.
+
+``loop = make_loop(spec)`` returns :class:`Loop` ``(init, update)`` over a typed
+:class:`LoopState`; :func:`run` iterates until solved or out of budget. A notebook drives it
+cell by cell and plots from the state::
+
+    spec = LoopSpec(env, problem, i2c, *model_pair(...)[:2], acting="policy",
+                    plan_starts=starts, eval_starts={"env": x_env, "spread": x_spread},
+                    distill=Distill(learner, DAggerConfig(...)), solved=solved)
+    loop = make_loop(spec)
+    state = loop.init(key, explore(env, spec.explore, jax.random.fold_in(key, 0)))
+    state, info = loop.update(state)                      # one iteration
+    result = run(loop, state, Until(budget=3_000))        # until solved or the budget
+    plt.plot([h["env_steps"] for h in result.state.history], ...)
+
+**One iteration** ``k`` (key ``fold_in(state.key, k)``), by ``spec.acting``:
+
+* ``"controllers"`` (the per-start I2C controllers act; :func:`jmbrl.loop.iterate`): fit the
+  model on all data, plan with I2C from the fixed ``plan_starts``, run the plan's
+  controllers in the true system (cycling through the starts over the iterations), evaluate
+  them from those starts. Their product is bound to those starts.
+* ``"policy"`` (thesis Fig. 5.1, one global policy): fit; plan with I2C on the model from
+  planning starts drawn afresh (``plan_starts(key)``); **distil** the plan into an SNGP policy
+  by DAgger *in the model* (the importance-weighted mixture of the I2C controllers as the
+  expert, :mod:`jmbrl.agents.dagger`), warm-started from the previous iteration's policy;
+  **act** with the policy (dithered as configured) in the true system from the env's own
+  reset, as a real system starts; **evaluate** the policy apart, from fixed evaluation starts
+  that no plan used (``eval_starts``, e.g. the env's distribution and a spread).
+
+Either way only the acting episodes touch the real system: every step of them up to and
+including a ``done`` is counted (``state.env_steps``) and added to the buffer; the model's
+one-step error on them is measured before it trains on them. The evaluation episodes are
+counted apart and never enter the data.
+
+Keys: iteration ``k`` splits ``fold_in(state.key, k)`` (the controllers' path exactly as
+:func:`jmbrl.loop.iterate`), so a loop resumed from a saved state ends as the uninterrupted
+one (:mod:`jmbrl.loop.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable, Mapping
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jmbrl.loop.buffer import TransitionBuffer
+from jmbrl.loop.collect import Transitions, collect
+from jmbrl.loop.evaluate import evaluate
+from jmbrl.loop.mbrl import LoopSpec, iterate, real_transitions, state_error
+
+__all__ = [
+    "Distill",
+    "Exploration",
+    "IterationInfo",
+    "Loop",
+    "LoopState",
+    "RunResult",
+    "Until",
+    "explore",
+    "make_loop",
+    "run",
+]
+
+ACTING = ("controllers", "policy")
+
+
+@dataclasses.dataclass(frozen=True)
+class Exploration:
+    """Iteration 0: smooth random actions from the env's reset (or a spread), no planner.
+
+    The actions are the dither of :func:`jmbrl.loop.collect` on the zero policy: AR(1) noise
+    of standard deviation ``dither_std`` and correlation ``dither_correlation``, clipped to
+    the env's bound (the same two names everywhere the loop adds noise to actions).
+
+    Attributes:
+        episodes, horizon: ``E`` episodes of ``T`` steps.
+        dither_std, dither_correlation: the noise (std > 0, correlation in [0, 1)).
+        starts: ``"env"`` (the env's reset) or ``"spread"`` (:func:`jmbrl.loop.spread_states`).
+    """
+
+    episodes: int = 5
+    horizon: int = 100
+    dither_std: float = 2.0
+    dither_correlation: float = 0.9
+    starts: Literal["env", "spread"] = "env"
+
+    def __post_init__(self):
+        if int(self.episodes) < 1 or int(self.horizon) < 1:
+            raise ValueError(
+                f"Exploration: episodes and horizon must be >= 1, got {self.episodes}, "
+                f"{self.horizon}"
+            )
+        if not self.dither_std > 0:
+            raise ValueError(f"Exploration: dither_std must be > 0, got {self.dither_std}")
+        if not 0.0 <= self.dither_correlation < 1.0:
+            raise ValueError(
+                f"Exploration: dither_correlation must be in [0, 1), got {self.dither_correlation}"
+            )
+        if self.starts not in ("env", "spread"):
+            raise ValueError(f"Exploration: starts must be 'env' or 'spread', got {self.starts!r}")
+
+    @property
+    def steps(self) -> int:
+        return int(self.episodes) * int(self.horizon)
+
+
+def explore(
+    env, exploration: Exploration, key: jax.Array, spread: Callable | None = None
+) -> Transitions:
+    """Iteration 0's real transitions (up to each episode's ``done``), from ``key`` (by
+    convention ``fold_in(root, 0)``); ``spread(key, num) -> [num, n]`` replaces
+    :func:`jmbrl.loop.spread_states` for ``starts="spread"``."""
+    from jmbrl.envs import zero_policy
+    from jmbrl.loop.starts import spread_states
+
+    k_x0, k_roll = jax.random.split(key)
+    starts = None
+    if exploration.starts == "spread":
+        draw = spread if spread is not None else functools.partial(spread_states, env)
+        starts = draw(k_x0, exploration.episodes)
+    _, traj = collect(
+        env,
+        zero_policy(env.action_size),
+        k_roll,
+        exploration.episodes,
+        exploration.horizon,
+        x0=starts,
+        dither_std=exploration.dither_std,
+        dither_correlation=exploration.dither_correlation,
+    )
+    return real_transitions(traj)
+
+
+@dataclasses.dataclass(frozen=True)
+class Distill:
+    """How the policy-acting loop distils each plan (thesis §5.1.6.2).
+
+    Attributes:
+        learner: the DAgger :class:`~jmbrl.agents.dagger.Learner` (e.g.
+            :func:`jmbrl.agents.sngp_policy.sngp_learner`); iteration ``k >= 2`` starts it
+            from iteration ``k - 1``'s parameters.
+        config: the :class:`~jmbrl.agents.dagger.DAggerConfig` of one iteration's DAgger (its
+            ``horizon`` is the roll-outs' length in the model; its buffer starts empty each
+            iteration, as the expert changes with the plan).
+        bandwidth: the mixture's kernel bandwidth (:func:`~jmbrl.agents.dagger.mixture_from_i2c`).
+    """
+
+    learner: Any
+    config: Any
+    bandwidth: float = 0.0
+
+
+class LoopState(NamedTuple):
+    """Where a loop stands after ``iteration`` iterations (0: the exploration only).
+
+    Attributes:
+        iteration: the last finished iteration.
+        buffer: the :class:`~jmbrl.loop.TransitionBuffer` of the real data.
+        env_steps: real steps so far (exploration included; evaluation excluded).
+        model_params: the last fitted model's parameters (``None`` before the first fit,
+            and after a resume until the next fit: every fit starts afresh from all data).
+        plan: the last plan's controllers (:class:`~jmbrl.control.TVLGC` ``[N, ...]``): with
+            the controllers acting, those that acted (a failed state's replaced); ``None``
+            before the first iteration.
+        policy_params: the distilled policy's parameters (policy acting; else ``None``).
+        history: one metrics row (a dict of JSON values) per finished iteration.
+        key: the loop's root key (iteration ``k`` uses ``fold_in(key, k)``).
+    """
+
+    iteration: int
+    buffer: TransitionBuffer
+    env_steps: int
+    model_params: Any
+    plan: Any
+    policy_params: Any
+    history: tuple
+    key: jax.Array
+
+
+class IterationInfo(NamedTuple):
+    """What :meth:`Loop.update` reports of one iteration (besides the new state).
+
+    Attributes:
+        row: the metrics row appended to the history.
+        model_info: what ``spec.fit`` returned beside the params (e.g. the ``FitResult``).
+        plan: the :class:`~jmbrl.control.I2CResult` on the model (``[N, ...]``).
+        plan_starts: ``[N, n]`` the states it planned from.
+        new: the real :class:`~jmbrl.loop.Transitions` of the iteration.
+        trajectory: the real acting episodes (whole).
+        evaluations: ``{name: Evaluation}`` per evaluation start set.
+        dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; else ``None``).
+    """
+
+    row: dict
+    model_info: Any
+    plan: Any
+    plan_starts: jax.Array
+    new: Transitions
+    trajectory: Any
+    evaluations: dict
+    dagger: Any = None
+
+
+class Loop(NamedTuple):
+    """``init(key, exploration_data) -> LoopState`` and ``update(state) -> (state,
+    IterationInfo)``; ``spec`` is the :class:`LoopSpec` both close over."""
+
+    init: Callable[[jax.Array, Transitions], LoopState]
+    update: Callable[[LoopState], tuple[LoopState, IterationInfo]]
+    spec: LoopSpec
+
+
+@dataclasses.dataclass(frozen=True)
+class Until:
+    """When :func:`run` stops: solved (``solved=True``), ``iterations`` reached, or the next
+    iteration would pass ``budget`` real steps."""
+
+    budget: int
+    iterations: int = 1_000
+    solved: bool = True
+
+
+class RunResult(NamedTuple):
+    """What :func:`run` returns: the last ``state``, the last ``info`` (``None`` when no
+    iteration ran), ``reason`` (``"solved"``, ``"iterations"`` or ``"budget"``) and
+    ``solved_at`` (the real steps of the first solved iteration, or ``None``)."""
+
+    state: LoopState
+    info: IterationInfo | None
+    reason: str
+    solved_at: int | None
+
+
+def _check_spec(spec: LoopSpec) -> None:
+    if spec.acting not in ACTING:
+        raise ValueError(f"LoopSpec.acting must be one of {ACTING}, got {spec.acting!r}")
+    if spec.acting == "policy" and spec.distill is None:
+        raise ValueError("LoopSpec(acting='policy') needs distill=Distill(learner, config)")
+    if spec.acting == "controllers" and callable(spec.plan_starts):
+        raise ValueError("LoopSpec(acting='controllers') plans from fixed starts: an array")
+    if spec.plan_starts is None:
+        raise ValueError("LoopSpec.plan_starts is required by make_loop")
+
+
+def make_loop(spec: LoopSpec) -> Loop:
+    """The :class:`Loop` of ``spec`` (see the module). ``spec.plan_starts``: ``[N, n]`` fixed
+    starts (controllers acting) or ``plan_starts(key) -> [N, n]`` (policy acting: drawn
+    afresh each iteration); ``spec.eval_starts``: ``{name: [E, n]}`` (default with the
+    controllers: ``{"plan": plan_starts}``); ``spec.solved(evaluations) -> bool``."""
+    _check_spec(spec)
+
+    def init(key: jax.Array, data: Transitions) -> LoopState:
+        n = int(data.states.shape[0])
+        if n < 1:
+            raise ValueError("init: the exploration data hold no transition")
+        buffer = TransitionBuffer.create(
+            spec.capacity, spec.env.state_size, spec.env.action_size
+        ).add(data)
+        return LoopState(0, buffer, n, None, None, None, (), key)
+
+    def update(state: LoopState) -> tuple[LoopState, IterationInfo]:
+        if spec.acting == "controllers":
+            return _controllers_iteration(spec, state)
+        return _policy_iteration(spec, state)
+
+    return Loop(init, update, spec)
+
+
+def run(
+    loop: Loop,
+    state: LoopState,
+    until: Until,
+    on_iteration: Callable[[LoopState, IterationInfo], None] | None = None,
+) -> RunResult:
+    """Iterate ``loop`` from ``state`` until ``until`` says stop; ``on_iteration(state,
+    info)`` after each iteration (to log, plot or save; an exception in it stops the run)."""
+    solved_at = next((h["env_steps"] for h in state.history if h["solved"]), None)
+    info, reason = None, "iterations"
+    per_iteration = loop.spec.episodes * loop.spec.episode
+    while True:
+        if until.solved and solved_at is not None:
+            reason = "solved"
+            break
+        if state.iteration >= until.iterations:
+            reason = "iterations"
+            break
+        if state.env_steps + per_iteration > until.budget:
+            reason = "budget"
+            break
+        state, info = loop.update(state)
+        if on_iteration is not None:
+            on_iteration(state, info)
+        if info.row["solved"] and solved_at is None:
+            solved_at = info.row["env_steps"]
+    return RunResult(state, info, reason, solved_at)
+
+
+# ----------------------------------------------------------------------------- iterations
+def _eval_sets(spec: LoopSpec) -> Mapping[str, Any]:
+    if spec.eval_starts is not None:
+        return spec.eval_starts
+    if spec.acting == "controllers":
+        return {"plan": spec.plan_starts}
+    raise ValueError("LoopSpec(acting='policy') needs eval_starts={name: [E, n]}")
+
+
+def _eval_columns(spec: LoopSpec, evaluations: dict) -> dict:
+    """Per start set: ``eval_success_<set>`` (episodes up), ``eval_return_<set>`` (mean)
+    and ``eval_returns_<set>`` (per episode)."""
+    row = {}
+    for name, ev in evaluations.items():
+        row[f"eval_success_{name}"] = int(np.sum(ev.success))
+        row[f"eval_return_{name}"] = float(np.mean(ev.returns))
+        row[f"eval_returns_{name}"] = np.asarray(ev.returns).tolist()
+    return row
+
+
+def _solved(spec: LoopSpec, evaluations: dict) -> bool:
+    if spec.solved is None:
+        return bool(all(np.all(ev.success) for ev in evaluations.values()))
+    return bool(spec.solved(evaluations))
+
+
+def _common_row(k, env_steps, new, model_info, plan, model_error, times) -> dict:
+    row = {
+        "iteration": k,
+        "env_steps": env_steps,
+        "new_steps": int(new.states.shape[0]),
+        "model_rmse_new_data": np.asarray(model_error).tolist(),
+        "i2c_converged": int(np.asarray(plan.converged).sum()),
+        "i2c_failed": int((~np.asarray(plan.ok)).sum()),
+        "i2c_iterations": np.asarray(plan.iterations).tolist(),
+    }
+    loss = getattr(model_info, "train_loss", None)
+    if loss is not None and np.size(loss):
+        row["final_train_loss"] = float(np.asarray(loss)[-1])
+    return {**row, **times}
+
+
+def _controllers_iteration(spec: LoopSpec, state: LoopState):
+    """:func:`jmbrl.loop.iterate` (bit for bit), plus the other evaluation sets, each start
+    run by the controller planned from its nearest planning start."""
+    from jmbrl.loop.policies import PerState
+    from jmbrl.loop.starts import nearest_rows
+
+    k = state.iteration + 1
+    x0 = jnp.asarray(spec.plan_starts)
+    buffer, it = iterate(spec, jax.random.fold_in(state.key, k), k, state.buffer, x0, state.plan)
+    env_steps = state.env_steps + int(it.new.states.shape[0])
+    evaluations = {}
+    t0 = time.perf_counter()
+    for name, starts in _eval_sets(spec).items():
+        if starts is spec.plan_starts:
+            evaluations[name] = it.evaluation
+            continue
+        starts = jnp.asarray(starts)
+        rows = nearest_rows(x0, starts, spec.env.angle_dims)
+        policy = PerState.controllers(it.controller).take(rows)
+        evaluations[name] = jax.tree.map(
+            np.asarray, evaluate(spec.env, policy, starts, horizon=spec.episode)
+        )
+    times = {**it.times, "eval_s": it.times["eval_s"] + time.perf_counter() - t0}
+    row = _common_row(k, env_steps, it.new, it.info, it.plan, it.model_error, times)
+    row.update(_eval_columns(spec, evaluations), acting_rows=it.rows.tolist())
+    row["solved"] = _solved(spec, evaluations)
+    new_state = LoopState(
+        k, buffer, env_steps, it.params, it.controller, None, (*state.history, row), state.key
+    )
+    info = IterationInfo(row, it.info, it.plan, x0, it.new, it.trajectory, evaluations)
+    return new_state, info
+
+
+def _policy_iteration(spec: LoopSpec, state: LoopState):
+    """Fit, plan from fresh starts, distil by DAgger in the model, act from the env's reset,
+    evaluate (see the module)."""
+    env = spec.env
+    k = state.iteration + 1
+    key_fit, key_plan, key_distil, key_act = jax.random.split(jax.random.fold_in(state.key, k), 4)
+    times = {}
+
+    t0 = time.perf_counter()
+    params, model_info = spec.fit(key_fit, *state.buffer.ordered())
+    jax.block_until_ready(params)
+    times["fit_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    x0 = jnp.asarray(spec.plan_starts(key_plan))
+    plan = spec.planner(params, x0, None)
+    jax.block_until_ready(plan)
+    ok = np.asarray(plan.ok)
+    if not ok.any():
+        raise FloatingPointError(
+            f"I2C on the model failed for every planning start in iteration {k}: a covariance "
+            "lost positive definiteness (raise I2CConfig.dynamics_jitter, lower the temperature)"
+        )
+    times["plan_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    out = _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
+    times["distil_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    policy = spec.distill.learner.policy(out.params)
+    _, traj = collect(env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std)
+    new = real_transitions(traj)
+    if not np.all(np.isfinite(np.asarray(new.next_states))):
+        raise FloatingPointError("the collected transitions contain NaN or inf")
+    pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
+    model_error = np.sqrt(np.mean(state_error(pred, new.next_states, env.angle_dims) ** 2, 0))
+    buffer = state.buffer.add(new)
+    times["act_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    evaluations = {
+        name: jax.tree.map(np.asarray, evaluate(env, policy, jnp.asarray(s), horizon=spec.episode))
+        for name, s in _eval_sets(spec).items()
+    }
+    times["eval_s"] = time.perf_counter() - t0
+
+    env_steps = state.env_steps + int(new.states.shape[0])
+    row = _common_row(k, env_steps, new, model_info, plan, model_error, times)
+    row.update(_eval_columns(spec, evaluations), _dagger_columns(out))
+    row["solved"] = _solved(spec, evaluations)
+    new_state = LoopState(
+        k, buffer, env_steps, params, plan.controller, out.params, (*state.history, row), state.key
+    )
+    return new_state, IterationInfo(row, model_info, plan, x0, new, traj, evaluations, out)
+
+
+def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
+    """DAgger in the model: the mixture of the plan's controllers (failed starts weighted 0)
+    as the expert, the learner started from ``previous`` (or afresh), roll-outs from the
+    planning starts (where the mixture's labels are good)."""
+    from jmbrl.agents.dagger import Learner, dagger, mixture_from_i2c, mixture_policy
+
+    env, distill = spec.env, spec.distill
+    mix = mixture_from_i2c(plan, bandwidth=distill.bandwidth)
+    mix = mix._replace(log_prior=jnp.where(jnp.asarray(ok), mix.log_prior, -jnp.inf))
+    learner = distill.learner
+    if previous is not None:
+        learner = Learner(lambda key: previous, learner.fit, learner.policy, learner.spec)
+    good = jnp.asarray(np.flatnonzero(ok))
+
+    def starts(key, num):
+        return x0[good[jax.random.randint(key, (num,), 0, good.shape[0])]]
+
+    def reward(x, u):
+        return env.reward(env.params, x, u)
+
+    def terminated(x):
+        return env.terminated(env.params, x)
+
+    return dagger(
+        mixture_policy(mix),
+        learner,
+        functools.partial(spec.dynamics, params),
+        reward,
+        starts,
+        distill.config,
+        key,
+        log=None,
+        terminated=terminated if hasattr(env, "terminated") else None,
+    )
+
+
+def _dagger_columns(out) -> dict:
+    last = out.history[out.best_round]
+    return {
+        "dagger_best_round": int(out.best_round),
+        "dagger_model_return": float(last.get("learner_return", last["executed_return"])),
+        "dagger_train_rmse": float(last.get("train_rmse", np.nan)),
+    }
