@@ -14,8 +14,13 @@ true environment. Writes
   PATH`` reads it;
 * ``metrics.json`` — ``env_cost`` (closed-loop cumulative cost in the true environment, one per
   initial state), ``policy_cost``/``posterior_cost`` (final, per state), ``iterations``,
-  ``converged``, ``upright``, ``max_abs_action``, ``compile_s``, ``run_s``,
-  ``per_iteration_s`` and the per-iteration histories.
+  ``converged`` (stopped by the threshold after the plan moved: a plan that did nothing is
+  not converged), the plan's effect beside it (``initial_policy_cost``, ``cost_change`` from
+  the initial controller's cost, ``plan_max_action``, ``plan_moved``, ``did_nothing``),
+  ``upright``, ``max_abs_action``, ``compile_s``, ``run_s``, ``per_iteration_s`` and the
+  per-iteration histories. A plan that did nothing (its cost moved by less than the threshold,
+  or 0.1 %, from the initial controller's: ``--alpha 1e-30``, ``--horizon 1``) gets a warning
+  naming the setting to change.
 
 With ``--dynamics sngp --model PATH`` (the ``model/`` of ``sngp-dynamics``) I2C plans on the
 learned model: on its predictive mean (default) or with its covariance propagated
@@ -273,6 +278,7 @@ def _solve(problem, i2c_config, x0, ctx, label: str):
     result = jax.block_until_ready(compiled(x0))
     run_s = time.perf_counter() - t0
     iterations = np.asarray(result.iterations)
+    effect = _effect(result, i2c_config.threshold)
     if not bool(np.all(np.asarray(result.ok))):
         bad = np.flatnonzero(~np.asarray(result.ok)).tolist()
         raise FloatingPointError(
@@ -281,9 +287,57 @@ def _solve(problem, i2c_config, x0, ctx, label: str):
     ctx.log(
         f"  {label}: compile {compile_s:.2f} s, run {run_s:.3f} s, iterations "
         f"{iterations.min()}-{iterations.max()} ({run_s / max(iterations.max(), 1) * 1e3:.1f} ms "
-        f"per iteration), converged {int(np.asarray(result.converged).sum())}/{iterations.size}"
+        f"per iteration), converged {int(np.asarray(result.converged).sum())}/{iterations.size}; "
+        f"the plan's effect: policy cost {effect.initial.mean():.2f} -> "
+        f"{(effect.initial + effect.change).mean():.2f} (mean change {effect.change.mean():+.2f} "
+        f"from the initial controller's), largest planned |u| {effect.max_action.max():.3g}"
     )
     return result, compile_s, run_s
+
+
+class _Effect(NamedTuple):
+    """What a plan did, per initial state (NumPy ``[N]``)."""
+
+    initial: np.ndarray  # the initial controller's policy cost
+    change: np.ndarray  # the final policy cost minus it
+    max_action: np.ndarray  # the largest |controller mean| along the final trajectory
+    did_nothing: np.ndarray  # bool: |change| below the threshold (or 0.1 % of the cost)
+
+
+def _effect(result, threshold: float) -> _Effect:
+    """The plan's effect from an I2C result: the cost change from the initial controller's
+    and the planned action magnitude; ``did_nothing`` where the cost moved by less than
+    ``max(threshold, 1e-3 |initial cost|)`` (the relative floor where the threshold is 0)."""
+    iterations = np.asarray(result.iterations)
+    cols = np.arange(iterations.size)
+    last = np.maximum(iterations - 1, 0)
+    change = np.asarray(result.cost_change, np.float64)
+    final = np.asarray(result.metrics.policy_cost)[last, cols].astype(np.float64)
+    initial = final - change
+    max_action = np.asarray(result.metrics.max_action)[last, cols]
+    floor = np.maximum(threshold, 1e-3 * np.abs(initial))
+    return _Effect(initial, change, max_action, np.abs(change) < floor)
+
+
+def _warn_if_idle(config: I2CPendulumConfig, plan, result, ctx: RunContext) -> None:
+    """One warning line when the plan did nothing for some states, naming what to change."""
+    effect = _effect(result, plan.i2c_config.threshold)
+    if not effect.did_nothing.any():
+        return
+    idle = np.flatnonzero(effect.did_nothing).tolist()
+    hints = []
+    if config.temperature == "constant" and config.alpha < 5.0:
+        hints.append(f"raise --alpha (now {config.alpha:g}; default 5)")
+    if plan.horizon < 20:
+        hints.append(f"lengthen --horizon (now {plan.horizon}; 0 plans the whole episode)")
+    if not hints:
+        hints.append(f"try another --temperature (now {config.temperature})")
+    ctx.log(
+        f"  warning: the plan did nothing for initial states {idle}: their policy cost moved by "
+        f"at most {np.abs(effect.change[idle]).max():.3g} from the initial controller's "
+        f"{effect.initial[idle].mean():.1f} and the largest planned |u| is "
+        f"{effect.max_action[idle].max():.3g} (not converged); {' or '.join(hints)}"
+    )
 
 
 class _Plan(NamedTuple):
@@ -381,6 +435,7 @@ def _metrics(config: I2CPendulumConfig, plan: _Plan, result, ev, compile_s, run_
     """The run's metrics from the solve and its closed-loop evaluation ``ev``, and the
     per-iteration histories: ``(metrics, history)``."""
     iterations = np.asarray(result.iterations)
+    effect = _effect(result, plan.i2c_config.threshold)
     env_cost, upright, actions = ev.costs, ev.success, ev.trajectory.actions
     hist = {k: np.asarray(v) for k, v in result.metrics._asdict().items()}
     last = np.maximum(iterations - 1, 0)
@@ -394,6 +449,11 @@ def _metrics(config: I2CPendulumConfig, plan: _Plan, result, ev, compile_s, run_
         "posterior_cost": hist["posterior_cost"][last, cols],
         "iterations": iterations,
         "converged": np.asarray(result.converged),
+        "plan_moved": np.asarray(result.moved),
+        "initial_policy_cost": effect.initial,
+        "cost_change": effect.change,
+        "plan_max_action": effect.max_action,
+        "did_nothing": int(effect.did_nothing.sum()),
         "replan_every": config.replan_every,
         "upright": upright,
         "n_upright": int(upright.sum()),
@@ -487,6 +547,7 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         f"{plan.where}"
     )
     result, compile_s, run_s = _solve(plan.problem, plan.i2c_config, plan.x0, ctx, plan.where)
+    _warn_if_idle(config, plan, result, ctx)
     ev, mpc = _closed_loop(plan, plan.problem, result, plan.where, config, ctx)
     check_finite("environment roll-outs", ev.trajectory.states)
     metrics, hist = _metrics(config, plan, result, ev, compile_s, run_s)

@@ -43,3 +43,23 @@ def test_i2c_pendulum_writes_plots_controllers_and_metrics(tmp_path):
 def test_i2c_pendulum_is_the_default_experiment():
     """Reference: the issue's requirement (``make run`` runs i2c-pendulum)."""
     assert DEFAULT_EXPERIMENT == "i2c-pendulum"
+
+
+@pytest.mark.compiled
+def test_a_plan_that_does_nothing_is_not_converged_and_is_warned_about(tmp_path, capsys):
+    """Reference: the initial controller (actions of 1e-3), whose policy cost the plan keeps
+    when the temperature is 1e-30: the states stop by the threshold without moving, so none
+    is converged, the metrics report a cost change of about 0 beside it, and the log warns
+    naming --alpha."""
+    out = tmp_path / "idle"
+    args = ["i2c-pendulum", "--initial_states", "2", "--alpha", "1e-30", "--out", str(out)]
+    assert main(args) == 0
+    log = capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["converged"] == [False, False] and metrics["plan_moved"] == [False, False]
+    assert metrics["did_nothing"] == 2 and max(metrics["iterations"]) < 100
+    np.testing.assert_allclose(metrics["cost_change"], 0.0, atol=0.01)
+    assert max(metrics["plan_max_action"]) < 2e-3
+    assert "converged 0/2" in log
+    assert "warning: the plan did nothing for initial states [0, 1]" in log
+    assert "raise --alpha (now 1e-30" in log

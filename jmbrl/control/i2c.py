@@ -39,7 +39,16 @@ evaluation pass and ``posterior_cost = sum_t c(mu^post_z,t)``.
 **Stopping**, per initial state: a state stops when the absolute change of both its policy and
 posterior cost stayed below ``threshold`` for the last ``window`` iterations (two-sided; the
 original's test was one-sided and joint over the batch). Stopped states keep their controller;
-the others go on until ``max_iterations``. The whole optimisation, all initial states, is one
+the others go on until ``max_iterations``.
+
+**Converged** means the plan moved and settled: a state converged when it stopped by the
+threshold *and* its policy cost had moved from the initial controller's by at least
+``threshold`` (``moved``; a warm start counts as moved, it comes from a plan). A plan that does
+nothing (a temperature too small for the nudge to move the belief, a horizon too short for the
+actions to change the cost) stops without moving, and is not converged. ``cost_change``, the
+final policy cost minus the initial controller's, is the plan's effect beside it.
+
+The whole optimisation, all initial states, is one
 ``lax.while_loop`` (one compiled program under ``jax.jit``) over a typed :class:`I2CState`,
 whose ``init``/``update``/``result`` (:func:`make_i2c_solver`) also step it by hand;
 per-iteration metrics come back as ``[max_iterations, N]`` arrays, NaN after a state's last
@@ -223,10 +232,15 @@ class I2CResult(NamedTuple):
         policy: the closed-loop evaluation pass's state-action Gaussians (same shapes).
         metrics: :class:`I2CMetrics`.
         iterations: ``[N]`` iterations used per state.
-        converged: ``[N]`` bool, stopped by the threshold (not the iteration limit).
+        converged: ``[N]`` bool, stopped by the threshold (not the iteration limit) after the
+            plan moved (``moved``): the posterior moved and settled.
         alpha: ``[N]`` the last temperature.
         ok: ``[N]`` bool, False if a covariance was not positive definite (flagged under jit)
             or a nudge's weights all underflowed.
+        cost_change: ``[N]`` the final policy cost minus the initial controller's (the plan's
+            effect; about 0 for a plan that did nothing).
+        moved: ``[N]`` bool, the policy cost moved from the initial controller's by at least
+            ``threshold`` (and by more than 0) in some iteration; True for a warm start.
     """
 
     controller: TVLGC
@@ -238,6 +252,8 @@ class I2CResult(NamedTuple):
     converged: jax.Array
     alpha: jax.Array
     ok: jax.Array
+    cost_change: jax.Array
+    moved: jax.Array
 
 
 def initial_controller(
@@ -512,7 +528,7 @@ class I2CState(NamedTuple):
     Attributes:
         iteration: ``[]`` int, iterations run so far (by any state).
         active: ``[N]`` bool, the state still iterates (not stopped).
-        converged: ``[N]`` bool, stopped by the threshold.
+        converged: ``[N]`` bool, stopped by the threshold after moving (see ``moved``).
         iterations: ``[N]`` int, iterations each state ran.
         alpha: ``[N]`` the temperature of the next iteration.
         s0: the initial-state Gaussians (``mean [n, N]``, ``cov [n, n, N]``).
@@ -529,6 +545,10 @@ class I2CState(NamedTuple):
         ok: ``[N]`` bool, every factorisation and nudge so far succeeded.
         metrics: :class:`I2CMetrics` ``[max_iterations, N]``, NaN where not run (iterations
             past ``max_iterations``, possible when stepping by hand, are not recorded).
+        initial_cost: ``[N]`` the initial controller's policy cost (of means).
+        moved: ``[N]`` bool, ``policy_cost`` moved from ``initial_cost`` by at least
+            ``threshold`` (and by more than 0) in some iteration; True from the start for a
+            warm start.
     """
 
     iteration: jax.Array
@@ -547,6 +567,8 @@ class I2CState(NamedTuple):
     below: jax.Array
     ok: jax.Array
     metrics: I2CMetrics
+    initial_cost: jax.Array
+    moved: jax.Array
 
 
 class I2CSolver(NamedTuple):
@@ -703,6 +725,7 @@ def _init(
 ) -> I2CState:  # fmt: skip
     """:attr:`I2CSolver.init`: the checked inputs and the initial controller's evaluation."""
     n = problem.state_dim
+    warm = controller is not None
     s0, controller = _batch_last_inputs(problem, config, x0_mean, x0_cov, controller)
     N, dtype = s0.mean.shape[-1], s0.mean.dtype
     # Temperature from the initial controller's own trajectory (no wasted iteration 0).
@@ -728,6 +751,8 @@ def _init(
         below=jnp.zeros((N,), jnp.int32),
         ok=ok0,
         metrics=I2CMetrics(nan, nan, nan, nan, nan, nan),
+        initial_cost=pc0,
+        moved=jnp.full((N,), warm),
     )
 
 
@@ -770,6 +795,8 @@ def _advance(config: I2CConfig, state: I2CState, new: _Iterate) -> I2CState:
     )
     below = jnp.where(small, state.below + 1, 0)
     stop = below >= config.window
+    change = jnp.abs(new.policy_cost - state.initial_cost)
+    moved = state.moved | ((change >= config.threshold) & (change > 0))
     metrics = jax.tree.map(
         lambda h, r: h.at[state.iteration].set(jnp.where(active, r.astype(dtype), jnp.nan)),
         state.metrics,
@@ -779,7 +806,7 @@ def _advance(config: I2CConfig, state: I2CState, new: _Iterate) -> I2CState:
     return I2CState(
         iteration=state.iteration + 1,
         active=active & ~stop,
-        converged=state.converged | (active & stop),
+        converged=state.converged | (active & stop & moved),
         iterations=state.iterations + active.astype(jnp.int32),
         alpha=keep(new.alpha, state.alpha),
         s0=state.s0,
@@ -793,6 +820,8 @@ def _advance(config: I2CConfig, state: I2CState, new: _Iterate) -> I2CState:
         below=keep(below, state.below),
         ok=keep(new.ok & state.ok, state.ok),
         metrics=metrics,
+        initial_cost=state.initial_cost,
+        moved=keep(moved, state.moved),
     )
 
 
@@ -819,6 +848,8 @@ def _result(state: I2CState) -> I2CResult:
         converged=state.converged,
         alpha=state.alpha,
         ok=state.ok,
+        cost_change=state.policy_cost - state.initial_cost,
+        moved=state.moved,
     )
 
 

@@ -409,3 +409,33 @@ def test_stepping_by_hand_is_solve():
     np.testing.assert_array_equal(
         np.asarray(extra.metrics.policy_cost), np.asarray(want.metrics.policy_cost)
     )
+
+
+@pytest.mark.slow  # eager I2C iterations take seconds
+def test_converged_means_the_plan_moved_and_settled():
+    """Reference: the initial controller's own policy cost (``init``'s evaluation pass) and
+    the stopping rule. A temperature of 1e-30 leaves the nudge without effect: the costs do
+    not move, so the state stops by the threshold, but it is not converged (``moved`` False,
+    ``cost_change`` 0); at 0.7 the same problem's plan moves and converges, and
+    ``cost_change`` is its final policy cost minus the initial one. A warm start counts as
+    moved."""
+    problem = linear_problem()
+    x0 = jnp.array([[1.0, -0.5]])
+    base = I2CConfig(horizon=6, cost_rule=None, threshold=1e-2, max_iterations=12)
+    idle = dataclasses.replace(base, temperature=temperature.Constant(1e-30))
+    result = make_i2c(problem, idle)(x0)
+    assert int(result.iterations[0]) == idle.window < idle.max_iterations  # stopped
+    assert not bool(result.converged[0]) and not bool(result.moved[0])
+    assert abs(float(result.cost_change[0])) < 1e-6
+
+    moving = dataclasses.replace(base, temperature=temperature.Constant(0.7))
+    solver = make_i2c_solver(problem, moving)
+    initial = float(solver.init(x0).policy_cost[0])
+    result = solver.solve(x0)
+    used = int(result.iterations[0])
+    assert used < moving.max_iterations and bool(result.converged[0]) and bool(result.moved[0])
+    final = float(result.metrics.policy_cost[used - 1, 0])
+    np.testing.assert_allclose(float(result.cost_change[0]), final - initial, rtol=1e-6)
+    assert abs(final - initial) >= moving.threshold
+    warm = solver.init(x0, None, jax.tree.map(lambda a: a[0], result.controller))
+    assert bool(warm.moved[0])
