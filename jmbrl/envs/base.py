@@ -21,17 +21,136 @@ layout XLA vectorises best on CPU.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jmbrl.utils.quiet import import_mjx
 
 import_mjx()  # before brax: mujoco.mjx prints a warp notice (jmbrl.utils.quiet)
 from brax.envs.base import Env, State  # noqa: E402
 
-__all__ = ["BatchLastEnv", "Env", "FunctionalEnv", "State", "check_action_shape"]
+__all__ = [
+    "BatchLastEnv",
+    "Env",
+    "FunctionalEnv",
+    "State",
+    "check_action_shape",
+    "check_params",
+    "concrete_array",
+    "check_state_shape",
+]
+
+
+def check_state_shape(x: Any, size: int, who: str, name: str = "x", batch: bool = True) -> None:
+    """Raise ``ValueError`` unless ``x`` has shape ``[size]`` (with ``batch``: also
+    ``[size, ...]``, trailing batch axes as :class:`BatchLastEnv` uses).
+
+    The pure functions index states along their first axis, and JAX clamps an index past
+    the end (``x = [1.0]`` would read the velocity ``x[1]`` as 1.0), so a state of the wrong
+    length must not reach them. Shapes are static: the check also holds under
+    ``jit``/``vmap``, and costs nothing in the compiled program (Python, at trace time).
+
+    Args:
+        x: the state (or action, observation): an array, a tracer or a nested list.
+        size: the length of its first axis.
+        who: the public function, e.g. ``"pendulum.dynamics"``.
+        name: the argument's name in ``who``'s signature.
+        batch: allow trailing batch axes.
+    """
+    shape = tuple(np.shape(x))
+    if shape[:1] == (size,) and (batch or len(shape) == 1):
+        return
+    wanted = f"[{size}]" + (f" (or [{size}, ...], batch axes last)" if batch else "")
+    raise ValueError(
+        f"{who}: {name} must have shape {wanted}, got {shape}"
+        + ("; batch with jax.vmap or batch axes last" if shape[-1:] == (size,) else "")
+    )
+
+
+#: what each rule of :func:`check_params` accepts (elementwise), and how its message says it
+_PARAM_RULES = {
+    "> 0": (lambda a: np.isfinite(a) & (a > 0), "a finite number > 0"),
+    ">= 0": (lambda a: np.isfinite(a) & (a >= 0), "a finite number >= 0"),
+    "finite": (np.isfinite, "finite"),
+    "> 0 or inf": (lambda a: a > 0, "> 0 (inf: no limit)"),  # NaN > 0 is False
+}
+
+
+def _concrete_number(value: Any) -> np.ndarray | None:
+    """``value`` as a float NumPy array when it is a concrete Python or NumPy number (or a
+    NumPy array of them), else ``None``: a tracer, a JAX array (a batch of params being
+    ``vmap``-ed, a gradient, a device value), or what JAX's tree utilities put in leaves
+    (``None``, sharding specs, sentinels) is not checked."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return np.asarray(value, dtype=float)
+    if isinstance(value, np.ndarray) and value.dtype.kind in "iuf":
+        return value.astype(float)
+    return None
+
+
+def concrete_array(value: Any) -> np.ndarray | None:
+    """A number or a (nested) tuple of numbers as a float NumPy array, or ``None`` when any
+    of its leaves is not concrete (see :func:`check_params`) or the tuples are ragged."""
+    leaves = [_concrete_number(leaf) for leaf in jax.tree.leaves(value)]
+    if not leaves or any(leaf is None for leaf in leaves) or _tuple_shape(value) is None:
+        return None
+    try:
+        return np.asarray(jax.tree.map(_concrete_number, value), dtype=float)
+    except ValueError:  # leaves of different batch shapes
+        return None
+
+
+def check_params(
+    params: Any, rules: Mapping[str, tuple[str, tuple[int, ...]]], who: str
+) -> list[str]:
+    """The problems of the physical constants of an env's params, one string per bad field
+    (the caller raises them together as one ``ValueError``).
+
+    Params are pytrees, so JAX rebuilds them (calling ``__post_init__``) with tracers,
+    batches or placeholders as fields; only concrete Python and NumPy numbers are checked
+    (elementwise for NumPy arrays), everything else is taken as it is.
+
+    Args:
+        params: the params dataclass.
+        rules: ``{field: (rule, shape)}``; ``rule`` one of ``"> 0"``, ``">= 0"``,
+            ``"finite"``, ``"> 0 or inf"``; ``shape`` the field's shape as a tuple (``()``
+            for a number, ``(3,)`` for a tuple of three), checked on tuples and lists.
+        who: the class's name, for the messages.
+    """
+    problems = []
+    for name, (rule, shape) in rules.items():
+        value = getattr(params, name)
+        ok, wanted = _PARAM_RULES[rule]
+        if shape and isinstance(value, (tuple, list)):
+            if _tuple_shape(value) != shape:
+                n = math.prod(shape)
+                problems.append(f"{name}={value!r} must have shape {list(shape)} ({n} numbers)")
+                continue
+        leaves = [_concrete_number(leaf) for leaf in jax.tree.leaves(value)]
+        if not leaves or any(leaf is None for leaf in leaves):
+            continue
+        if not all(np.all(ok(leaf)) for leaf in leaves):
+            problems.append(f"{name}={value!r} must be {wanted}")
+    return problems
+
+
+def _tuple_shape(value: Any) -> tuple[int, ...] | None:
+    """The nesting shape of tuples and lists (``((1, 2), (3, 4))``: ``(2, 2)``; a number or
+    an array: ``()``; ragged: ``None``), without converting the leaves (they may be
+    tracers)."""
+    if not isinstance(value, (tuple, list)):
+        return ()
+    inner = {_tuple_shape(v) for v in value}
+    if len(inner) > 1 or None in inner:
+        return None
+    return (len(value),) + (inner.pop() if inner else ())
 
 
 def check_action_shape(action: Any, action_size: int) -> jax.Array:
@@ -133,7 +252,11 @@ class FunctionalEnv(Env):
 
     # -- brax Env interface ---------------------------------------------------------------
     def reset(self, rng: jax.Array) -> State:
+        """The start state from one PRNG key (``vmap`` for a batch): ``pipeline_state [n]``
+        drawn by :meth:`sample_initial_state`, its observation, zero reward and done."""
         x = self.sample_initial_state(self.params, rng)
+        who = f"{type(self).__name__}.reset"
+        check_state_shape(x, self.state_size, who, "the initial state", batch=False)
         obs = self.observe(self.params, x)
         # Zeros derived from x (not constants), so that inside shard_map they vary over the
         # mesh like the state does and a roll-out's scan carry keeps one type.
@@ -148,7 +271,26 @@ class FunctionalEnv(Env):
         )
 
     def step(self, state: State, action: jax.Array) -> State:
+        """One step of one env: ``state.pipeline_state [n]``, ``state.obs [o]``,
+        ``action [m]`` (each shape checked, statically: also under ``jit``)."""
+        self.check_state(state)
         return self.step_unchecked(state, check_action_shape(action, self.action_size))
+
+    def check_state(
+        self, state: State, batch: tuple[int, ...] = (), who: str | None = None
+    ) -> None:
+        """Raise ``ValueError`` (naming ``who``, default ``<Env>.step``) unless
+        ``state.pipeline_state`` is ``[n, *batch]`` and ``state.obs`` is ``[o, *batch]``
+        (static shapes: free under ``jit``)."""
+        who = f"{type(self).__name__}.step" if who is None else who
+        for name, value, size in (
+            ("state.pipeline_state", state.pipeline_state, self.state_size),
+            ("state.obs", state.obs, self.observation_size),
+        ):
+            if tuple(np.shape(value)) != (size, *batch):
+                raise ValueError(
+                    f"{who}: {name} must have shape {[size, *batch]}, got {tuple(np.shape(value))}"
+                )
 
     def step_unchecked(self, state: State, action: jax.Array) -> State:
         """:meth:`step` without the action-shape check; also takes a trailing batch axis
@@ -222,6 +364,7 @@ class BatchLastEnv(Env):
                 f"action must have shape {want} (action size, batch) for BatchLastEnv, got "
                 f"{tuple(action.shape)}"
             )
+        self.env.check_state(state, (self.batch_size,), who="BatchLastEnv.step")
         return self.env.step_unchecked(state, action)
 
     @property

@@ -27,9 +27,16 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from jmbrl.envs.base import FunctionalEnv, check_action_shape
+from jmbrl.envs.base import (
+    FunctionalEnv,
+    check_action_shape,
+    check_params,
+    check_state_shape,
+    concrete_array,
+)
 from jmbrl.utils.fastmath import sincos
 
 __all__ = [
@@ -58,6 +65,13 @@ class PendulumParams:
         init_low, init_high: uniform initial state bounds (``variant == "gym"``).
         variant: ``"thesis"`` or ``"gym"``; selects the cost and the initial distribution.
         horizon: episode length in steps.
+
+    Construction checks the constants (one ``ValueError`` naming every bad one): ``m``,
+    ``l``, ``dt``, ``max_torque`` finite and > 0, ``max_speed`` > 0 (``inf``: no clip),
+    ``g``, ``damping``, the cost weights and the diagonal of ``init_cov`` finite and >= 0,
+    the initial-state tuples finite with ``init_low <= init_high``, ``horizon >= 1``. Only
+    concrete Python and NumPy numbers are checked: JAX rebuilds params with tracers or
+    batches as fields (``vmap``, ``jit``), which pass as they are.
     """
 
     g: float = 9.80665
@@ -74,6 +88,45 @@ class PendulumParams:
     init_high: tuple[float, float] = (math.pi, 1.0)
     variant: str = struct.field(pytree_node=False, default="thesis")
     horizon: int = struct.field(pytree_node=False, default=200)
+
+    def __post_init__(self):
+        problems = check_params(self, _PARAM_RULES, "PendulumParams")
+        low, high = concrete_array(self.init_low), concrete_array(self.init_high)
+        if low is not None and high is not None and low.shape == high.shape:
+            if not np.all(low <= high):
+                problems.append(f"init_low={self.init_low} must be <= init_high={self.init_high}")
+        cov = concrete_array(self.init_cov)
+        if (
+            cov is not None
+            and cov.shape[:2] == (2, 2)
+            and not np.all(np.diagonal(cov, 0, 0, 1) >= 0)
+        ):
+            problems.append(f"init_cov={self.init_cov} must have a diagonal >= 0 (variances)")
+        if self.variant not in ("thesis", "gym"):
+            problems.append(f"unknown pendulum variant {self.variant!r}; use 'thesis' or 'gym'")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
+            problems.append(f"horizon={self.horizon!r} must be an integer >= 1")
+        elif self.horizon < 1:
+            problems.append(f"horizon={self.horizon} must be an integer >= 1")
+        if problems:
+            raise ValueError("PendulumParams: " + "; ".join(problems))
+
+
+#: field -> (rule, shape) of PendulumParams' check (jmbrl.envs.base.check_params)
+_PARAM_RULES = {
+    "g": (">= 0", ()),
+    "m": ("> 0", ()),
+    "l": ("> 0", ()),
+    "damping": (">= 0", ()),
+    "dt": ("> 0", ()),
+    "max_torque": ("> 0", ()),
+    "max_speed": ("> 0 or inf", ()),
+    "cost_weights": (">= 0", (3,)),
+    "init_mean": ("finite", (2,)),
+    "init_cov": ("finite", (2, 2)),
+    "init_low": ("finite", (2,)),
+    "init_high": ("finite", (2,)),
+}
 
 
 def thesis_params(**overrides) -> PendulumParams:
@@ -99,6 +152,12 @@ def _check_variant(params: PendulumParams) -> None:
         raise ValueError(f"unknown pendulum variant {params.variant!r}; use 'thesis' or 'gym'")
 
 
+def _check_xu(who: str, x, u) -> None:
+    """``x [2, ...]`` and ``u [1, ...]`` or a ``ValueError`` naming ``who`` (static)."""
+    check_state_shape(x, 2, who, "x")
+    check_state_shape(u, 1, who, "u")
+
+
 def _step_from_sin(params: PendulumParams, x: jax.Array, sin_theta, u: jax.Array) -> jax.Array:
     """Semi-implicit Euler step given ``sin(theta)`` of ``x`` (so callers can reuse it)."""
     theta, theta_dot = x[0], x[1]
@@ -116,7 +175,10 @@ def _step_from_sin(params: PendulumParams, x: jax.Array, sin_theta, u: jax.Array
 
 
 def dynamics(params: PendulumParams, x: jax.Array, u: jax.Array) -> jax.Array:
-    """One control step. ``x [2], u [1] -> x_next [2]``; u is clipped inside."""
+    """One control step. ``x [2], u [1] -> x_next [2]``; u is clipped inside (also with
+    trailing batch axes, ``x [2, B]``; a state or action of another length raises
+    ``ValueError``)."""
+    _check_xu("pendulum.dynamics", x, u)
     return _step_from_sin(params, x, jnp.sin(x[0]), u)
 
 
@@ -133,6 +195,7 @@ def cost(params: PendulumParams, x: jax.Array, u: jax.Array) -> jax.Array:
     4 hanging at rest). gym: ``w0 wrap(theta)^2 + w1 theta_dot^2 + w2 clip(u)^2``.
     """
     _check_variant(params)
+    _check_xu("pendulum.cost", x, u)
     if params.variant == "thesis":
         return _thesis_cost(params, jnp.cos(x[0]), x[1], u)
     w_angle, w_speed, w_action = params.cost_weights
@@ -156,6 +219,7 @@ def observe(params: PendulumParams, x: jax.Array) -> jax.Array:
     (BENCHMARKS.md).
     """
     del params
+    check_state_shape(x, 2, "pendulum.observe")
     sin_theta, cos_theta = sincos(x[0])
     return jnp.stack([cos_theta, sin_theta, x[1]])
 
@@ -188,6 +252,7 @@ def swing_up_policy(
     upright ``u = sat(-kp theta - kd theta_dot)``. A data-collection and demo controller
     (``obs [3] -> u [1]``), not an optimal one.
     """
+    check_state_shape(obs, 3, "pendulum.swing_up_policy", "obs")
     cos_t, sin_t, theta_dot = obs[0], obs[1], obs[2]
     k = 1.5 * params.g / params.l
     energy = 0.5 * theta_dot**2 + k * (cos_t - 1.0)
@@ -218,6 +283,7 @@ class PendulumEnv(FunctionalEnv):
         roll-outs faster on CPU (BENCHMARKS.md). The result is the same as the
         generic step of the pure functions (tested); the gym variant uses the generic step.
         """
+        self.check_state(state)
         return self.step_unchecked(state, check_action_shape(action, self.action_size))
 
     def step_unchecked(self, state, action):

@@ -38,9 +38,10 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from jmbrl.envs.base import FunctionalEnv
+from jmbrl.envs.base import FunctionalEnv, check_params, check_state_shape, concrete_array
 
 __all__ = [
     "QubeEnv",
@@ -91,6 +92,13 @@ class QubeParams:
         fs, fs_ctrl: simulation and control rates (Hz); ``fs`` must be a multiple of ``fs_ctrl``.
         reward_kind: ``"original"`` (``exp(-cost) dt_ctrl``) or ``"modified"`` (thesis).
         horizon: episode length in control steps.
+
+    Construction checks the constants (one ``ValueError`` naming every bad one): ``Rm``,
+    ``Mr``, ``Lr``, ``Mp``, ``Lp``, ``act_max`` and the state box finite and > 0; ``g``,
+    ``km`` (0: the motor disconnected), ``Dr``, ``Dp``, ``th_lim_min``, ``init_std`` and the
+    reward weights finite and >= 0; ``th_lim_min < th_lim_max``; ``horizon >= 1``. Only
+    concrete Python and NumPy numbers are checked: JAX rebuilds params with tracers or
+    batches as fields (``vmap``, ``jit``), which pass as they are.
     """
 
     g: float = 9.81
@@ -124,6 +132,19 @@ class QubeParams:
             raise ValueError(
                 f"unknown reward_kind {self.reward_kind!r}; use 'original' or 'modified'"
             )
+        problems = check_params(self, _PARAM_RULES, "QubeParams")
+        low, high = concrete_array(self.th_lim_min), concrete_array(self.th_lim_max)
+        if low is not None and high is not None and not np.all(low < high):
+            problems.append(
+                f"th_lim_min={self.th_lim_min!r} must be below th_lim_max={self.th_lim_max!r} "
+                "(the limiter's gain is act_max / (th_lim_max - th_lim_min))"
+            )
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
+            problems.append(f"horizon={self.horizon!r} must be an integer >= 1")
+        elif self.horizon < 1:
+            problems.append(f"horizon={self.horizon} must be an integer >= 1")
+        if problems:
+            raise ValueError("QubeParams: " + "; ".join(problems))
 
     @property
     def n_sim_per_ctrl(self) -> int:
@@ -158,6 +179,34 @@ class QubeParams:
         return c0, c1, c2, c3, c4
 
 
+#: field -> (rule, shape) of QubeParams' check (jmbrl.envs.base.check_params)
+_PARAM_RULES = {
+    "g": (">= 0", ()),
+    "Rm": ("> 0", ()),
+    "km": (">= 0", ()),  # 0: the motor disconnected (the energy tests)
+    "Mr": ("> 0", ()),
+    "Lr": ("> 0", ()),
+    "Dr": (">= 0", ()),
+    "Mp": ("> 0", ()),
+    "Lp": ("> 0", ()),
+    "Dp": (">= 0", ()),
+    "act_max": ("> 0", ()),
+    "th_lim_min": (">= 0", ()),
+    "th_lim_max": ("> 0", ()),
+    "state_max": ("> 0", (4,)),
+    "init_std": (">= 0", ()),
+    "cost_weights": (">= 0", (5,)),
+    "modified_weights": (">= 0", (3,)),
+}
+
+
+def _check_x(who: str, x, u=None) -> None:
+    """``x [4, ...]`` (and ``u [1, ...]``) or a ``ValueError`` naming ``who`` (static)."""
+    check_state_shape(x, 4, who, "x")
+    if u is not None:
+        check_state_shape(u, 1, who, "u")
+
+
 def params_for(
     env_id: str = "Qube-500-v0", reward_kind: str = "original", **overrides
 ) -> QubeParams:
@@ -170,6 +219,7 @@ def params_for(
 
 def accelerations(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """``(theta_ddot, alpha_ddot) [2]`` for state ``x [4]`` and (limited) voltage ``u [1]``."""
+    _check_x("qube.accelerations", x, u)
     _, alpha, theta_dot, alpha_dot = x[0], x[1], x[2], x[3]
     c0, c1, c2, c3, c4 = params.coefficients()
     sin_a, cos_a = jnp.sin(alpha), jnp.cos(alpha)
@@ -190,11 +240,13 @@ def accelerations(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
 def ode(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """Continuous-time vector field ``x_dot = f(x, u)``, ``[4]`` (no limiter)."""
+    _check_x("qube.ode", x, u)
     return jnp.concatenate([x[2:4], accelerations(params, x, u)])
 
 
 def sim_step(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """One semi-implicit Euler substep of length ``1 / fs`` with voltage ``u [1]`` (no limiter)."""
+    _check_x("qube.sim_step", x, u)
     dt = params.dt_sim
     velocities = x[2:4] + dt * accelerations(params, x, u)
     positions = x[0:2] + dt * velocities
@@ -208,6 +260,7 @@ def limiter(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     ``-k (|theta| - th_lim_min)`` (saturating at ``th_lim_max``) *replaces* the action; the
     result is clipped to ``+-act_max``.
     """
+    _check_x("qube.limiter", x, u)
     theta, theta_dot = x[0], x[2]
     k = params.act_max / (params.th_lim_max - params.th_lim_min)
     relu = jax.nn.relu
@@ -224,7 +277,10 @@ def limiter(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
 def dynamics_and_command(
     params: QubeParams, x: jax.Array, u: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """One control step with the limiter: ``(x_next [4], last applied command [1])``."""
+    """One control step with the limiter: ``(x_next [4], last applied command [1])``; also
+    with trailing batch axes (``x [4, B]``); a state or action of another length raises
+    ``ValueError``."""
+    _check_x("qube.dynamics", x, u)
     command = u
     # fs / fs_ctrl is a static 1 or 2: unrolling it is cheaper than a scan and stays exact.
     for _ in range(params.n_sim_per_ctrl):
@@ -252,6 +308,7 @@ def cost(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
     ``al_mod^2 + 5e-3 alpha_dot^2 + 1e-1 theta^2 + 2e-2 theta_dot^2 + 3e-3 u^2``.
     """
+    _check_x("qube.cost", x, u)
     w = params.cost_weights
     theta, alpha, theta_dot, alpha_dot = x[0], x[1], x[2], x[3]
     return (
@@ -270,6 +327,7 @@ def original_reward(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array
 
 def modified_reward(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """The thesis's reward (Listing C.2), in ``[0, 1]``, with no dt factor."""
+    _check_x("qube.modified_reward", x, u)
     w_rot, w_dist, w_act = params.modified_weights
     r_rot = (1.0 - jnp.abs(_al_mod(x[1])) / jnp.pi) ** 2
     r_dist = (1.0 - jnp.abs(x[0]) / params.state_max[0]) ** 2
@@ -286,6 +344,7 @@ def reward(params: QubeParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
 def terminated(params: QubeParams, x: jax.Array) -> jax.Array:
     """``True`` when ``x [4, ...]`` is outside the (inclusive) state box (over axis 0)."""
+    _check_x("qube.terminated", x)
     box = jnp.asarray(params.state_max, dtype=x.dtype).reshape((4,) + (1,) * (x.ndim - 1))
     return jnp.any(jnp.abs(x) > box, axis=0)
 
@@ -293,6 +352,7 @@ def terminated(params: QubeParams, x: jax.Array) -> jax.Array:
 def observe(params: QubeParams, x: jax.Array) -> jax.Array:
     """``x [4] -> (cos theta, sin theta, cos alpha, sin alpha, theta_dot, alpha_dot) [6]``."""
     del params
+    _check_x("qube.observe", x)
     return jnp.stack([jnp.cos(x[0]), jnp.sin(x[0]), jnp.cos(x[1]), jnp.sin(x[1]), x[2], x[3]])
 
 
@@ -307,6 +367,7 @@ def sample_initial_state(params: QubeParams, key: jax.Array) -> jax.Array:
 
 def energy(params: QubeParams, x: jax.Array) -> jax.Array:
     """Total mechanical energy ``T + V`` of the model (J), ``[]``; V = 0 hanging at rest."""
+    _check_x("qube.energy", x)
     c0, c1, c2, c3, c4 = params.coefficients()
     alpha, theta_dot, alpha_dot = x[1], x[2], x[3]
     kinetic = (
@@ -333,6 +394,7 @@ def swing_up_policy(
     ``ref_energy`` with pivot acceleration ``sat(mu (Er - E) sign(alpha_dot cos alpha))``; inside
     it applies ``u = -K (theta, al_mod, theta_dot, alpha_dot)``.
     """
+    check_state_shape(obs, 6, "qube.swing_up_policy", "obs")
     theta = jnp.arctan2(obs[1], obs[0])
     cos_al, sin_al = obs[2], obs[3]
     alpha = jnp.arctan2(sin_al, cos_al)
