@@ -51,6 +51,9 @@ class Trajectory(NamedTuple):
         actions: ``[T, m]`` the actions the policy chose (before any clipping/limiter).
         rewards: ``[T]`` rewards of the steps (``-cost`` for :func:`rollout_dynamics`).
         dones: ``[T]`` the environment's ``done`` flag of each step (always 0 for dynamics).
+
+    A batch (``vmap`` over episodes, batch first) has ``[E, ...]`` fields; :attr:`finite`
+    flags the episodes whose numbers are not all finite.
     """
 
     states: jax.Array
@@ -58,6 +61,18 @@ class Trajectory(NamedTuple):
     actions: jax.Array
     rewards: jax.Array
     dones: jax.Array
+
+    @property
+    def finite(self) -> jax.Array:
+        """``bool [...]`` per episode (``[]`` for one, ``[E]`` for a batch first): every
+        state, action and reward of the roll-out is finite. ``False`` flags a start state
+        with NaN or inf (under ``jit``, where it cannot be refused) or a policy or model that
+        returned one on the way: its returns and success mean nothing. For the time-major
+        layouts (``out_axes=1``, :class:`~jmbrl.envs.BatchLastEnv`) reduce the fields
+        yourself."""
+        ok = jnp.all(jnp.isfinite(self.states), axis=(-2, -1))
+        ok = ok & jnp.all(jnp.isfinite(self.actions), axis=(-2, -1))
+        return ok & jnp.all(jnp.isfinite(self.rewards), axis=-1)
 
 
 def zero_policy(action_size: int = 1) -> Policy:
@@ -101,6 +116,10 @@ def rollout(
         :class:`Trajectory` with ``states [T+1, n]``, ``observations [T+1, o]``,
         ``actions [T, m]``, ``rewards [T]``, ``dones [T]``. Steps after ``done`` are still
         simulated; mask with ``dones`` (cumulative max) where episodes should end.
+        ``Trajectory.finite`` is ``False`` where the policy returned NaN or inf.
+
+    Raises:
+        ValueError: a concrete start ``state`` with NaN or inf, or of the wrong shape.
     """
     horizon = _check_horizon(horizon)
     key_reset, key_policy = jax.random.split(key)
@@ -195,7 +214,11 @@ def rollout_model(
 
     Returns:
         :class:`Trajectory` with ``states [T+1, n]`` and ``dones [T]``; mask with
-        :func:`episode_returns`.
+        :func:`episode_returns`. ``Trajectory.finite`` is ``False`` where the policy or the
+        model returned NaN or inf (or a traced ``x0`` held one).
+
+    Raises:
+        ValueError: a concrete ``x0`` with NaN or inf, or of rank other than 1 or 2.
     """
     horizon = _check_horizon(horizon)
     x0 = check_array(jnp.asarray(x0), "x0", who="rollout_model", rank={1, 2})

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 from jmbrl.envs.rollout import Trajectory, rollout_model
 from jmbrl.loop.policies import PerState, dithered
 from jmbrl.loop.steps import env_step
+from jmbrl.utils.checks import check_array
 
 __all__ = ["Collected", "Transitions", "collect", "noise_sequence"]
 
@@ -52,6 +53,13 @@ class Collected(NamedTuple):
 
     transitions: Transitions
     trajectory: Trajectory
+
+    @property
+    def finite(self) -> jax.Array:
+        """``bool [E]``: the episode's states, actions and rewards are all finite
+        (:attr:`Trajectory.finite <jmbrl.envs.rollout.Trajectory.finite>`); ``False``: the
+        policy or the model returned NaN or inf, and its transitions are not data."""
+        return self.trajectory.finite
 
 
 def _check_noise(std, correlation) -> None:
@@ -114,7 +122,11 @@ def collect(
 
     Returns:
         :class:`Collected` ``(Transitions [E * T], Trajectory [E, ...])``; the trajectory's
-        ``observations`` are ``env.observe`` of its states.
+        ``observations`` are ``env.observe`` of its states; ``Collected.finite [E]`` is
+        ``False`` for an episode where the policy (or model) returned NaN or inf.
+
+    Raises:
+        ValueError: ``x0`` of the wrong shape or, when concrete, with NaN or inf.
 
     Each call compiles its roll-out afresh (the policy is a new closure each time; about a
     second for the pendulum): collect many episodes per call rather than few per call.
@@ -141,6 +153,7 @@ def collect(
             raise ValueError(
                 f"x0 must have shape ({episodes}, {env.state_size}), got {tuple(x0.shape)}"
             )
+        check_array(x0, "x0", who="collect", floating=False)  # NaN or inf, when concrete
     if rows is not None and policy.size != episodes:
         raise ValueError(f"the PerState policy has {policy.size} rows for {episodes} episodes")
     _check_noise(dither_std, dither_correlation)

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 from jmbrl.envs.rollout import Trajectory, episode_returns
 from jmbrl.loop.collect import collect
+from jmbrl.utils.checks import check_array
 
 __all__ = ["Evaluation", "EvaluationKeys", "evaluate", "evaluation_keys", "initial_states"]
 
@@ -24,22 +25,34 @@ class Evaluation(NamedTuple):
     trajectory: Trajectory
 
     @property
+    def finite(self) -> jax.Array:
+        """``bool [E]``: the episode's return and roll-out (states, actions, rewards) are
+        finite; ``False`` flags an episode whose policy (or model) returned NaN or inf, so
+        its return and success mean nothing."""
+        ok = jnp.isfinite(jnp.asarray(self.returns))
+        return ok if self.trajectory is None else ok & self.trajectory.finite
+
+    @property
     def costs(self) -> jax.Array:
         """``-returns`` (the pendulum's cumulative cost)."""
         return -self.returns
 
     def summary(self) -> dict:
         """``returns`` and ``upright`` (= success) per episode, ``mean_return``,
-        ``std_return`` and ``n_upright`` (numpy / Python numbers, for a metrics file)."""
+        ``std_return`` and ``n_upright``, and ``finite`` per episode with ``n_nonfinite``
+        (:attr:`finite`) (numpy / Python numbers, for a metrics file)."""
         import numpy as np
 
         returns, ups = np.asarray(self.returns), np.asarray(self.success)
+        finite = np.asarray(self.finite)
         return {
             "returns": returns,
             "mean_return": float(returns.mean()),
             "std_return": float(returns.std()),
             "upright": ups,
             "n_upright": int(ups.sum()),
+            "finite": finite,
+            "n_nonfinite": int((~finite).sum()),
         }
 
 
@@ -83,9 +96,13 @@ def evaluate(
         step: model step (default: the true dynamics).
 
     Returns:
-        :class:`Evaluation`.
+        :class:`Evaluation`; ``Evaluation.finite [E]`` is ``False`` for an episode where the
+        policy (or model) returned NaN or inf.
+
+    Raises:
+        ValueError: ``x0`` that is not ``[E, n]`` or, when concrete, holds NaN or inf.
     """
-    x0 = jnp.asarray(x0)
+    x0 = check_array(x0, "x0", who="evaluate", rank=2, floating=False)
     key = jax.random.key(0) if key is None else key
     _, traj = collect(env, policy, key, x0.shape[0], horizon, x0=x0, step=step)
     returns = episode_returns(traj.rewards, traj.dones)
