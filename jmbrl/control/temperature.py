@@ -31,12 +31,18 @@ Strategies (``E_t = sum_p w_p c_tp``, the expected cost of step ``t``):
   ``+1e-6`` only, which explodes when the costs stall).
 * :class:`Annealing`: ``alpha_i = start + (end - start) min(i / N, 1)^2``.
 
-All results are clipped to ``[min_alpha, max_alpha]`` of the strategy.
+All results are clipped to ``[min_alpha, max_alpha]`` of the strategy. Construction checks
+the settings (one ``ValueError`` naming every bad one): ``0 < min_alpha <= max_alpha``,
+finite; ``Constant.value`` finite and > 0 (a temperature of 0 or below never moves the
+belief: I2C would report the zero policy as converged); ``KLConstrained.epsilon`` finite and
+>= 0 with ``iterations >= 1``; ``Annealing`` ``start >= 0``, ``end > 0``, ``steps >= 1``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from numbers import Integral, Real
 from typing import NamedTuple
 
 import jax
@@ -79,11 +85,53 @@ def _expected(stats: TemperatureStats) -> jax.Array:
     return stats.node_costs @ stats.node_weights  # [T]
 
 
+def _bad_number(name: str, value, low: float, inclusive: bool) -> str | None:
+    """The problem of a setting that must be a finite real number ``> low`` (``>=`` with
+    ``inclusive``), or ``None``."""
+    bound = f"{'>=' if inclusive else '>'} {low:g}"
+    if isinstance(value, jax.core.Tracer):  # traced (a strategy built inside jit): unchecked
+        return None
+    if isinstance(value, bool) or not isinstance(value, Real | jax.Array):
+        return f"{name}={value!r} must be a finite number {bound}"
+    try:
+        number = float(value)
+    except TypeError:  # a traced or non-scalar array
+        return f"{name}={value!r} must be a finite number {bound} (a Python number)"
+    if not (math.isfinite(number) and (number >= low if inclusive else number > low)):
+        return f"{name}={value!r} must be a finite number {bound}"
+    return None
+
+
+def _bad_count(name: str, value) -> str | None:
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
+        return f"{name}={value!r} must be an integer >= 1"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class _Bounded:
     # keyword-only: as plain fields they came first, so Constant(5.0) set min_alpha, not value
     min_alpha: float = dataclasses.field(default=1e-6, kw_only=True)
     max_alpha: float = dataclasses.field(default=1e6, kw_only=True)
+
+    def __post_init__(self):
+        problems = [
+            p
+            for p in (
+                _bad_number("min_alpha", self.min_alpha, 0.0, inclusive=False),
+                _bad_number("max_alpha", self.max_alpha, 0.0, inclusive=False),
+            )
+            if p
+        ]
+        if not problems and not self.min_alpha <= self.max_alpha:
+            problems.append(f"min_alpha={self.min_alpha!r} must be <= max_alpha={self.max_alpha!r}")
+        problems += [p for p in self._problems() if p]
+        if problems:
+            raise ValueError(f"{type(self).__name__}: " + "; ".join(problems))
+
+    def _problems(self) -> list[str | None]:
+        """The subclass's own settings' problems (``None`` for a good one)."""
+        return []
 
     def _clip(self, alpha):
         return jnp.clip(alpha, self.min_alpha, self.max_alpha)
@@ -100,6 +148,9 @@ class Constant(_Bounded):
     """A fixed ``alpha``."""
 
     value: float = 1.0
+
+    def _problems(self):
+        return [_bad_number("value", self.value, 0.0, inclusive=False)]
 
     def update(self, alpha, stats):
         return self._clip(jnp.full_like(stats.policy_cost, self.value))
@@ -144,6 +195,12 @@ class KLConstrained(_Bounded):
     epsilon: float = 0.1
     iterations: int = 60
 
+    def _problems(self):
+        return [
+            _bad_number("epsilon", self.epsilon, 0.0, inclusive=True),
+            _bad_count("iterations", self.iterations),
+        ]
+
     def update(self, alpha, stats):
         costs, weights = stats.node_costs, stats.node_weights
         lo = jnp.log(jnp.asarray(self.min_alpha, costs.dtype))
@@ -183,6 +240,13 @@ class Annealing(_Bounded):
     start: float = 1e-2
     end: float = 5.0
     steps: int = 35
+
+    def _problems(self):
+        return [
+            _bad_number("start", self.start, 0.0, inclusive=True),
+            _bad_number("end", self.end, 0.0, inclusive=False),
+            _bad_count("steps", self.steps),
+        ]
 
     def initial(self, stats):
         return self._clip(jnp.full_like(stats.policy_cost, self.start))

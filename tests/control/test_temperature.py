@@ -333,7 +333,11 @@ def test_constant():
     np.testing.assert_allclose(Constant(value=2.5).initial(stats), 2.5)
     np.testing.assert_allclose(Constant().initial(stats), 1.0)
     np.testing.assert_allclose(Constant(value=1e9).update(1.0, stats), 1e6)
-    np.testing.assert_allclose(Constant(value=0.0).initial(stats), 1e-6)
+    np.testing.assert_allclose(Constant(value=1e-9).initial(stats), 1e-6)
+    # 0 or below never nudges the belief (I2C would "converge" on the zero policy): refused
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"Constant: value=.* must be a finite number > 0"):
+            Constant(value=bad)
     np.testing.assert_allclose(Constant(value=5.0, max_alpha=3.0).initial(stats), 3.0)
     # positionally the first argument is the strategy's own setting, never a bound (it was
     # min_alpha: Constant(0.5) gave 1.0, clipped up from nothing)
