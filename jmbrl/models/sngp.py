@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from numbers import Integral, Real
 
 import flax.linen as nn
 import jax
@@ -31,6 +32,38 @@ from jmbrl.models.features import MLPFeatures, RandomFourierFeatures, SpectralRe
 __all__ = ["MLPRegressor", "NeuralLinear", "SNGP", "gaussian_nll", "predictive_distribution"]
 
 _SOFTPLUS_INV_ONE = math.log(math.e - 1.0)  # softplus^-1(1): the posterior S starts at I
+
+
+def _check_settings(
+    module: nn.Module, counts: tuple[str, ...], positive: tuple[str, ...], residual: bool
+):
+    """Raise one ``ValueError`` naming every bad setting of ``module``: each of ``counts``
+    an integer >= 1, ``hidden`` a sequence of them (with ``residual``: not empty and one
+    constant width, as the identity skips need), each of ``positive`` a finite number > 0."""
+    problems = []
+
+    def bad_count(value) -> bool:
+        return isinstance(value, bool) or not isinstance(value, Integral) or value < 1
+
+    for name in counts:
+        if bad_count(getattr(module, name)):
+            problems.append(f"{name}={getattr(module, name)!r} must be an integer >= 1")
+    hidden = module.hidden
+    if isinstance(hidden, (str, bytes)) or not isinstance(hidden, Sequence):
+        problems.append(f"hidden={hidden!r} must be a sequence of widths >= 1")
+    elif any(bad_count(width) for width in hidden):
+        problems.append(f"hidden={tuple(hidden)!r}: every width must be an integer >= 1")
+    elif residual and len(set(hidden)) != 1:
+        problems.append(
+            f"hidden={tuple(hidden)!r} must be one constant width >= 1, repeated once per "
+            "residual layer (the identity skips need equal widths)"
+        )
+    for name in positive:
+        value = getattr(module, name)
+        if isinstance(value, bool) or not isinstance(value, Real) or not 0 < value < math.inf:
+            problems.append(f"{name}={value!r} must be a finite number > 0")
+    if problems:
+        raise ValueError(f"{type(module).__name__}: " + "; ".join(problems))
 
 
 class _BayesianHead(nn.Module):
@@ -96,6 +129,11 @@ class SNGP(_HeadModel):
             the default amplitude matches unit-variance (whitened) targets.
         init_noise_var: initial diagonal of Sigma_eps (thesis: 1e-2).
         prior_var: sigma0^2 of the weight prior.
+
+    Construction raises one ``ValueError`` naming every bad setting: ``out_dim``,
+    ``num_features``, ``n_power_iterations`` and the width of ``hidden`` (one width, at
+    least one layer) must be integers >= 1, ``norm_bound`` and the initial values finite
+    and > 0.
     """
 
     out_dim: int = 1
@@ -110,6 +148,15 @@ class SNGP(_HeadModel):
     init_amplitude: float = 10.0
     init_noise_var: float = 1e-2
     prior_var: float = blr.PRIOR_VARIANCE
+
+    def __post_init__(self):
+        _check_settings(
+            self,
+            ("out_dim", "num_features", "n_power_iterations"),
+            ("norm_bound", "init_lengthscale", "init_amplitude", "init_noise_var", "prior_var"),
+            residual=True,
+        )
+        super().__post_init__()
 
     def setup(self):
         self.body = SpectralResidualFeatures(
@@ -134,6 +181,10 @@ class NeuralLinear(_HeadModel):
     hidden: Sequence[int] = (128, 128)
     init_noise_var: float = 1e-2
     prior_var: float = blr.PRIOR_VARIANCE
+
+    def __post_init__(self):
+        _check_settings(self, ("out_dim",), ("init_noise_var", "prior_var"), residual=False)
+        super().__post_init__()
 
     def setup(self):
         self.body = MLPFeatures(tuple(self.hidden))
@@ -174,6 +225,10 @@ class MLPRegressor(nn.Module):
     out_dim: int = 1
     hidden: Sequence[int] = (128, 128)
     init_noise_var: float = 1e-2
+
+    def __post_init__(self):
+        _check_settings(self, ("out_dim",), ("init_noise_var",), residual=False)
+        super().__post_init__()
 
     def setup(self):
         self.body = MLPFeatures(tuple(self.hidden))
