@@ -357,3 +357,307 @@ def test_nan_is_taken_only_where_a_key_allows_it():
     assert np.isnan(config_from_args(QubeSACConfig, ["--target_entropy", "nan"]).target_entropy)
     with pytest.raises(ConfigError, match="--learning_rate: must be finite"):
         config_from_args(QubeSACConfig, ["--learning_rate", "nan"])
+
+
+# ---------------------------------------------------- library boundary (issue 25 §2): errors
+def _env_state(env_id: str, **replace):
+    """A reset state of ``env_id`` with fields replaced."""
+    from jmbrl.envs import make
+
+    env = make(env_id)
+    return env, env.reset(jax.random.key(0)).replace(**replace)
+
+
+def _step(env_id: str, **replace):
+    env, state = _env_state(env_id, **replace)
+    return env.step(state, jnp.zeros(1))
+
+
+def _batch_last_step():
+    from jmbrl.envs import BatchLastEnv, make
+
+    env = BatchLastEnv(make("Pendulum-v0"), 3)
+    state = env.reset(jax.random.key(0))
+    return env.step(state.replace(pipeline_state=state.pipeline_state[:1]), jnp.zeros((1, 3)))
+
+
+def _pendulum(name: str, *args):
+    from jmbrl.envs import pendulum
+
+    return getattr(pendulum, name)(pendulum.thesis_params(), *map(jnp.asarray, args))
+
+
+def _qube(name: str, *args):
+    from jmbrl.envs import qube
+
+    return getattr(qube, name)(qube.params_for("Qube-100-v0"), *map(jnp.asarray, args))
+
+
+def _pendulum_params(**kw):
+    from jmbrl.envs.pendulum import PendulumParams
+
+    return PendulumParams(**kw)
+
+
+def _qube_params(**kw):
+    from jmbrl.envs.qube import QubeParams
+
+    return QubeParams(**kw)
+
+
+def _temperature(name: str, **kw):
+    from jmbrl.control import temperature
+
+    return getattr(temperature, name)(**kw)
+
+
+def _nan_start(who: str):
+    """``who`` (evaluate, collect, rollout) from a start state with NaN, values concrete."""
+    from jmbrl.envs import make, rollout
+    from jmbrl.loop import collect, evaluate
+
+    env = make("Pendulum-v0")
+    x0 = jnp.array([[jnp.pi, 0.0], [jnp.nan, 0.0]])
+    policy = zero_policy()
+    if who == "evaluate":
+        return evaluate(env, policy, x0, horizon=3)
+    if who == "collect":
+        return collect(env, policy, jax.random.key(0), 2, 3, x0=x0)
+    state = env.reset(jax.random.key(0)).replace(pipeline_state=x0[1])
+    return rollout(env, policy, jax.random.key(0), 3, state=state)
+
+
+BOUNDARY_CASES = {
+    # a state or action of the wrong length: JAX clamps the index (x[1] of [1.0] reads 1.0)
+    "pendulum dynamics, a state of one number": (
+        lambda: _pendulum("dynamics", [1.0], [0.0]),
+        r"pendulum.dynamics: x must have shape [2] (or [2, ...], batch axes last), got (1,)",
+    ),
+    "pendulum dynamics, an action of two": (
+        lambda: _pendulum("dynamics", [1.0, 0.0], [0.0, 1.0]),
+        "pendulum.dynamics: u must have shape [1]",
+    ),
+    "pendulum dynamics, a batch first": (
+        lambda: _pendulum("dynamics", np.zeros((5, 2)), np.zeros((5, 1))),
+        "pendulum.dynamics: x must have shape [2] (or [2, ...], batch axes last), got (5, 2);"
+        " batch with jax.vmap",
+    ),
+    "pendulum cost, a state of three": (
+        lambda: _pendulum("cost", [1.0, 0.0, 0.0], [0.0]),
+        "pendulum.cost: x must have shape [2]",
+    ),
+    "pendulum observe, a state of one": (
+        lambda: _pendulum("observe", [1.0]),
+        "pendulum.observe: x must have shape [2]",
+    ),
+    "pendulum swing-up policy on the state": (
+        lambda: _pendulum("swing_up_policy", [1.0, 0.0]),
+        "pendulum.swing_up_policy: obs must have shape [3]",
+    ),
+    "qube dynamics, a pendulum's state": (
+        lambda: _qube("dynamics", [0.1, 0.0], [0.0]),
+        "qube.dynamics: x must have shape [4] (or [4, ...], batch axes last), got (2,)",
+    ),
+    "qube dynamics, a scalar action": (
+        lambda: _qube("dynamics", np.zeros(4), 0.5),
+        "qube.dynamics: u must have shape [1]",
+    ),
+    "qube reward, a state of five": (
+        lambda: _qube("reward", np.zeros(5), [0.0]),
+        "qube.cost: x must have shape [4]",
+    ),
+    "qube terminated, a state of two": (
+        lambda: _qube("terminated", np.zeros(2)),
+        "qube.terminated: x must have shape [4]",
+    ),
+    "pendulum env step, a state of one": (
+        lambda: _step("Pendulum-v0", pipeline_state=jnp.array([1.0])),
+        "PendulumEnv.step: state.pipeline_state must have shape [2], got (1,)",
+    ),
+    "qube env step, an observation of four": (
+        lambda: _step("Qube-100-v0", obs=jnp.zeros(4)),
+        "QubeEnv.step: state.obs must have shape [6], got (4,)",
+    ),
+    "batch-last env step, the state's batch cut": (
+        _batch_last_step,
+        "BatchLastEnv.step: state.pipeline_state must have shape [2, 3], got (1, 3)",
+    ),
+    # physical constants that make no sense
+    "negative pendulum mass": (
+        lambda: _pendulum_params(m=-1.0),
+        "PendulumParams: m=-1.0 must be a finite number > 0",
+    ),
+    "zero length and NaN dt, named together": (
+        lambda: _pendulum_params(l=0.0, dt=float("nan")),
+        "PendulumParams: l=0.0 must be a finite number > 0; dt=nan must be a finite number > 0",
+    ),
+    "NaN speed limit": (
+        lambda: _pendulum_params(max_speed=float("nan")),
+        "max_speed=nan must be > 0 (inf: no limit)",
+    ),
+    "negative damping": (
+        lambda: _pendulum_params(damping=-0.1),
+        "damping=-0.1 must be a finite number >= 0",
+    ),
+    "two cost weights for three terms": (
+        lambda: _pendulum_params(cost_weights=(1.0, 0.1)),
+        "cost_weights=(1.0, 0.1) must have shape [3] (3 numbers)",
+    ),
+    "a negative initial variance": (
+        lambda: _pendulum_params(init_cov=((-1e-2, 0.0), (0.0, 1e-6))),
+        "must have a diagonal >= 0 (variances)",
+    ),
+    "inverted initial bounds": (
+        lambda: _pendulum_params(init_low=(1.0, 1.0), init_high=(-1.0, 1.0)),
+        "init_low=(1.0, 1.0) must be <= init_high=(-1.0, 1.0)",
+    ),
+    "a horizon of 0": (
+        lambda: _pendulum_params(horizon=0),
+        "PendulumParams: horizon=0 must be an integer >= 1",
+    ),
+    "negative Qube pendulum mass": (
+        lambda: _qube_params(Mp=-0.024),
+        "QubeParams: Mp=-0.024 must be a finite number > 0",
+    ),
+    "NaN Qube pendulum length and zero resistance": (
+        lambda: _qube_params(Lp=float("nan"), Rm=0),
+        "QubeParams: Rm=0 must be a finite number > 0; Lp=nan must be a finite number > 0",
+    ),
+    "the limiter's band inverted": (
+        lambda: _qube_params(th_lim_min=2.0, th_lim_max=1.5),
+        "th_lim_min=2.0 must be below th_lim_max=1.5",
+    ),
+    "a state box of three": (
+        lambda: _qube_params(state_max=(2.0, 4.0, 30.0)),
+        "state_max=(2.0, 4.0, 30.0) must have shape [4]",
+    ),
+    # settings the CLI refuses but the library took
+    "negative constant temperature": (
+        lambda: _temperature("Constant", value=-1.0),
+        "Constant: value=-1.0 must be a finite number > 0",
+    ),
+    "zero constant temperature": (
+        lambda: _temperature("Constant", value=0.0),
+        "Constant: value=0.0 must be a finite number > 0",
+    ),
+    "NaN KL bound": (
+        lambda: _temperature("KLConstrained", epsilon=float("nan")),
+        "KLConstrained: epsilon=nan must be a finite number >= 0",
+    ),
+    "zero annealing steps": (
+        lambda: _temperature("Annealing", steps=0),
+        "Annealing: steps=0 must be an integer >= 1",
+    ),
+    "temperature bounds inverted": (
+        lambda: _temperature("Polyak", min_alpha=2.0, max_alpha=1.0),
+        "Polyak: min_alpha=2.0 must be <= max_alpha=1.0",
+    ),
+    "a zero lower temperature bound": (
+        lambda: _temperature("MaximumLikelihood", min_alpha=0.0),
+        "MaximumLikelihood: min_alpha=0.0 must be a finite number > 0",
+    ),
+    "SNGP with no outputs": (lambda: SNGP(out_dim=0), "SNGP: out_dim=0 must be an integer >= 1"),
+    "SNGP with a zero-width layer": (
+        lambda: SNGP(hidden=(0, 0)),
+        "SNGP: hidden=(0, 0): every width must be an integer >= 1",
+    ),
+    "SNGP with no random features": (
+        lambda: SNGP(num_features=0),
+        "SNGP: num_features=0 must be an integer >= 1",
+    ),
+    "SNGP with residual layers of two widths": (
+        lambda: SNGP(hidden=(8, 16)),
+        "SNGP: hidden=(8, 16) must be one constant width >= 1",
+    ),
+    # NaN start states, concrete: refused (traced ones are flagged, see below)
+    "NaN start state in evaluate": (
+        lambda: _nan_start("evaluate"),
+        "evaluate: x0 contains NaN or inf",
+    ),
+    "NaN start state in collect": (lambda: _nan_start("collect"), "collect: x0 contains NaN"),
+    "NaN start state in rollout": (
+        lambda: _nan_start("rollout"),
+        "rollout: state.pipeline_state contains NaN or inf",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BOUNDARY_CASES))
+def test_library_boundary_refuses(case):
+    """Reference: the input of each case; the message names the function (or class) and
+    the argument, and nothing is computed."""
+    import re
+
+    call, message = BOUNDARY_CASES[case]
+    with pytest.raises(ValueError, match=re.escape(message)):
+        call()
+
+
+def test_wrong_state_shapes_raise_under_jit_too():
+    """Reference: the shapes given. Shapes are static, so the checks run at trace time of a
+    compiled step (and cost nothing in the compiled program)."""
+    from jmbrl.envs import make, pendulum, qube
+
+    p, q = pendulum.thesis_params(), qube.params_for("Qube-100-v0")
+    with jax.disable_jit(False):
+        with pytest.raises(ValueError, match=r"pendulum.dynamics: x must have shape \[2\]"):
+            jax.jit(pendulum.dynamics)(p, jnp.ones(1), jnp.zeros(1))
+        with pytest.raises(ValueError, match=r"qube.dynamics: x must have shape \[4\]"):
+            jax.jit(qube.dynamics)(q, jnp.ones(3), jnp.zeros(1))
+        env = make("Pendulum-v0")
+        state = env.reset(jax.random.key(0))
+        with pytest.raises(ValueError, match=r"state.pipeline_state must have shape \[2\]"):
+            jax.jit(env.step)(state.replace(pipeline_state=jnp.ones(1)), jnp.zeros(1))
+        # the right shapes compile and step as before
+        assert jax.jit(env.step)(state, jnp.zeros(1)).pipeline_state.shape == (2,)
+
+
+# ---------------------------------------------- library boundary (issue 25 §2): the flags
+def _nan_midway(key, x, t):
+    """A policy that returns NaN at step 3 from a state below 3 rad (the second start)."""
+    return jnp.where((t == 3) & (x[0] < 3.0), jnp.nan, 0.0)[None]
+
+
+def test_a_policy_returning_nan_is_flagged_per_episode():
+    """Reference: which episode's policy returned NaN (the second). ``finite`` is False for
+    that episode only, in evaluate, collect and a single rollout; the first episode's numbers
+    are as with the zero policy (the flag changes no result)."""
+    from jmbrl.envs import make, rollout
+    from jmbrl.loop import collect, evaluate
+
+    env = make("Pendulum-v0")
+    x0 = jnp.array([[jnp.pi, 0.0], [1.0, 0.0]])
+    ev = evaluate(env, _nan_midway, x0, horizon=6)
+    assert ev.finite.tolist() == [True, False]
+    assert ev.trajectory.finite.tolist() == [True, False]
+    summary = ev.summary()
+    assert summary["n_nonfinite"] == 1 and summary["finite"].tolist() == [True, False]
+    zero = evaluate(env, zero_policy(), x0, horizon=6)
+    assert zero.finite.tolist() == [True, True] and zero.summary()["n_nonfinite"] == 0
+    np.testing.assert_array_equal(ev.returns[0], zero.returns[0])
+    assert len(ev) == 3  # still unpacks as (returns, success, trajectory)
+
+    data = collect(env, _nan_midway, jax.random.key(0), 2, 6, x0=x0)
+    assert data.finite.tolist() == [True, False]
+    transitions, traj = data  # still unpacks as (transitions, trajectory)
+    assert traj.finite.shape == (2,)
+
+    state = env.reset(jax.random.key(0)).replace(pipeline_state=x0[1], obs=env.observe(
+        env.params, x0[1]))  # fmt: skip
+    assert not bool(rollout(env, _nan_midway, jax.random.key(0), 6, state=state).finite)
+    assert bool(rollout(env, zero_policy(), jax.random.key(0), 6).finite)
+
+
+def test_a_traced_nan_start_state_is_flagged_not_refused():
+    """Reference: the start states given. Under jit a NaN start cannot be refused (the value
+    is not known at trace time): the roll-out is flagged instead."""
+    x0 = jnp.array([[0.5, 0.0], [jnp.nan, 0.0]])
+
+    @jax.jit
+    def roll(x0):
+        return jax.vmap(
+            lambda x: rollout_model(lambda k, x, u: 0.9 * x, zero_policy(), x, jax.random.key(0), 4)
+        )(x0)
+
+    with jax.disable_jit(False):
+        assert roll(x0).finite.tolist() == [True, False]
