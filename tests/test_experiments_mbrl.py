@@ -51,7 +51,7 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
     assert isinstance(got["true_dynamics_cost"], float)  # the reference plan ran
     assert got["solved"] is False and got["solved_at_env_steps"] is None  # cost bar of 1
     assert len(got["eval_cost"]) == 2 and len(got["history"][0]["eval_costs"]) == 2
-    for name in ("learning_curve.png", "model_vs_env.png", "state.npz"):
+    for name in ("learning_curve.png", "model_vs_env.png", "loop_state/loop_state.json"):
         assert (full / name).is_file(), name
     # the stored acting policy of iteration 2 reproduces its evaluation through `evaluate`
     ev = tmp_path / "ev"
@@ -68,8 +68,8 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
     proc = subprocess.Popen([*cmd, "--quiet", "--out", str(killed)], env=env)
     try:
         deadline = time.time() + 300
-        while not (killed / "state.npz").exists() and proc.poll() is None:
-            assert time.time() < deadline, "no state.npz after 300 s"
+        while not (killed / "loop_state" / "loop_state.json").exists() and proc.poll() is None:
+            assert time.time() < deadline, "no loop state after 300 s"
             time.sleep(0.2)
     finally:
         proc.kill()
@@ -112,17 +112,19 @@ def test_mbrl_rejects_bad_options_and_foreign_resume_dirs(tmp_path, capsys):
         (["--budget", "100"], "exceeds --budget"),
         (["--episodes", "0"], "--episodes"),
         (["--dither_std", "-1"], "--dither_std"),
-        (["--resume", str(tmp_path)], "no state.npz"),
+        (["--resume", str(tmp_path)], "not an mbrl run directory"),
+        (["--resume", str(tmp_path / "missing")], "no such directory"),
+        (["--acting", "distilled"], "--acting"),
         (["--noise_correlation", "1"], "--noise_correlation"),
     ]
     for case, message in cases:
         assert main(["mbrl-pendulum", *case, "--quiet", "--out", str(tmp_path / "o")]) == 2
         assert message in capsys.readouterr().err, case
-    # a directory of another experiment (its config.json says so) with a state.npz
+    # a directory of another experiment (its config.json says so) with a loop state
     other = tmp_path / "other"
-    other.mkdir()
+    (other / "loop_state").mkdir(parents=True)
     (other / "config.json").write_text(json.dumps({"experiment": "mbrl-qube", "config": {}}))
-    np.savez(other / "state.npz", task=np.asarray("mbrl-qube"))
+    (other / "loop_state" / "loop_state.json").write_text("{}")
     before = _digest(other)
     args = ["mbrl-pendulum", "--resume", str(other), "--quiet", "--out", str(tmp_path / "o2")]
     assert main(args) == 2

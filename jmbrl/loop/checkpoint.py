@@ -105,10 +105,11 @@ def load_loop_state(path, spec: dict | None = None, policy_template: Any = None)
         )
     try:
         raw = serialization.msgpack_restore(data)
-        rows = Transitions(*(jnp.asarray(raw[k]) for k in ("states", "actions", "next_states")))
-        rows = Transitions(*rows, None, None)
+        arrays = (jnp.asarray(raw[k]) for k in ("states", "actions", "next_states"))
+        rows = Transitions(*arrays, None, None)
         n, m = rows.states.shape[1], rows.actions.shape[1]
-        buffer = TransitionBuffer.create(int(raw["capacity"]), n, m).add(rows)
+        buffer = TransitionBuffer.create(int(raw["capacity"]), n, m, rows.states.dtype)
+        buffer = buffer.add(rows)
         plan = None
         if "plan" in raw:
             plan = TVLGC(*(jnp.asarray(raw["plan"][f]) for f in _PLAN_FIELDS))

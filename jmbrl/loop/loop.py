@@ -259,8 +259,9 @@ def make_loop(spec: LoopSpec) -> Loop:
         n = int(data.states.shape[0])
         if n < 1:
             raise ValueError("init: the exploration data hold no transition")
+        dtype = jnp.asarray(data.states).dtype  # float32, or float64 under x64 data
         buffer = TransitionBuffer.create(
-            spec.capacity, spec.env.state_size, spec.env.action_size
+            spec.capacity, spec.env.state_size, spec.env.action_size, dtype
         ).add(data)
         return LoopState(0, buffer, n, None, None, None, (), key)
 
@@ -425,7 +426,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
 
     env_steps = state.env_steps + int(new.states.shape[0])
     row = _common_row(k, env_steps, new, model_info, plan, model_error, times)
-    row.update(_eval_columns(spec, evaluations), _dagger_columns(out))
+    row.update(**_eval_columns(spec, evaluations), **_dagger_columns(out))
     row["solved"] = _solved(spec, evaluations)
     new_state = LoopState(
         k, buffer, env_steps, params, plan.controller, out.params, (*state.history, row), state.key

@@ -1,0 +1,229 @@
+"""The loop as a library (:func:`jmbrl.loop.make_loop`) on the double integrator.
+
+References: a hand-written Python loop over :func:`jmbrl.loop.iterate` (the driver the
+experiments used before the library had one) for the controllers acting; the NumPy Riccati
+gains (``np_lqr``) for the policy distilled by DAgger in the model, whose linear gain
+approaches the LQR gain as the real data grow; the uninterrupted run for a run saved and
+resumed through :mod:`jmbrl.loop.checkpoint`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jmbrl.agents.dagger import DAggerConfig, Learner
+from jmbrl.loop import (
+    Distill,
+    Exploration,
+    TransitionBuffer,
+    Until,
+    collect,
+    explore,
+    iterate,
+    make_loop,
+    nearest_rows,
+    run,
+    spread_states,
+)
+from jmbrl.loop.checkpoint import load_loop_state, save_loop_state
+from tests.control.test_i2c import np_lqr
+from tests.loop.test_mbrl import T, _spec
+
+X0 = np.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8]])
+X_EVAL = np.array([[0.8, 0.3], [-1.0, -0.2]])
+
+
+def linear_learner() -> Learner:
+    """A linear policy ``u = L x`` fitted by least squares (no hidden state, so the
+    expected gain is plain algebra)."""
+
+    def init(key):
+        del key
+        return jnp.zeros((1, 2))
+
+    def fit(params, xs, us, key):
+        del params, key
+        gain = np.linalg.lstsq(np.asarray(xs), np.asarray(us), rcond=None)[0].T
+        return jnp.asarray(gain, jnp.float32), {"train_rmse": 0.0}
+
+    def policy(params):
+        return lambda key, x, t: params @ x
+
+    return Learner(init, fit, policy)
+
+
+def _policy_spec(**kw):
+    base = _spec(episodes=1, dither_std=1.0)
+
+    def plan_starts(key):
+        return jax.random.normal(key, (4, 2))
+
+    distill = Distill(
+        linear_learner(),
+        DAggerConfig(rounds=2, episodes_per_round=4, horizon=T, buffer_size=10_000, beta0=1.0),
+    )
+    return dataclasses.replace(
+        base,
+        acting="policy",
+        plan_starts=plan_starts,
+        eval_starts={"fixed": X_EVAL},
+        distill=distill,
+        capacity=2_000,
+        **kw,
+    )
+
+
+def _exploration(env):
+    data, _ = collect(env, lambda k, x, t: jnp.zeros(1), jax.random.key(1), 1, 5)
+    return data._replace(actions=data.actions + 1.0)  # some excitation
+
+
+def _strip_times(history):
+    return [{k: v for k, v in h.items() if not k.endswith("_s")} for h in history]
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_make_loop_with_controllers_acting_is_the_loop_over_iterate():
+    """Reference: the Python loop over ``iterate`` the experiments ran before: the same
+    buffer, controllers and evaluation per iteration, and the stop at the budget."""
+    spec = dataclasses.replace(_spec(episodes=2), plan_starts=X0, capacity=1_000)
+    root = jax.random.key(0)
+    data = _exploration(spec.env)
+    loop = make_loop(spec)
+    state = loop.init(root, data)
+    buffer = TransitionBuffer.create(1_000, 2, 1, dtype=data.states.dtype).add(data)
+    plan = None
+    for k in (1, 2):
+        buffer, it = iterate(spec, jax.random.fold_in(root, k), k, buffer, X0, plan)
+        plan = it.controller
+        state, info = loop.update(state)
+        for a, b in zip(state.buffer, buffer, strict=True):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(state.plan.K, plan.K)
+        np.testing.assert_array_equal(info.evaluations["plan"].returns, it.evaluation.returns)
+        assert state.env_steps == int(buffer.size) == 5 + 2 * T * k
+        assert info.row["eval_success_plan"] == int(np.sum(it.evaluation.success))
+    # the budget: after 5 + 4 x 30 steps, another iteration of 2 x 30 would pass it
+    result = run(loop, state, Until(budget=5 + 4 * T + 2 * T - 1, solved=False))
+    assert result.reason == "budget" and result.state.iteration == 2
+    result = run(loop, state, Until(budget=10_000, iterations=3, solved=False))
+    assert result.reason == "iterations" and result.state.iteration == 3
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_dagger_in_the_model_learns_the_lqr_gain_as_data_grow():
+    """Reference: the NumPy Riccati gain at t = 0. The policy acting, each iteration fits the
+    ridge model, plans I2C on it from fresh starts, distils the mixture of its controllers
+    into a linear policy by DAgger in the model and acts with that policy: the policy's gain
+    approaches the LQR gain as the real data wash the ridge bias out."""
+    spec = _policy_spec()
+    lqr, _ = np_lqr(T)
+    loop = make_loop(spec)
+    state = loop.init(jax.random.key(0), _exploration(spec.env))
+    errors, steps = [], [state.env_steps]
+    for _ in range(5):
+        state, info = loop.update(state)
+        errors.append(float(np.max(np.abs(np.asarray(state.policy_params) - lqr[0]))))
+        steps.append(state.env_steps)
+        # the acting episode started from the env's reset and entered the data, counted
+        assert info.new.states.shape[0] == T == steps[-1] - steps[-2]
+        assert set(info.evaluations) == {"fixed"}
+        assert info.dagger is not None and len(info.dagger.history) == 2
+    assert errors[-1] < 0.5 * errors[0], errors
+    assert errors[-1] < 0.1 * np.max(np.abs(lqr[0])), (errors, lqr[0])
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_a_saved_and_resumed_loop_ends_as_the_uninterrupted_one(tmp_path):
+    """Reference: the uninterrupted run (three iterations with the policy acting); the
+    resumed one saved after the first, read back and continued."""
+    spec = _policy_spec()
+    loop = make_loop(spec)
+    start = loop.init(jax.random.key(3), _exploration(spec.env))
+    straight = run(loop, start, Until(budget=10_000, iterations=3, solved=False)).state
+    one = run(loop, start, Until(budget=10_000, iterations=1, solved=False)).state
+    save_loop_state(tmp_path / "s", one, {"experiment": "test", "seed": 3})
+    back = load_loop_state(tmp_path / "s", {"experiment": "test", "seed": 3}, jnp.zeros((1, 2)))
+    assert back.iteration == 1 and back.env_steps == one.env_steps and back.model_params is None
+    resumed = run(loop, back, Until(budget=10_000, iterations=3, solved=False)).state
+    assert _strip_times(resumed.history) == _strip_times(straight.history)
+    np.testing.assert_array_equal(resumed.policy_params, straight.policy_params)
+    for a, b in zip(resumed.buffer, straight.buffer, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # another run's record is refused, a directory without a state says so
+    with pytest.raises(ValueError, match="other settings"):
+        load_loop_state(tmp_path / "s", {"experiment": "test", "seed": 4}, jnp.zeros((1, 2)))
+    with pytest.raises(FileNotFoundError, match="no loop state"):
+        load_loop_state(tmp_path, None)
+    # a corrupt payload is named
+    payload = next((tmp_path / "s").glob("loop_state.*.msgpack"))
+    payload.write_bytes(payload.read_bytes()[:-3])
+    with pytest.raises(ValueError, match="SHA-256|checksum"):
+        load_loop_state(tmp_path / "s")
+    spec_file = json.loads((tmp_path / "s" / "loop_state.json").read_text())
+    assert spec_file["iteration"] == 1
+
+
+@pytest.mark.x64
+def test_make_loop_and_exploration_reject_bad_settings():
+    """Reference: the contract (a ValueError naming the setting, before any work)."""
+    with pytest.raises(ValueError, match="acting must be one of"):
+        make_loop(dataclasses.replace(_spec(), acting="distilled", plan_starts=X0))
+    with pytest.raises(ValueError, match="needs distill"):
+        make_loop(dataclasses.replace(_policy_spec(), distill=None))
+    with pytest.raises(ValueError, match="fixed starts"):
+        make_loop(dataclasses.replace(_spec(), plan_starts=lambda key: X0))
+    with pytest.raises(ValueError, match="plan_starts is required"):
+        make_loop(_spec())
+    with pytest.raises(ValueError, match="dither_std"):
+        Exploration(dither_std=0.0)
+    with pytest.raises(ValueError, match="dither_correlation"):
+        Exploration(dither_correlation=1.0)
+    with pytest.raises(ValueError, match="starts"):
+        Exploration(starts="anywhere")
+    loop = make_loop(dataclasses.replace(_spec(), plan_starts=X0))
+    empty = _exploration(loop.spec.env)
+    empty = type(empty)(*(None if a is None else a[:0] for a in empty))
+    with pytest.raises(ValueError, match="no transition"):
+        loop.init(jax.random.key(0), empty)
+
+
+def test_spread_states_and_nearest_rows_against_numpy():
+    """References: the bounds written out (pendulum: the circle and [-2, 2] rad/s); a NumPy
+    nearest-neighbour search with the angle differences wrapped."""
+    from jmbrl.envs import make
+
+    env = make("Pendulum-v0")
+    x = np.asarray(spread_states(env, jax.random.key(0), 500))
+    assert x.shape == (500, 2)
+    assert np.all(np.abs(x[:, 0]) <= np.pi) and np.all(np.abs(x[:, 1]) <= 2.0)
+    assert x[:, 0].min() < -3.0 and x[:, 0].max() > 3.0  # the whole circle
+    rng = np.random.default_rng(0)
+    stored, query = rng.uniform(-4, 4, (7, 2)), rng.uniform(-4, 4, (30, 2))
+    d = query[:, None] - stored[None]
+    d[..., 0] = np.mod(d[..., 0] + np.pi, 2 * np.pi) - np.pi
+    want = np.argmin((d**2).sum(-1), 1)
+    np.testing.assert_array_equal(nearest_rows(stored, query, (0,)), want)
+    # a full turn away is the same angle
+    np.testing.assert_array_equal(nearest_rows(stored, stored + [2 * np.pi, 0], (0,)), range(7))
+
+
+def test_explore_spread_starts_are_the_given_spread():
+    """Reference: the first state of each exploration episode is the spread's draw from
+    ``split(key)[0]``."""
+    from jmbrl.envs import make
+
+    env = make("Pendulum-v0")
+    key = jax.random.key(5)
+    data = explore(env, Exploration(episodes=3, horizon=4, starts="spread"), key)
+    want = spread_states(env, jax.random.split(key)[0], 3)
+    np.testing.assert_allclose(np.asarray(data.states)[::4], want, rtol=1e-6)
