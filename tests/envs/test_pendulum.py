@@ -548,3 +548,28 @@ def test_periodic_in_theta(variant):
             rtol=0,
             atol=1e-13,
         )
+
+
+def test_params_check_leaves_jax_rebuilt_params_alone():
+    """Reference: the check's contract (concrete Python and NumPy numbers only). JAX rebuilds
+    params with other leaves: gradients (negative here), stacked batches, tracers, axis
+    placeholders; none is refused, while a NumPy batch with one bad mass is, elementwise."""
+    params = pendulum.thesis_params()
+    x, u = jnp.array([0.8, 1.5]), jnp.array([0.4])
+
+    # d theta_dot' / d m < 0 for u > 0: the gradient has negative leaves, as JAX arrays
+    grads = jax.grad(lambda p: pendulum.dynamics(p, x, u)[1])(params)
+    assert isinstance(grads, pendulum.PendulumParams) and float(grads.m) < 0
+    # a tree of NumPy 0-d arrays (as a checkpoint restores it), then one of axis specs
+    np_params = jax.tree.map(np.asarray, params)
+    assert float(np_params.m) == 1.0
+    assert jax.tree.map(lambda _: None, params).m is None
+    # a vmapped batch of masses (traced inside, stacked NumPy outside)
+    masses = np.array([0.5, 1.0, 2.0])
+    batch = jax.tree.map(lambda *leaves: np.stack(leaves), *[params.replace(m=m) for m in masses])
+    out = jax.vmap(pendulum.dynamics, in_axes=(0, None, None))(batch, x, u)
+    assert out.shape == (3, 2)
+    with pytest.raises(ValueError, match=r"PendulumParams: m=array\(\[ 0.5, -1. ,  2. \]\)"):
+        params.replace(m=np.array([0.5, -1.0, 2.0]))
+    with pytest.raises(ValueError, match=r"PendulumParams: dt=0 must be a finite number > 0"):
+        params.replace(dt=0)

@@ -826,3 +826,20 @@ def test_invalid_arguments_raise():
         qube.QubeParams(fs=500, fs_ctrl=300)  # not a multiple
     with pytest.raises(ValueError):
         qube.QubeParams(fs=40, fs_ctrl=40)  # below 50 Hz
+
+
+def test_params_check_names_every_bad_constant_and_keeps_traced_ones():
+    """Reference: the inputs. A bad constant is refused with its name (all of them in one
+    message); vmapping over a batch of pendulum masses (tracers inside) is not."""
+    with pytest.raises(ValueError, match=r"QubeParams: Mr=-0.095 must be a finite number > 0; "
+                                         r"Lr=nan must be a finite number > 0"):  # fmt: skip
+        qube.QubeParams(Mr=-0.095, Lr=float("nan"))
+    with pytest.raises(ValueError, match=r"cost_weights=\(1.0,\) must have shape \[5\]"):
+        qube.QubeParams(cost_weights=(1.0,))
+    base = qube.params_for("Qube-100-v0")
+    x, u = jnp.array([0.1, 2.0, 0.5, -1.0]), jnp.array([1.5])
+    masses = jnp.linspace(0.02, 0.03, 3)
+    out = jax.vmap(lambda m: qube.dynamics(base.replace(Mp=m), x, u))(masses)
+    assert out.shape == (3, 4) and bool(jnp.all(jnp.isfinite(out)))
+    with pytest.raises(ValueError, match=r"qube.sim_step: x must have shape \[4\]"):
+        qube.sim_step(base, x[:3], u)
