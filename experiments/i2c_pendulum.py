@@ -264,18 +264,34 @@ def _load_model(path: str, env):
     return dm, info
 
 
+#: wall seconds one compiled chunk of I2C iterations aims at: the host sees the solve between
+#: chunks (progress lines, SIGINT/SIGTERM), so a stop waits for at most about this long
+CHUNK_S = 0.5
+#: seconds between progress lines of a long solve
+PROGRESS_S = 3.0
+
+
 def _solve(problem, i2c_config, x0, ctx, label: str):
-    """Run the batched I2C solve; ``(result, compile_s, run_s)``."""
+    """Run the batched I2C solve in host-visible chunks (:func:`_run_in_chunks`); ``(result,
+    compile_s, run_s)``. The result is the one-program ``solve``'s, bit for bit."""
     import jax
+    import jax.numpy as jnp
 
-    from jmbrl.control import make_i2c
+    from jmbrl.control import make_i2c_solver
 
-    solve = jax.jit(make_i2c(problem, i2c_config))
+    solver = make_i2c_solver(problem, i2c_config)
+    init, run = jax.jit(solver.init), jax.jit(solver.run, donate_argnums=0)
+    result_of = jax.jit(solver.result)
     t0 = time.perf_counter()
-    compiled = solve.lower(x0).compile() if not jax.config.jax_disable_jit else solve
+    if not jax.config.jax_disable_jit:
+        shape = jax.eval_shape(solver.init, x0)
+        init = init.lower(x0).compile()
+        run = run.lower(shape, jnp.int32(0)).compile()
+        result_of = result_of.lower(shape).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    result = jax.block_until_ready(compiled(x0))
+    state = _run_in_chunks(run, init(x0), i2c_config.max_iterations, ctx, label)
+    result = jax.block_until_ready(result_of(state))
     run_s = time.perf_counter() - t0
     iterations = np.asarray(result.iterations)
     effect = _effect(result, i2c_config.threshold)
@@ -293,6 +309,36 @@ def _solve(problem, i2c_config, x0, ctx, label: str):
         f"from the initial controller's), largest planned |u| {effect.max_action.max():.3g}"
     )
     return result, compile_s, run_s
+
+
+def _run_in_chunks(run, state, limit: int, ctx: RunContext, label: str):
+    """``run(state, until)`` chunk after chunk until no state is active or ``limit``
+    iterations ran. Each chunk's length aims at :data:`CHUNK_S` seconds (1, 4, 16, ...
+    iterations, then by the measured time per iteration), so a signal is handled within about
+    that long and a progress line comes every :data:`PROGRESS_S` seconds."""
+    import jax.numpy as jnp
+
+    chunk, started = 1, time.perf_counter()
+    last_log = started
+    while True:
+        done = int(state.iteration)
+        if done >= limit or not bool(jnp.any(state.active)):
+            return state
+        t0 = time.perf_counter()
+        state = run(state, np.int32(min(done + chunk, limit)))
+        ran = int(state.iteration) - done  # waits for the chunk
+        per_iteration = (time.perf_counter() - t0) / max(ran, 1)
+        chunk = int(max(1, min(4 * chunk, CHUNK_S / max(per_iteration, 1e-9))))
+        now = time.perf_counter()
+        if now - last_log >= PROGRESS_S:
+            last_log = now
+            active = np.asarray(state.active)
+            ctx.log(
+                f"  {label}: iteration {int(state.iteration)}/{limit}, {int(active.sum())}/"
+                f"{active.size} states still iterating, mean policy cost "
+                f"{float(np.mean(np.asarray(state.policy_cost))):.2f} "
+                f"({1e3 * per_iteration:.1f} ms per iteration)"
+            )
 
 
 class _Effect(NamedTuple):

@@ -283,5 +283,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _exit(code: int) -> None:
+    """Leave the process with ``code``. After an interrupt (128 + signal) at once: the run is
+    marked failed and its files are written, and the interpreter's finalisation (XLA's
+    teardown took 1-3 s on two loaded cores) would keep a stopped run alive past the 5 s
+    a stop may take."""
+    if code >= 128:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit(main())

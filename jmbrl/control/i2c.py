@@ -50,7 +50,8 @@ final policy cost minus the initial controller's, is the plan's effect beside it
 
 The whole optimisation, all initial states, is one
 ``lax.while_loop`` (one compiled program under ``jax.jit``) over a typed :class:`I2CState`,
-whose ``init``/``update``/``result`` (:func:`make_i2c_solver`) also step it by hand;
+whose ``init``/``update``/``result`` (:func:`make_i2c_solver`) also step it by hand, and
+whose ``run(state, until)`` runs it in chunks the host sees (progress, a stop between them);
 per-iteration metrics come back as ``[max_iterations, N]`` arrays, NaN after a state's last
 iteration.
 
@@ -585,12 +586,18 @@ class I2CSolver(NamedTuple):
         result: ``I2CState -> I2CResult`` (batch axis first).
         solve: ``(x0_mean, x0_cov=None, controller=None) -> I2CResult``, iterating while a
             state is active and fewer than ``max_iterations`` iterations ran.
+        run: ``(state, until) -> I2CState``, ``update`` while a state is active and fewer than
+            ``min(until, max_iterations)`` iterations ran (one ``lax.while_loop``; ``until``
+            may be traced). ``solve`` in host-visible chunks, to report progress or stop
+            between them: ``state = run(state, state.iteration + 100)`` until no state is
+            active or ``max_iterations`` ran; the result is ``solve``'s.
     """
 
     init: Callable
     update: Callable
     result: Callable
     solve: Callable
+    run: Callable
 
 
 def make_i2c(problem: Problem, config: I2CConfig | None = None):
@@ -716,7 +723,12 @@ def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSol
         """``init``, then ``update`` while a state is active (at most ``max_iterations``)."""
         return _solve(init, update, config.max_iterations, x0_mean, x0_cov, controller)
 
-    return I2CSolver(init, update, _result, solve)
+    def run(state: I2CState, until) -> I2CState:
+        """``update`` while a state is active and fewer than ``min(until, max_iterations)``
+        iterations ran."""
+        return _run(update, config.max_iterations, state, until)
+
+    return I2CSolver(init, update, _result, solve, run)
 
 
 def _init(
@@ -864,3 +876,14 @@ def _solve(
         return (state.iteration < limit) & jnp.any(state.active)
 
     return _result(jax.lax.while_loop(running, update, init(x0_mean, x0_cov, controller)))
+
+
+def _run(update: Callable, limit: int, state: I2CState, until) -> I2CState:
+    """:attr:`I2CSolver.run`: ``update`` while a state is active and fewer than
+    ``min(until, limit)`` iterations ran, in one ``lax.while_loop``."""
+    stop_at = jnp.minimum(jnp.asarray(until, state.iteration.dtype), limit)
+
+    def running(state: I2CState):
+        return (state.iteration < stop_at) & jnp.any(state.active)
+
+    return jax.lax.while_loop(running, update, state)

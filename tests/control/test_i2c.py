@@ -439,3 +439,28 @@ def test_converged_means_the_plan_moved_and_settled():
     assert abs(final - initial) >= moving.threshold
     warm = solver.init(x0, None, jax.tree.map(lambda a: a[0], result.controller))
     assert bool(warm.moved[0])
+
+
+@pytest.mark.compiled
+def test_running_in_chunks_is_solve():
+    """Reference: ``solve`` in one compiled program. ``run(state, until)`` in chunks of 1, 2,
+    3, ... iterations (each its own compiled call, the host between them), then ``result``,
+    gives every output bit for bit, the stopping rule included; ``until`` past
+    ``max_iterations`` stops there."""
+    p, problem = _pendulum_problem()
+    x0 = jnp.array([[3.1, 0.0], [2.5, 0.3], [3.3, -0.1]])
+    config = I2CConfig(
+        horizon=40, threshold=1.0, max_iterations=25, temperature=temperature.Constant(5.0)
+    )
+    solver = make_i2c_solver(problem, config)
+    want = jax.jit(solver.solve)(x0)
+    run = jax.jit(solver.run)
+    state, chunk, calls = jax.jit(solver.init)(x0), 1, 0
+    while int(state.iteration) < config.max_iterations and bool(jnp.any(state.active)):
+        state = run(state, state.iteration + chunk)
+        chunk, calls = chunk + 1, calls + 1
+    got = jax.jit(solver.result)(state)
+    assert calls > 1 and 1 < int(np.max(got.iterations)) < config.max_iterations
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(run(jax.jit(solver.init)(x0), 10**6).iteration) == int(np.max(want.iterations))
