@@ -1,25 +1,30 @@
-"""Real env steps to solve, and wall time per iteration by stage, of the closed MBRL loop,
-beside SAC's env steps to the same bar measured in the same run.
+"""Real env steps to solve, and wall time per iteration by stage, of the closed MBRL loop
+(controllers acting and the distilled policy acting), beside SAC's env steps to the same bar
+measured in the same run.
 
 Run from the repository root::
 
-    .venv/bin/python -m benchmarks.bench_mbrl [--seeds 0,1,2,3,4] [--qube] [--no-sac] \\
-        [--out FILE.json]
+    .venv/bin/python -m benchmarks.bench_mbrl [--seeds 0,1,2,3,4] [--acting controllers,policy] \\
+        [--qube] [--no-sac] [--out FILE.json]
 
-* **mbrl-pendulum** with its defaults for each seed: ``solved_at_env_steps`` (the real steps,
-  exploration included, when all 10 evaluation episodes swing up and hold with a mean cost of
-  at most 150) and the mean wall seconds per iteration of each stage (fit, I2C, act = real
-  roll-outs, eval), from the run's ``metrics.json``.
-* **mbrl-qube** (``--qube``) likewise on Qube-100 (solved: 10/10 up and a mean return of at
-  least 90 % of SAC's 520.8).
+* **mbrl-pendulum** with its defaults for each seed and each ``--acting``:
+  ``solved_at_env_steps`` (the real steps, exploration included, when the loop's bar is met)
+  and the mean wall seconds per iteration of each stage (fit, I2C, distil, act = real
+  roll-outs, eval), from the run's ``metrics.json``. Controllers: all 10 evaluation episodes
+  from their own starts up with a mean cost of at most 150. Policy: the one distilled policy
+  up from all 20 starts of the env's distribution and at least 19 of 20 spread starts, mean
+  cost at most 150; its last policy is then run from 100 fresh spread starts (``evaluate
+  --policy sngp ... --episodes 100 --starts spread --seed 7``): ``spread100_up``.
+* **mbrl-qube** (``--qube``) likewise on Qube-100 (solved: 10/10 up from the env's reset and a
+  mean return of at least 90 % of SAC's 520.8).
 * **SAC** (unless ``--no-sac``): ``pendulum-sac``'s and ``qube-sac``'s settings (Qube-100:
   brax's entropy settings), evaluated every ``--sac_eval_every`` env steps on 10 episodes of
   the deterministic policy; the env steps of the first evaluation whose mean meets the same
-  cost or return bar. This bar omits the "all 10 up" half of the loop's criterion (brax's
+  cost or return bar. This bar omits the "all up" half of the loop's criterion (brax's
   evaluation reports only the mean), so it is, if anything, lenient to SAC.
 
-There is no distillation stage: the loop acts with the I2C controllers (see
-``experiments/mbrl_pendulum.py``), so its stages are fit, I2C, act and eval.
+The JSON holds per system and acting ``loop_steps`` and ``loop_wall_s`` (lists over seeds)
+beside the per-seed rows, and ``sac_steps``/``sac_wall_s``.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
-STAGES = ("fit_s", "plan_s", "act_s", "eval_s")
+STAGES = ("fit_s", "plan_s", "distil_s", "act_s", "eval_s")
 
 
 class _SolvedError(Exception):
@@ -51,19 +56,43 @@ def mbrl(name: str, seed: int, args: list[str]) -> dict:
         if rc != 0:
             return {"seed": seed, "failed": rc}
         metrics = json.loads((out / "metrics.json").read_text())
-    history = metrics["history"]
-    stages = {s: sum(h[s] for h in history) / len(history) for s in STAGES}
+        history = metrics["history"]
+        spread100 = None
+        if metrics.get("acting") == "policy":
+            spread100 = _spread100(name, out / f"iter_{len(history)}" / "policy")
+    stages = {s: sum(h[s] for h in history) / len(history) for s in STAGES if s in history[0]}
     last = history[-1]
-    return {
+    row = {
         "seed": seed,
+        "acting": metrics.get("acting", "controllers"),
         "solved": metrics["solved"],
         "solved_at_env_steps": metrics["solved_at_env_steps"],
         "iterations": len(history),
         "final_n_success": last["n_success"],
-        "final_eval_returns_mean": sum(last["eval_returns"]) / len(last["eval_returns"]),
+        "final_eval_success": {
+            k[len("eval_success_") :]: v for k, v in last.items() if k.startswith("eval_success_")
+        },
         "wall_s": wall,
         "per_iteration_s": stages,
     }
+    if spread100 is not None:
+        row["spread100_up"] = spread100
+    return row
+
+
+def _spread100(name: str, policy_dir: Path) -> int:
+    """Episodes of 100 swung up and held by the stored policy from 100 spread starts: the
+    starts of ``evaluate --starts spread --seed 7`` (:func:`jmbrl.loop.spread_states` from
+    the evaluation's start key)."""
+    from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
+    from jmbrl.envs import make
+    from jmbrl.loop import evaluate, evaluation_keys, spread_states
+
+    pm, info = load_sngp_policy(policy_dir)
+    env = make(info["env_id"], **({"reward": "modified"} if name == "mbrl-qube" else {}))
+    keys = evaluation_keys(7)
+    ev = evaluate(env, as_policy(pm), spread_states(env, keys.x0, 100), keys.rollouts)
+    return int(ev.success.sum())
 
 
 def sac(kind: str, seed: int, eval_every: int) -> dict:
@@ -124,9 +153,10 @@ def _table(name: str, rows: list[dict]) -> None:
             if stages
             else ""
         )
+        extra = f", {r['spread100_up']}/100 spread starts up" if "spread100_up" in r else ""
         print(
             f"  seed {r['seed']}: solved {r['solved']} at {r['solved_at_env_steps']} real steps"
-            f", {r['wall_s']:.0f} s{times}",
+            f", {r['wall_s']:.0f} s{extra}{times}",
             flush=True,
         )
 
@@ -136,6 +166,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0,1,2,3,4", help="pendulum seeds")
+    parser.add_argument("--acting", default="controllers,policy", help="what acts, each")
     parser.add_argument("--qube", action="store_true", help="also mbrl-qube (seed 0)")
     parser.add_argument("--qube_args", default="", help="extra mbrl-qube options")
     parser.add_argument("--no-sac", dest="sac", action="store_false", help="skip SAC")
@@ -143,23 +174,47 @@ def main(argv=None) -> int:
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s]
-    print(f"bench_mbrl: {os.cpu_count()} cores, seeds {seeds}", flush=True)
-    results = {"machine": short_machine_info("models"), "pendulum": [], "qube": [], "sac": []}
-    for seed in seeds:
-        results["pendulum"].append(mbrl("mbrl-pendulum", seed, []))
-        _table("mbrl-pendulum", results["pendulum"][-1:])
+    actings = [a for a in args.acting.split(",") if a]
+    print(f"bench_mbrl: {os.cpu_count()} cores, seeds {seeds}, acting {actings}", flush=True)
+    results = {"machine": short_machine_info("models"), "pendulum": {}, "qube": {}, "sac": []}
+    for acting in actings:
+        rows = results["pendulum"].setdefault(acting, [])
+        for seed in seeds:
+            rows.append(mbrl("mbrl-pendulum", seed, ["--acting", acting]))
+            _table(f"mbrl-pendulum --acting {acting}", rows[-1:])
     if args.qube:
-        results["qube"].append(mbrl("mbrl-qube", 0, args.qube_args.split()))
-        _table("mbrl-qube", results["qube"])
+        for acting in actings:
+            row = mbrl("mbrl-qube", 0, ["--acting", acting, *args.qube_args.split()])
+            results["qube"][acting] = [row]
+            _table(f"mbrl-qube --acting {acting}", [row])
     if args.sac:
         results["sac"].append({"env": "Pendulum-v0", **sac("pendulum", 0, args.sac_eval_every)})
         if args.qube:
             every = 10 * args.sac_eval_every
             results["sac"].append({"env": "Qube-100-v0", **sac("qube", 0, every)})
         _table("SAC (first evaluation meeting the bar)", results["sac"])
+    _summaries(results)
     if args.out:
         write_json(args.out, results)
     return 0
+
+
+def _summaries(results: dict) -> None:
+    """``loop_steps``/``loop_wall_s`` per system and acting (lists over seeds) and
+    ``sac_steps``/``sac_wall_s`` per env, so that a table can be rebuilt from the JSON."""
+    summary = {}
+    for system in ("pendulum", "qube"):
+        for acting, rows in results[system].items():
+            summary[f"{system}_{acting}"] = {
+                "loop_steps": [r.get("solved_at_env_steps") for r in rows],
+                "loop_wall_s": [r.get("wall_s") for r in rows],
+            }
+    for r in results["sac"]:
+        summary[f"sac_{r['env']}"] = {
+            "sac_steps": r["solved_at_env_steps"],
+            "sac_wall_s": r["wall_s"],
+        }
+    results["summary"] = summary
 
 
 if __name__ == "__main__":
