@@ -5,6 +5,8 @@
     python -m experiments.run evaluate --policy sngp runs/qube-chapter4/<ts>/policy \\
         --dynamics sngp runs/qube-chapter4/<ts>/dynamics
     python -m experiments.run evaluate --policy tvlgc runs/i2c-pendulum/<ts>/controllers.npz
+    python -m experiments.run evaluate --policy sngp runs/mbrl-pendulum/<ts>/iter_3/policy \\
+        --episodes 100 --starts spread --seed 7
 
 Policies: ``sac`` (a ``qube-sac``/``pendulum-sac`` ``policy/`` directory), ``sngp`` (an SNGP
 policy checkpoint of ``qube-chapter4``, ``dagger-pendulum`` or ``mm-pendulum``), ``tvlgc``
@@ -12,6 +14,17 @@ policy checkpoint of ``qube-chapter4``, ``dagger-pendulum`` or ``mm-pendulum``),
 (their importance-weighted mixture, from the same initial states). Dynamics: ``env`` (the
 true environment) or ``sngp`` (a dynamics checkpoint of ``sngp-dynamics`` or
 ``qube-chapter4``: its predictive mean, or draws with ``--model_rollout sample``).
+
+Starts (``--starts``): ``auto`` (default) replays the controllers' own ``x0`` for ``tvlgc`` and
+``mixture`` and draws ``--episodes`` starts from the env's initial distribution for ``sac`` and
+``sngp`` (``--seed`` picks them); ``env`` draws them from that distribution for every policy;
+``spread`` from :func:`jmbrl.loop.spread_states` (the pendulum's angle anywhere on the circle,
+velocity in [-2, 2] rad/s). Stored ``tvlgc`` controllers from starts they were not planned
+from act, per start, as the controller planned from the nearest stored ``x0`` (the
+angle-wrapped distance; the log and ``start_controller``, ``start_distance`` in the metrics
+say which); the ``mixture`` weighs all its controllers at every state. The controllers are
+time-indexed: a ``--horizon`` past the steps they cover is refused (exit code 2), and 0 runs
+the environment's horizon or, if shorter, theirs (the log says so).
 
 Rewards and ``done`` are the environment's, on the roll-out's own states (also under the
 model), and returns follow gym's semantics (rewards after the first ``done`` do not count).
@@ -56,7 +69,14 @@ class EvaluateConfig:
     reward: Literal["recorded", "modified", "original"] = option(
         "recorded", "Qube reward (recorded: the checkpoint's, else modified)"
     )
-    episodes: int = option(10, "roll-outs (sac/sngp policies; tvlgc/mixture use their x0)")
+    episodes: int = option(
+        10, "roll-outs from drawn starts (sac/sngp; tvlgc/mixture with --starts env|spread)"
+    )
+    starts: Literal["auto", "env", "spread"] = option(
+        "auto",
+        "initial states: auto (tvlgc/mixture their own x0, else env), env (the env's initial "
+        "distribution), spread (jmbrl.loop.spread_states)",
+    )
     horizon: int = option(0, "steps per roll-out (0: the environment's horizon)")
     model_rollout: Literal["mean", "sample"] = option(
         "mean", "under a learned model: its predictive mean, or a draw per step"
@@ -154,6 +174,84 @@ def _env_vs_model(env, env_ev, model_ev, policy_label: str, dyn_label: str):
     return fit_figure([column], f"{policy_label} policy from the same initial state")
 
 
+# ------------------------------------------------------------------- horizon and starts
+def _horizon(config: EvaluateConfig, env, spec, ctx: RunContext) -> int:
+    """The roll-outs' length: ``--horizon`` or the env's. Time-indexed controllers (tvlgc,
+    mixture) cover a fixed number of steps: a ``--horizon`` past it is refused, and with 0
+    the env's horizon is cut to theirs (and the log says so)."""
+    horizon = config.horizon or int(env.horizon)
+    if spec.x0 is None:  # a state policy: any horizon
+        return horizon
+    from jmbrl.loop.stored import load_controllers
+
+    covered = int(load_controllers(config.policy_path).controller.K.shape[1])
+    if config.horizon > covered:
+        raise ConfigError(
+            f"--horizon {config.horizon}: the controllers at {config.policy_path} cover "
+            f"{covered} steps; pass --horizon {covered} or less (0: {min(covered, horizon)})"
+        )
+    if horizon > covered:
+        ctx.log(
+            f"  the controllers cover {covered} steps, fewer than the environment's horizon "
+            f"{horizon}: the roll-outs run {covered} steps"
+        )
+        horizon = covered
+    return horizon
+
+
+def _starts(config: EvaluateConfig, env, spec, key):
+    """``(x0 [E, n], label)``: the stored controllers' ``x0`` (``--starts auto`` with
+    tvlgc/mixture), ``--episodes`` draws from the env's initial distribution, or from
+    :func:`jmbrl.loop.spread_states`, with the ``--seed``'s key."""
+    from jmbrl.loop import initial_states, spread_states
+
+    if config.starts == "auto" and spec.x0 is not None:
+        return np.asarray(spec.x0), "the controllers' own initial states"
+    if config.starts == "spread":
+        try:
+            x0 = spread_states(env, key, config.episodes)
+        except ValueError as err:
+            raise ConfigError(f"--starts spread: {err}") from None
+        return np.asarray(x0), "starts spread over the state space (jmbrl.loop.spread_states)"
+    x0 = initial_states(env, key, config.episodes)
+    return np.asarray(x0), "the environment's initial distribution"
+
+
+def _nearest_controllers(config: EvaluateConfig, env, spec, x0, ctx: RunContext):
+    """Per-start TVLGCs for starts other than their own: each start takes the controller
+    planned from the nearest stored ``x0`` (angle-wrapped distance, :func:`nearest_rows`).
+    ``(spec, metrics)``: the spec with one controller per start, and ``start_controller``
+    (the stored row each start uses) and ``start_distance`` (to its x0)."""
+    if spec.x0 is None or config.starts == "auto":
+        return spec, {}
+    if spec.per_row is None:  # the mixture: a policy of the state, from any start
+        ctx.log(f"  the mixture weighs all its {spec.x0.shape[0]} controllers at every state")
+        return spec, {}
+    import jax
+
+    from jmbrl.loop import nearest_rows
+
+    angle_dims = tuple(env.angle_dims)
+    rows = np.asarray(nearest_rows(spec.x0, x0, angle_dims))
+    diff = np.asarray(x0, np.float64) - np.asarray(spec.x0, np.float64)[rows]
+    for d in angle_dims:
+        diff[:, d] = np.mod(diff[:, d] + np.pi, 2 * np.pi) - np.pi
+    distance = np.linalg.norm(diff, axis=-1)
+    ctx.log(
+        f"  {x0.shape[0]} starts other than the controllers' own: each uses the controller "
+        f"planned from the nearest of the {spec.x0.shape[0]} stored x0 (angle-wrapped distance "
+        f"{distance.min():.3f}-{distance.max():.3f}; {np.unique(rows).size} controllers used)"
+    )
+    per_row = jax.tree.map(lambda a: a[rows], spec.per_row)
+    spec = dataclasses.replace(spec, per_row=per_row, label=f"{spec.label} (nearest x0)")
+    metrics = {
+        "start_policy": "the controller planned from the nearest stored x0 (angle-wrapped)",
+        "start_controller": rows,
+        "start_distance": distance,
+    }
+    return spec, metrics
+
+
 # ----------------------------------------------------------------------------- the run
 @register(
     "evaluate",
@@ -161,7 +259,7 @@ def _env_vs_model(env, env_ev, model_ev, policy_label: str, dyn_label: str):
     "closed-loop roll-outs of a stored policy (sac|sngp|tvlgc|mixture) in env or SNGP dynamics",
 )
 def run(config: EvaluateConfig, ctx: RunContext) -> dict:
-    from jmbrl.loop import env_step, evaluation_keys, initial_states
+    from jmbrl.loop import env_step, evaluation_keys
     from jmbrl.loop.plots import plot_rollouts
 
     spec = load_policy_spec(config.policy, config.policy_path, config.env)
@@ -180,19 +278,16 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
             f"{env_id} has {env.state_size}"
         )
     step, dyn_info = load_step(config.dynamics, config.dynamics_path, env, config.model_rollout)
-    horizon = config.horizon or int(env.horizon)
+    horizon = _horizon(config, env, spec, ctx)
     key_x0, key_roll = evaluation_keys(config.seed)
-    if spec.x0 is not None:
-        x0 = spec.x0
-        if spec.per_row is not None:  # TVLGCs: no further than their horizon
-            horizon = min(horizon, int(spec.per_row.K.shape[1]))
-    else:
-        x0 = initial_states(env, key_x0, config.episodes)
+    x0, starts = _starts(config, env, spec, key_x0)
+    spec, nearest = _nearest_controllers(config, env, spec, x0, ctx)
     dyn_label = (
         "environment" if config.dynamics == "env" else f"SNGP dynamics ({config.model_rollout})"
     )
     ctx.log(
-        f"{spec.label} policy on {env_id}, {dyn_label}: {x0.shape[0]} roll-outs x {horizon} steps"
+        f"{spec.label} policy on {env_id}, {dyn_label}: {x0.shape[0]} roll-outs x {horizon} "
+        f"steps from {starts}"
     )
     ev = rollouts(env, spec, step, x0, key_roll, horizon)
     returns, ups = ev.returns, ev.success
@@ -205,7 +300,9 @@ def run(config: EvaluateConfig, ctx: RunContext) -> dict:
         "reward": getattr(env.params, "reward_kind", None),
         "horizon": horizon,
         **ev.summary(),
+        "starts": starts,
         "initial_states": x0,
+        **nearest,
     }
     if dyn_info:
         metrics["dynamics_info"] = json.loads(json.dumps(dyn_info, default=str))

@@ -225,3 +225,130 @@ def test_qube_chapter4_data_mixes_sac_and_noise_with_the_requested_probability(s
     )
     zero_share = float(np.mean(traj.actions == 0.0))
     assert abs(zero_share - 0.5) < 0.06, zero_share
+
+
+# ------------------------------------------------------- stored controllers from other starts
+STORED_X0 = np.array([[np.pi, 0.0], [1.0, 1.5], [-2.0, -1.0]], np.float32)
+STEPS = 12
+
+
+@pytest.fixture(scope="module")
+def controllers_npz(tmp_path_factory):
+    """Three TVLGCs of ``STEPS`` steps on the pendulum (PD-like gains, different offsets), as
+    i2c-pendulum writes them (``save_controllers``), planned from ``STORED_X0``."""
+    from types import SimpleNamespace
+
+    from experiments.i2c_pendulum import save_controllers
+    from jmbrl.control import TVLGC
+    from jmbrl.inference import Gaussian
+
+    C, T = STORED_X0.shape[0], STEPS
+    K = np.broadcast_to(np.array([[-1.5, -0.4]], np.float32), (C, T, 1, 2)).copy()
+    K[1] *= 0.5
+    k = (np.arange(C, dtype=np.float32)[:, None, None] - 1.0) * np.ones((C, T, 1), np.float32)
+    bound = np.full((C, T, 1), 2.0, np.float32)
+    ctrl = TVLGC(K, k, np.full((C, T, 1, 1), 0.1, np.float32), -bound, bound)
+    posterior = Gaussian(np.zeros((C, T, 3), np.float32), np.tile(np.eye(3), (C, T, 1, 1)))
+    path = tmp_path_factory.mktemp("ctrl") / "controllers.npz"
+    save_controllers(path, SimpleNamespace(controller=ctrl, posterior=posterior), STORED_X0, 0)
+    return path, ctrl
+
+
+def _numpy_pendulum_return(K, k, x0, steps):
+    """The thesis pendulum (docs/environments.md §2) under ``u = clip(K_t x + k_t, -2, 2)``."""
+    x, cost = np.asarray(x0, np.float64), 0.0
+    for t in range(steps):
+        u = np.clip(K[t] @ x + k[t], -2.0, 2.0)
+        cost += (np.cos(x[0]) - 1) ** 2 + 0.01 * x[1] ** 2 + 0.01 * u[0] ** 2
+        thd = x[1] + 0.05 * (1.5 * 9.80665 * np.sin(x[0]) - 0.01 * x[1] + 3.0 * u[0])
+        x = np.array([x[0] + 0.05 * thd, thd])
+    return -cost
+
+
+def test_evaluate_refuses_a_horizon_the_controllers_do_not_cover(tmp_path, capsys, controllers_npz):
+    """Reference: the file's own length (``STEPS``). ``--horizon 1000`` is refused with exit
+    code 2 naming --horizon and that length, and no run directory is left."""
+    path, _ = controllers_npz
+    for kind in ("tvlgc", "mixture"):
+        out = tmp_path / kind
+        code = main(
+            ["evaluate", "--policy", kind, str(path), "--horizon", "1000", "--out", str(out)]
+        )
+        assert code == 2
+        err = capsys.readouterr().err
+        assert f"--horizon 1000: the controllers at {path} cover {STEPS} steps" in err, err
+        assert not out.exists()
+
+
+def test_evaluate_tvlgc_from_other_starts_uses_the_nearest_controller(
+    tmp_path, capsys, controllers_npz
+):
+    """References: ``jmbrl.loop.spread_states`` with the seed's key (the starts), the nearest
+    stored x0 by a NumPy angle-wrapped distance (the controller each start uses), and a NumPy
+    loop of that controller on the pendulum's equations (the returns). With --horizon 0 the
+    roll-outs run the controllers' length, and the log says so."""
+    from jmbrl.loop import evaluation_keys, spread_states
+
+    path, ctrl = controllers_npz
+    out = tmp_path / "spread"
+    args = ["evaluate", "--policy", "tvlgc", str(path), "--starts", "spread", "--episodes", "6"]
+    assert main([*args, "--seed", "3", "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    got = _metrics(out)
+    assert got["horizon"] == STEPS and f"the controllers cover {STEPS} steps" in log
+    assert "each uses the controller planned from the nearest" in log
+    env = make("Pendulum-v0")
+    want_x0 = np.asarray(spread_states(env, evaluation_keys(3).x0, 6))
+    np.testing.assert_array_equal(got["initial_states"], want_x0)
+    diff = want_x0[:, None, :] - STORED_X0[None].astype(np.float64)
+    diff[..., 0] = np.angle(np.exp(1j * diff[..., 0]))  # wrapped to (-pi, pi]
+    rows = np.argmin((diff**2).sum(-1), axis=1)
+    assert got["start_controller"] == rows.tolist()
+    np.testing.assert_allclose(got["start_distance"], np.sqrt((diff**2).sum(-1).min(1)), rtol=1e-5)
+    K, k = np.asarray(ctrl.K), np.asarray(ctrl.k)
+    want = [_numpy_pendulum_return(K[r], k[r], x, STEPS) for r, x in zip(rows, want_x0)]
+    np.testing.assert_allclose(got["returns"], want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def sngp_policy_dir(tmp_path_factory):
+    """An untrained SNGP pendulum policy (angle encoded, actions within +-2)."""
+    from jmbrl.agents.distill import distilled_policy
+    from jmbrl.agents.sngp_policy import save_sngp_policy
+
+    model = SNGP(out_dim=1, hidden=(4,), num_features=8)
+    variables = model.init(jax.random.key(1), jnp.zeros((1, 3)))
+    pm = distilled_policy(model, variables, 2, (0,), low=-2.0, high=2.0)
+    path = tmp_path_factory.mktemp("sngp") / "policy"
+    save_sngp_policy(path, pm, env_id="Pendulum-v0")
+    return path
+
+
+def test_evaluate_sngp_draws_fresh_starts_per_seed_and_from_the_spread(tmp_path, sngp_policy_dir):
+    """Reference: ``jmbrl.loop.initial_states`` / ``spread_states`` with the key of
+    ``evaluation_keys(seed)``: ``--episodes N --seed S`` draws N starts from the env's
+    initial distribution (another seed, other starts), ``--starts spread`` from the spread."""
+    from experiments.evaluation import EvaluateConfig, _starts
+    from jmbrl.loop import evaluation_keys, initial_states, spread_states
+    from jmbrl.loop.stored import load_stored_policy
+
+    env = make("Pendulum-v0")
+    base = ["evaluate", "--policy", "sngp", str(sngp_policy_dir), "--horizon", "3", "--quiet"]
+    runs = {}
+    for name, extra in {
+        "env": ["--episodes", "4", "--seed", "2"],
+        "spread": ["--episodes", "5", "--seed", "1", "--starts", "spread"],
+    }.items():
+        assert main([*base, *extra, "--out", str(tmp_path / name)]) == 0
+        runs[name] = _metrics(tmp_path / name)
+    want = np.asarray(initial_states(env, evaluation_keys(2).x0, 4))
+    np.testing.assert_array_equal(runs["env"]["initial_states"], want)
+    assert len(runs["env"]["returns"]) == 4
+    want = np.asarray(spread_states(env, evaluation_keys(1).x0, 5))
+    np.testing.assert_array_equal(runs["spread"]["initial_states"], want)
+    assert runs["spread"]["starts"].startswith("starts spread")
+    # another seed, other starts (the same selection as the run's)
+    spec = load_stored_policy("sngp", str(sngp_policy_dir))
+    config = EvaluateConfig(policy="sngp", policy_path=str(sngp_policy_dir), episodes=4)
+    other, _ = _starts(config, env, spec, evaluation_keys(3).x0)
+    assert other.shape == (4, 2) and not np.allclose(other, runs["env"]["initial_states"])
