@@ -27,12 +27,13 @@ import dataclasses
 import datetime as _dt
 import json
 import math
+import os
 import sys
 import time
 import typing
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -44,11 +45,14 @@ __all__ = [
     "Experiment",
     "RunContext",
     "check_finite",
+    "check_memory",
     "check_resume",
     "line_or_marker",
     "symlog_axis",
     "check_values",
     "config_from_args",
+    "machine_memory",
+    "memory_estimate",
     "register",
 ]
 
@@ -173,6 +177,16 @@ _UNIT_OPEN = (lambda v: 0 <= v < 1, "in [0, 1)")
 _UNIT_CLOSED = (lambda v: 0 <= v <= 1, "in [0, 1]")
 _DISCOUNT = (lambda v: 0 < v <= 1, "in (0, 1]")
 SEED_RANGE = (0, 2**32 - 1)
+#: the counts and sizes of the value table (each >= 1, or 0 where 0 is its default)
+SIZE_KEYS = tuple(
+    "batch_size budget buffer_size data_rollouts dyn_batch_size dyn_epochs"
+    " dyn_num_features dyn_hidden dyn_layers episodes episodes_per_round epochs"
+    " epochs_per_round eval_episodes eval_rollouts explore_episodes explore_horizon"
+    " grad_updates_per_step hidden horizon initial_states iterations layers"
+    " max_iterations max_replay_size num_envs num_features num_points num_rollouts"
+    " pendulum_steps pol_batch_size pol_num_features pol_hidden pol_layers qube_steps"
+    " rounds steps replan_every cost_order episode".split()
+)
 VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "seed": (lambda v: SEED_RANGE[0] <= v <= SEED_RANGE[1], f"in [0, {SEED_RANGE[1]}]"),
     **dict.fromkeys(
@@ -182,18 +196,7 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
         ).split(),
         _POSITIVE,
     ),
-    **dict.fromkeys(
-        (
-            "batch_size budget buffer_size data_rollouts dyn_batch_size dyn_epochs"
-            " dyn_num_features dyn_hidden dyn_layers episodes episodes_per_round epochs"
-            " epochs_per_round eval_episodes eval_rollouts explore_episodes explore_horizon"
-            " grad_updates_per_step hidden horizon initial_states iterations layers"
-            " max_iterations max_replay_size num_envs num_features num_points num_rollouts"
-            " pendulum_steps pol_batch_size pol_num_features pol_hidden pol_layers qube_steps"
-            " rounds steps replan_every cost_order episode"
-        ).split(),
-        _AT_LEAST_ONE,
-    ),
+    **dict.fromkeys(SIZE_KEYS, _AT_LEAST_ONE),
     **dict.fromkeys(
         (
             "action_penalty barrier barrier_from bandwidth dither_std dynamics_jitter noise_std"
@@ -294,6 +297,290 @@ def config_from_args(config_cls: type, args: list[str]):
         except ValueError as err:
             raise ConfigError(str(err)) from None
     return config
+
+
+# --------------------------------------------------------------------------- memory sizes
+# A run whose arrays cannot fit is refused before any work (exit code 2), naming the size keys
+# and the estimated memory: a rough estimate per experiment (within a factor of about two of
+# the peak resident memory measured for i2c-pendulum at 1 000 and 8 000 initial states),
+# enough to tell a typo (--initial_states 100000000) from a large run. The keys of the value
+# table that only count repetitions (epochs, iterations, rounds, steps) hold no memory.
+F32 = 4  # bytes per float32
+#: size keys of the value table that count repetitions in time, not arrays in memory
+TIME_KEYS = frozenset(
+    "epochs epochs_per_round dyn_epochs iterations rounds steps num_evals grad_updates_per_step"
+    " replan_every".split()
+)
+HORIZONS = {  # the environments' episode lengths (jmbrl.envs)
+    "Pendulum-v0": 200, "GymPendulum-v1": 200, "Qube-100-v0": 600, "Qube-250-v0": 1500,
+    "Qube-500-v0": 3000,
+}  # fmt: skip
+
+
+class MemoryTerm(NamedTuple):
+    """A part of a run's memory: the ``keys`` whose values size it, what it holds, bytes."""
+
+    keys: tuple[str, ...]
+    what: str
+    bytes: float
+
+
+def _size(config, key: str, auto: float = 1) -> float:
+    """``config.key`` as a number (``auto`` where it is 0, "choose for me", or absent)."""
+    value = getattr(config, key, 0)
+    return float(value) if value else float(auto)
+
+
+def _i2c_terms(config, n: int, m: int, horizon: float, states="initial_states") -> list:
+    """I2C on ``N`` states over ``T`` steps: the beliefs, controllers and filter passes kept
+    per state and step (about 120 floats for the pendulum plus the nudge's nodes, scaled by
+    the joint's size squared) and the per-iteration metrics ``[max_iterations, N]``."""
+    N, d = _size(config, states), n + m
+    order = _size(config, "cost_order", 3)
+    nodes = 100 * order if getattr(config, "cost_rule", "") == "monte-carlo" else order**d
+    per_step = 120 * (d / 3) ** 2 + nodes
+    keys = (states, "horizon", "episode", "plan_margin", "cost_order")
+    terms = [MemoryTerm(keys, "I2C's beliefs and controllers", F32 * N * horizon * per_step)]
+    if hasattr(config, "cost_order"):
+        terms.append(MemoryTerm(("cost_order", states), "I2C's nudge nodes", F32 * N * nodes * d))
+    if hasattr(config, "max_iterations"):
+        its = _size(config, "max_iterations", 100)
+        metrics = 2 * 6 * F32 * its * N  # the state's and the result's
+        terms.append(MemoryTerm(("max_iterations", states), "I2C's per-iteration metrics", metrics))
+    return terms
+
+
+def _net_terms(config, prefix: str = "", batch_auto: float = 256, data_dim: float = 8) -> list:
+    """An SNGP (or MLP) with ``[prefix]hidden`` x ``[prefix]layers`` and ``[prefix]num_features``:
+    its parameters with Adam's moments and gradients (the head's covariance factor is features
+    x features) and a minibatch's activations."""
+    h = _size(config, f"{prefix}hidden", 128)
+    L = _size(config, f"{prefix}layers", 2)
+    D = _size(config, f"{prefix}num_features", 256)
+    B = _size(config, f"{prefix}batch_size", batch_auto)
+    params = L * h * h + data_dim * h + D * h + D * D + D * data_dim
+    keys = tuple(f"{prefix}{k}" for k in ("hidden", "layers", "num_features"))
+    return [
+        MemoryTerm(keys, "the network's parameters and Adam's state", 5 * F32 * params),
+        MemoryTerm(
+            (f"{prefix}batch_size", *keys), "a minibatch's activations", 4 * F32 * B * (L * h + D)
+        ),
+    ]
+
+
+def _rollouts(keys: tuple[str, ...], what: str, count: float, steps: float, width: float):
+    """Roll-outs kept whole: states, observations, actions, rewards (``width`` floats a
+    step), on the device, on the host and in the figures (x 3)."""
+    return MemoryTerm(keys, what, 3 * F32 * count * steps * width)
+
+
+def _env_id(config, *fields: str, default: str = "Pendulum-v0") -> str:
+    for field in fields:
+        value = getattr(config, field, "")
+        if value in HORIZONS:
+            return value
+    return default
+
+
+def _i2c_pendulum_memory(c) -> list:
+    margin = 40 if getattr(c, "dynamics", "true") == "sngp" else 0
+    horizon = _size(c, "horizon", _size(c, "episode", 200) + margin)
+    return [
+        *_i2c_terms(c, 2, 1, horizon),
+        _rollouts(("initial_states", "episode"), "the closed-loop roll-outs",
+                  _size(c, "initial_states"), _size(c, "episode", 200), 10),
+    ]  # fmt: skip
+
+
+def _envs_demo_memory(c) -> list:
+    qube_steps = _size(c, "qube_steps", HORIZONS[_env_id(c, "qube_env", default="Qube-500-v0")])
+    R = _size(c, "num_rollouts")
+    return [
+        _rollouts(("num_rollouts", "pendulum_steps"), "the pendulum roll-outs", R,
+                  _size(c, "pendulum_steps"), 8),
+        _rollouts(("num_rollouts", "qube_steps"), "the Qube roll-outs (two policies)", 2 * R,
+                  qube_steps, 13),
+    ]  # fmt: skip
+
+
+def _evaluate_memory(c) -> list:
+    horizon = _size(c, "horizon", HORIZONS[_env_id(c, "env", default="Qube-500-v0")])
+    return [
+        _rollouts(("episodes", "horizon"), "the roll-outs (in the model and the env)",
+                  2 * _size(c, "episodes"), horizon, 14),
+    ]  # fmt: skip
+
+
+def _sngp_1d_memory(c) -> list:
+    P = _size(c, "num_points")
+    h, L, D = _size(c, "hidden"), _size(c, "layers"), _size(c, "num_features")
+    return [
+        MemoryTerm(("num_points", "hidden", "layers", "num_features"),
+                   "the data's activations", 4 * F32 * P * (L * h + D)),
+        *_net_terms(c, batch_auto=P, data_dim=1),
+    ]  # fmt: skip
+
+
+def _sngp_dynamics_memory(c) -> list:
+    qube = _env_id(c, "env").startswith("Qube")
+    horizon = _size(c, "horizon", HORIZONS["Qube-500-v0"] if qube else 50)
+    count = _size(c, "num_rollouts", 50 if qube else 100) + _size(c, "eval_rollouts", 12)
+    return [
+        _rollouts(("num_rollouts", "eval_rollouts", "horizon"), "the roll-outs",
+                  count, horizon, 20),
+        *_net_terms(c, batch_auto=2000 if qube else 256),
+    ]  # fmt: skip
+
+
+def _sac_memory(c, obs: int, env_id: str) -> list:
+    horizon = _size(c, "horizon", HORIZONS[env_id])
+    h, L = _size(c, "hidden", 64), _size(c, "layers", 2)
+    params = 6 * (L * h * h + 2 * obs * h)  # the actor, two critics, their targets
+    return [
+        MemoryTerm(("max_replay_size",), "the replay buffer",
+                   F32 * _size(c, "max_replay_size") * (2 * obs + 4)),
+        MemoryTerm(("hidden", "layers"), "the networks and Adam's state", 4 * F32 * params),
+        MemoryTerm(("batch_size", "num_envs", "hidden", "layers"), "a minibatch's activations",
+                   8 * F32 * (_size(c, "batch_size") + _size(c, "num_envs")) * L * h),
+        _rollouts(("eval_episodes", "horizon"), "the evaluation roll-outs",
+                  _size(c, "eval_episodes"), horizon, 2 * obs + 3),
+    ]  # fmt: skip
+
+
+def _qube_chapter4_memory(c) -> list:
+    horizon = HORIZONS[_env_id(c, "env", default="Qube-500-v0")]
+    return [
+        _rollouts(("data_rollouts",), "the dynamics data", _size(c, "data_rollouts"), horizon, 15),
+        *_net_terms(c, "dyn_", 2000),
+        MemoryTerm(("buffer_size",), "DAgger's buffer", 4 * F32 * _size(c, "buffer_size") * 8),
+        _rollouts(("episodes_per_round",), "a DAgger round's roll-outs",
+                  _size(c, "episodes_per_round"), horizon, 15),
+        *_net_terms(c, "pol_", 256),
+        _rollouts(("eval_episodes",), "the evaluation roll-outs (four combinations)",
+                  4 * _size(c, "eval_episodes"), horizon, 15),
+    ]  # fmt: skip
+
+
+def _dagger_pendulum_memory(c) -> list:
+    return [
+        *_i2c_terms(c, 2, 1, 200),
+        MemoryTerm(("buffer_size",), "DAgger's buffer", 4 * F32 * _size(c, "buffer_size") * 6),
+        _rollouts(("episodes_per_round",), "a round's roll-outs",
+                  _size(c, "episodes_per_round"), 200, 10),
+        *_net_terms(c),
+    ]  # fmt: skip
+
+
+def _mm_pendulum_memory(c) -> list:
+    return [*_i2c_terms(c, 2, 1, 200), *_net_terms(c)]
+
+
+def _mbrl_memory(c) -> list:
+    env_id = _env_id(c, "env")
+    qube = env_id.startswith("Qube")
+    n = 4 if qube else 2
+    horizon = HORIZONS[env_id] + _size(c, "plan_margin", 0 if qube else 40)
+    states = max(_size(c, "initial_states"), _size(c, "plan_states"))
+    plan = [
+        t._replace(bytes=t.bytes * states / _size(c, "initial_states"))
+        for t in _i2c_terms(c, n, 1, horizon)
+    ]
+    return [
+        *plan,
+        MemoryTerm(("budget",), "the real transitions and the model's training copies",
+                   4 * F32 * _size(c, "budget") * (3 * n + 4)),
+        _rollouts(("explore_episodes", "explore_horizon"), "the exploration episodes",
+                  _size(c, "explore_episodes"), _size(c, "explore_horizon"), 3 * n + 3),
+        _rollouts(("episodes",), "an iteration's real episodes", _size(c, "episodes"),
+                  HORIZONS[env_id], 3 * n + 3),
+        _rollouts(("eval_states",), "the evaluation roll-outs",
+                  2 * _size(c, "eval_states", 20), HORIZONS[env_id], 3 * n + 3),
+        *_net_terms(c),
+    ]  # fmt: skip
+
+
+def _multihost_memory(c) -> list:
+    horizon = _size(c, "horizon", 200)
+    return [
+        *_i2c_terms(c, 2, 1, horizon),
+        _rollouts(("num_rollouts", "horizon"), "the swing-up roll-outs",
+                  _size(c, "num_rollouts"), horizon, 8),
+        MemoryTerm(("num_points",), "the SNGP's data", 4 * F32 * _size(c, "num_points") * 8),
+        *_net_terms(c),
+    ]  # fmt: skip
+
+
+#: per experiment, ``estimate(config) -> [MemoryTerm]`` (a rough peak of its arrays)
+MEMORY_ESTIMATES: dict[str, Callable[[Any], list]] = {
+    "i2c-pendulum": _i2c_pendulum_memory,
+    "envs-demo": _envs_demo_memory,
+    "evaluate": _evaluate_memory,
+    "sngp-1d": _sngp_1d_memory,
+    "sngp-dynamics": _sngp_dynamics_memory,
+    "pendulum-sac": lambda c: _sac_memory(c, 3, _env_id(c, "env")),
+    "qube-sac": lambda c: _sac_memory(c, 6, _env_id(c, "env", default="Qube-500-v0")),
+    "qube-chapter4": _qube_chapter4_memory,
+    "dagger-pendulum": _dagger_pendulum_memory,
+    "mm-pendulum": _mm_pendulum_memory,
+    "mbrl-pendulum": _mbrl_memory,
+    "mbrl-qube": _mbrl_memory,
+    "multihost-demo": _multihost_memory,
+}
+
+
+def memory_estimate(name: str, config) -> list[MemoryTerm]:
+    """The rough memory of experiment ``name`` with ``config``, by part; an experiment
+    without an estimate gets ``[]``."""
+    estimate = MEMORY_ESTIMATES.get(name)
+    return [] if estimate is None else list(estimate(config))
+
+
+def machine_memory() -> int:
+    """Bytes of memory this process may use: the physical memory (``os.sysconf`` pages), or
+    the cgroup's limit where lower; ``JMBRL_MEMORY_BYTES`` overrides both."""
+    override = os.environ.get("JMBRL_MEMORY_BYTES")
+    if override:
+        return int(float(override))
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    for limit in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(limit).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, int(text))
+    return int(total)
+
+
+def _show_bytes(n: float) -> str:
+    for unit, size in (("EB", 1e18), ("PB", 1e15), ("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 1e3:.3g} kB"
+
+
+def check_memory(name: str, config, available: float | None = None) -> None:
+    """``ConfigError`` when the rough memory of experiment ``name`` with ``config``
+    (:func:`memory_estimate`) exceeds ``available`` (default :func:`machine_memory`), naming
+    the keys of its largest part with their values and the estimate."""
+    terms = memory_estimate(name, config)
+    total = sum(t.bytes for t in terms)
+    available = machine_memory() if available is None else available
+    if total <= available:
+        return
+    worst = max(terms, key=lambda t: t.bytes)
+    keys = [k for k in worst.keys if getattr(config, k, 0)]  # set (0: automatic)
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+
+    def grown(key):  # how far a key is past its default
+        return float(getattr(config, key)) / max(float(defaults.get(key) or 1), 1.0)
+
+    sizes = " x ".join(f"--{k} {_show(getattr(config, k))}" for k in keys)
+    raise ConfigError(
+        f"{sizes} needs about {_show_bytes(worst.bytes)} of memory for {worst.what} (about "
+        f"{_show_bytes(total)} in all, a rough estimate); this machine has "
+        f"{_show_bytes(available)}: lower --{max(keys, key=grown)}"
+    )
 
 
 # ------------------------------------------------------------------------------- run output

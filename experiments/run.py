@@ -9,7 +9,9 @@ Usage::
 
 Each run writes ``runs/<name>/<timestamp>/`` (or ``--out DIR``, which must be new or empty)
 with ``config.json`` (written first), ``metrics.json`` (written last) and its PNG plots.
-Bad names, keys or values exit with code 2 and say what is valid, before any work.
+Bad names, keys or values exit with code 2 and say what is valid, before any work; so do
+sizes whose memory cannot fit (a rough estimate per experiment against the machine's memory,
+:func:`experiments.core.check_memory`).
 
 A run that fails midway writes ``failed.json`` (the error, its type, the time) instead of
 ``metrics.json`` and exits with code 1; Ctrl-C (SIGINT) and SIGTERM stop it with one line,
@@ -37,6 +39,7 @@ from experiments import REGISTRY  # noqa: F401  (imports register every experime
 from experiments.core import (
     ConfigError,
     RunContext,
+    check_memory,
     config_from_args,
     describe_config,
     new_run_dir,
@@ -187,6 +190,7 @@ def _parse(argv: list[str]) -> _Invocation | int:
             print("  --out DIR (default runs/<name>/<timestamp>)  --quiet")
             return 0
         config = config_from_args(experiment.config_cls, rest)
+        check_memory(name, config)  # sizes that cannot fit: refused before any work
         return _Invocation(name, experiment, config, new_run_dir(name, opts["out"]), opts["quiet"])
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -222,3 +222,46 @@ def test_symlog_axes_label_values_inside_one_decade_and_single_points_get_a_mark
     (line,) = ax.plot([0], [150.0], **line_or_marker(1))
     assert line.get_marker() == "o" and line_or_marker(5) == {}
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------ memory that cannot fit
+@pytest.mark.parametrize(
+    "argv, key, unit",
+    [
+        (["i2c-pendulum", "--initial_states", "100000000"], "initial_states", "TB"),
+        (["i2c-pendulum", "--max_iterations", "100000000"], "max_iterations", "GB"),
+        (["envs-demo", "--pendulum_steps", "100000000"], "pendulum_steps", "GB"),
+        (["evaluate", "--policy", "sac", "x", "--episodes", "100000000"], "episodes", "TB"),
+    ],
+)
+def test_sizes_that_cannot_fit_are_refused_before_any_work(argv, key, unit, capsys, tmp_path):
+    """Reference: the machine's memory (``os.sysconf``) against the arrays such a run holds
+    (I2C's beliefs, its per-iteration metrics ``[max_iterations, N]``, whole roll-outs): exit
+    code 2, the key, its value and the estimate named, and no run directory."""
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"--{key} 100000000" in err and f"lower --{key}" in err, err
+    assert f" {unit} of memory" in err and "this machine has" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_every_size_key_of_the_value_table_has_a_memory_estimate(monkeypatch):
+    """Reference: the value table's size keys (``SIZE_KEYS``, less the ones that count
+    repetitions in time, ``TIME_KEYS``). In every experiment each of them at 10^15 is refused
+    naming it, while the defaults fit in 1 GB; and the limit is the machine's (here set to 1
+    kB by ``JMBRL_MEMORY_BYTES``: the defaults are refused too)."""
+    from experiments.core import SIZE_KEYS, TIME_KEYS, check_memory, memory_estimate
+
+    for name, experiment in REGISTRY.items():
+        base = experiment.config_cls()
+        assert 0 < sum(t.bytes for t in memory_estimate(name, base)) < 1e9, name
+        check_memory(name, base)
+        for field in dataclasses.fields(base):
+            if field.name not in SIZE_KEYS or field.name in TIME_KEYS:
+                continue
+            huge = dataclasses.replace(base, **{field.name: 10**15})
+            with pytest.raises(ConfigError, match=f"lower --{field.name}$"):
+                check_memory(name, huge)
+    monkeypatch.setenv("JMBRL_MEMORY_BYTES", "1000")
+    with pytest.raises(ConfigError, match="this machine has 1 kB"):
+        check_memory("i2c-pendulum", REGISTRY["i2c-pendulum"].config_cls())
