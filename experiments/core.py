@@ -47,6 +47,7 @@ __all__ = [
     "check_finite",
     "check_memory",
     "check_resume",
+    "check_resume_path",
     "line_or_marker",
     "symlog_axis",
     "check_values",
@@ -54,6 +55,7 @@ __all__ = [
     "machine_memory",
     "memory_estimate",
     "register",
+    "remove_run_dir",
 ]
 
 
@@ -104,6 +106,16 @@ def _parse_value(key: str, text: str, tp: Any, allow_nan: bool = False) -> Any:
         for choice in choices:
             if str(choice) == text:
                 return choice
+        if key == "env" or key.endswith("_env"):  # an environment id
+            if text not in HORIZONS:
+                raise ConfigError(
+                    f"--{key}: unknown environment id {text!r}; valid ids: "
+                    + ", ".join(map(str, choices))
+                )
+            raise ConfigError(
+                f"--{key}: {text} is an environment id, but this experiment runs "
+                + ", ".join(map(str, choices))
+            )
         raise ConfigError(f"--{key}: {text!r} is not one of {', '.join(map(str, choices))}")
     if origin is tuple:
         args = typing.get_args(tp)
@@ -290,6 +302,7 @@ def config_from_args(config_cls: type, args: list[str]):
             i += 1
     config = config_cls(**overrides)
     check_values(config)
+    check_resume_path(config)
     validate = getattr(config, "validate", None)
     if validate is not None:
         try:
@@ -584,8 +597,15 @@ def check_memory(name: str, config, available: float | None = None) -> None:
 
 
 # ------------------------------------------------------------------------------- run output
-def new_run_dir(name: str, out: str | None, root: str | Path = "runs") -> Path:
-    """``runs/<name>/<timestamp>/`` (unique), or ``out``, which must not hold results yet."""
+def new_run_dir(
+    name: str, out: str | None, root: str | Path = "runs", created: list | None = None
+) -> Path:
+    """``runs/<name>/<timestamp>/`` (unique), or ``out``, which must not hold results yet.
+
+    A directory that cannot be created (a path through a file, a place without write
+    permission) is a :class:`ConfigError` naming it. ``created`` (a list) gets the
+    directories made here, outermost first, so that a refused run can remove them again
+    (:func:`remove_run_dir`)."""
     if out is not None:
         path = Path(out)
         if path.exists() and not path.is_dir():
@@ -595,7 +615,7 @@ def new_run_dir(name: str, out: str | None, root: str | Path = "runs") -> Path:
                 f"--out {path} already exists and is not empty; choose a new directory "
                 "(nothing already saved is overwritten)"
             )
-        path.mkdir(parents=True, exist_ok=True)
+        _make_dirs(path, f"--out {path}", created)
         return path
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     base = Path(root) / name / stamp
@@ -603,8 +623,52 @@ def new_run_dir(name: str, out: str | None, root: str | Path = "runs") -> Path:
     while path.exists():
         path = base.with_name(f"{stamp}-{n}")
         n += 1
-    path.mkdir(parents=True)
+    _make_dirs(path, f"the run directory {path} (choose another with --out DIR)", created)
     return path
+
+
+def _make_dirs(path: Path, what: str, created: list | None) -> None:
+    """``path.mkdir(parents=True)``, an ``OSError`` as a one-line :class:`ConfigError`."""
+    missing, existing = [], path
+    while not existing.exists() and existing != existing.parent:
+        missing.append(existing)
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise ConfigError(f"{what} cannot be created: {existing} is a file, not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{what} cannot be created: {err.strerror or err}") from None
+    if created is not None:
+        created.extend(reversed(missing))
+
+
+def remove_run_dir(path: Path, created=()) -> None:
+    """Remove the directory of a refused run: ``path`` if it holds nothing but its
+    ``config.json``, then the directories in ``created`` (:func:`new_run_dir`) left empty,
+    so that a refused run leaves no empty ``runs/<name>/`` behind."""
+    path = Path(path)
+    if path.is_dir() and {p.name for p in path.iterdir()} <= {"config.json"}:
+        (path / "config.json").unlink(missing_ok=True)
+        path.rmdir()
+    for directory in sorted(map(Path, created), key=lambda p: len(p.parts), reverse=True):
+        if directory.is_dir() and not any(directory.iterdir()):
+            directory.rmdir()
+
+
+def check_resume_path(config) -> None:
+    """A ``--resume`` path that does not exist, or is not a run's directory, as a
+    :class:`ConfigError` saying so (before the experiment's own checks of what it holds)."""
+    resume = getattr(config, "resume", "")
+    if not isinstance(resume, str) or not resume:
+        return
+    path = Path(resume)
+    if not path.exists():
+        raise ConfigError(f"--resume {resume}: the path does not exist")
+    if not path.is_dir():
+        raise ConfigError(f"--resume {resume} is a file, not a run directory")
+    if not (path / "config.json").is_file():
+        raise ConfigError(f"--resume {resume} is not a run directory (it has no config.json)")
 
 
 def check_resume(run_dir: Path, config: Any, experiment: str, free: tuple[str, ...]) -> None:

@@ -90,6 +90,13 @@ class EvaluateConfig:
             raise ValueError("--dynamics sngp needs a checkpoint path: --dynamics sngp PATH")
         if self.episodes < 1 or self.horizon < 0:
             raise ValueError("--episodes must be >= 1 and --horizon >= 0")
+        if self.env:
+            from jmbrl.envs import ENV_IDS
+
+            if self.env not in ENV_IDS:
+                raise ValueError(
+                    f"--env: unknown environment id {self.env!r}; valid ids: {', '.join(ENV_IDS)}"
+                )
 
 
 # ------------------------------------------------------------------------------ loading

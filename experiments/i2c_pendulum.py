@@ -271,9 +271,10 @@ CHUNK_S = 0.5
 PROGRESS_S = 3.0
 
 
-def _solve(problem, i2c_config, x0, ctx, label: str):
+def _solve(problem, i2c_config, x0, ctx, label: str, hint: str = ""):
     """Run the batched I2C solve in host-visible chunks (:func:`_run_in_chunks`); ``(result,
-    compile_s, run_s)``. The result is the one-program ``solve``'s, bit for bit."""
+    compile_s, run_s)``. The result is the one-program ``solve``'s, bit for bit. A lost
+    covariance is a ``FloatingPointError`` ending with ``hint`` (the settings to change)."""
     import jax
     import jax.numpy as jnp
 
@@ -299,6 +300,7 @@ def _solve(problem, i2c_config, x0, ctx, label: str):
         bad = np.flatnonzero(~np.asarray(result.ok)).tolist()
         raise FloatingPointError(
             f"I2C ({label}): a covariance was not positive definite for initial states {bad}"
+            + (f"; {hint}" if hint else "")
         )
     ctx.log(
         f"  {label}: compile {compile_s:.2f} s, run {run_s:.3f} s, iterations "
@@ -363,6 +365,13 @@ def _effect(result, threshold: float) -> _Effect:
     max_action = np.asarray(result.metrics.max_action)[last, cols]
     floor = np.maximum(threshold, 1e-3 * np.abs(initial))
     return _Effect(initial, change, max_action, np.abs(change) < floor)
+
+
+def _divergence_hint(config: I2CPendulumConfig) -> str:
+    """The settings to change when a covariance lost positive definiteness."""
+    if config.temperature == "constant":
+        return f"lower --alpha (now {config.alpha:g}; default 5) or try --temperature polyak"
+    return f"try --temperature constant --alpha 5 (now --temperature {config.temperature})"
 
 
 def _warn_if_idle(config: I2CPendulumConfig, plan, result, ctx: RunContext) -> None:
@@ -554,7 +563,8 @@ def _true_dynamics_metrics(config: I2CPendulumConfig, plan: _Plan, ev, ctx: RunC
     """The same I2C on the true dynamics from the same initial states, and the ratio of the
     model-based env cost (``ev``) to its env cost."""
     label = "the true dynamics"
-    ref, _, _ = _solve(plan.true_problem, plan.i2c_config, plan.x0, ctx, label)
+    hint = _divergence_hint(config)
+    ref, _, _ = _solve(plan.true_problem, plan.i2c_config, plan.x0, ctx, label, hint)
     ref_ev, _ = _closed_loop(plan, plan.true_problem, ref, label, config, ctx)
     metrics = {
         "true_dynamics_env_cost": ref_ev.costs,
@@ -592,7 +602,8 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
         f"temperature {config.temperature}, up to {config.max_iterations} iterations, on "
         f"{plan.where}"
     )
-    result, compile_s, run_s = _solve(plan.problem, plan.i2c_config, plan.x0, ctx, plan.where)
+    hint = _divergence_hint(config)
+    result, compile_s, run_s = _solve(plan.problem, plan.i2c_config, plan.x0, ctx, plan.where, hint)
     _warn_if_idle(config, plan, result, ctx)
     ev, mpc = _closed_loop(plan, plan.problem, result, plan.where, config, ctx)
     check_finite("environment roll-outs", ev.trajectory.states)

@@ -44,6 +44,7 @@ from experiments.core import (
     describe_config,
     new_run_dir,
     print_list,
+    remove_run_dir,
 )
 
 DEFAULT_EXPERIMENT = "i2c-pendulum"
@@ -161,6 +162,7 @@ class _Invocation(NamedTuple):
     config: Any  # the experiment's config dataclass
     out_dir: Path
     quiet: bool
+    created: tuple[Path, ...] = ()  # the directories new_run_dir made (removed if refused)
 
 
 def _parse(argv: list[str]) -> _Invocation | int:
@@ -191,7 +193,9 @@ def _parse(argv: list[str]) -> _Invocation | int:
             return 0
         config = config_from_args(experiment.config_cls, rest)
         check_memory(name, config)  # sizes that cannot fit: refused before any work
-        return _Invocation(name, experiment, config, new_run_dir(name, opts["out"]), opts["quiet"])
+        created: list[Path] = []
+        out_dir = new_run_dir(name, opts["out"], created=created)
+        return _Invocation(name, experiment, config, out_dir, opts["quiet"], tuple(created))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
@@ -234,6 +238,45 @@ def _interruptible():
             signal.signal(sig, handler)
 
 
+#: config keys whose values make a fit or a plan diverge, named after a FloatingPointError
+#: whose message names none (a prefix such as dyn_ or pol_ is kept)
+_DIVERGING = ("learning_rate", "alpha", "temperature")
+
+
+def _setting_hint(message: str, config) -> str:
+    """``"; the setting: --key value, ..."`` for the config keys a FloatingPointError's
+    ``message`` speaks of (``"lower the learning rate"``: every ``*learning_rate`` key), or
+    the keys that make a run diverge (:data:`_DIVERGING`) where it names none; ``""`` when
+    the message already names a ``--key`` or the config has none of them."""
+    if "--" in message:
+        return ""
+    text = message.lower()
+    names = [f.name for f in dataclasses.fields(config)]
+
+    def phrase(name):  # dyn_learning_rate -> "learning rate"
+        for prefix in ("dyn_", "pol_"):
+            name = name.removeprefix(prefix)
+        return name.replace("_", " ")
+
+    def numeric(name):
+        value = getattr(config, name)
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+    named = [k for k in names if numeric(k) and phrase(k) in text]
+    if not named:
+        named = [k for k in names if any(k.endswith(d) for d in _DIVERGING)]
+        if not named:
+            return ""
+        label = "; settings that can make a run diverge"
+    else:
+        label = "; the setting to change"
+
+    def show(value):
+        return f"{value:g}" if isinstance(value, float) else str(value)
+
+    return f"{label}: " + ", ".join(f"--{k} {show(getattr(config, k))}" for k in named)
+
+
 def _run_experiment(run: _Invocation, ctx: RunContext, started: float) -> dict | int:
     """The experiment's metrics, or the exit code of a run that did not finish: 2 for a
     config error found while running (a run directory holding only its config is removed),
@@ -244,8 +287,7 @@ def _run_experiment(run: _Invocation, ctx: RunContext, started: float) -> dict |
     except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
         print(f"error: {err}", file=sys.stderr)
         if sorted(p.name for p in run.out_dir.iterdir()) == ["config.json"]:
-            (run.out_dir / "config.json").unlink()
-            run.out_dir.rmdir()
+            remove_run_dir(run.out_dir, run.created)  # and runs/<name>/ if made for it
         else:
             _mark_failed(ctx, err, started)
         return 2
@@ -256,6 +298,14 @@ def _run_experiment(run: _Invocation, ctx: RunContext, started: float) -> dict |
             file=sys.stderr,
         )
         return 128 + err.signum
+    except FloatingPointError as err:  # a diverging fit or plan: one line, the setting named
+        _mark_failed(ctx, err, started)
+        print(
+            f"error: {run.name} failed: {err}{_setting_hint(str(err), run.config)} (the run "
+            f"directory {run.out_dir} is marked failed: failed.json)",
+            file=sys.stderr,
+        )
+        return 1
     except Exception as err:
         _mark_failed(ctx, err, started)
         traceback.print_exc()

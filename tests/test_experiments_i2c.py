@@ -63,3 +63,16 @@ def test_a_plan_that_does_nothing_is_not_converged_and_is_warned_about(tmp_path,
     assert "converged 0/2" in log
     assert "warning: the plan did nothing for initial states [0, 1]" in log
     assert "raise --alpha (now 1e-30" in log
+
+
+@pytest.mark.compiled
+def test_a_temperature_that_breaks_the_covariances_fails_in_one_line(tmp_path, capsys):
+    """Reference: I2C's own flag (``ok`` False: a covariance lost positive definiteness at
+    alpha = 1e30): exit code 1, one line naming --alpha, ``failed.json``."""
+    out = tmp_path / "hot"
+    args = ["i2c-pendulum", "--initial_states", "2", "--alpha", "1e30", "--max_iterations", "3"]
+    assert main([*args, "--quiet", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert "not positive definite" in err and "lower --alpha (now 1e+30" in err, err
+    assert json.loads((out / "failed.json").read_text())["type"] == "FloatingPointError"

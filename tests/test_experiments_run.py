@@ -265,3 +265,118 @@ def test_every_size_key_of_the_value_table_has_a_memory_estimate(monkeypatch):
     monkeypatch.setenv("JMBRL_MEMORY_BYTES", "1000")
     with pytest.raises(ConfigError, match="this machine has 1 kB"):
         check_memory("i2c-pendulum", REGISTRY["i2c-pendulum"].config_cls())
+
+
+# ------------------------------------------------------------------ one clear line, no leftovers
+def test_an_out_that_cannot_be_created_exits_2(tmp_path, capsys):
+    """Reference: the file system's answer (a path through a file; a place no directory can
+    be made in, /proc): exit code 2 with one line naming --out, and nothing made."""
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    cases = {
+        str(afile / "sub"): f"--out {afile / 'sub'} cannot be created: {afile} is a file",
+        "/proc/jmbrl-no-such/out": "--out /proc/jmbrl-no-such/out cannot be created",
+    }
+    for out, message in cases.items():
+        assert main(["envs-demo", *SMALL, "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_a_refused_run_leaves_no_empty_runs_folder(tmp_path, monkeypatch, capsys):
+    """Reference: the working directory before the run (empty). A run refused once it has
+    its directory (a missing checkpoint) removes ``runs/<name>/<stamp>/`` and the
+    ``runs/<name>/`` and ``runs/`` it made."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "--policy", "tvlgc", "missing.npz", "--quiet"]) == 2
+    assert "no I2C controllers at missing.npz" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "runs" / "evaluate").mkdir(parents=True)  # made by an earlier run: kept
+    assert main(["evaluate", "--policy", "tvlgc", "missing.npz", "--quiet"]) == 2
+    assert list((tmp_path / "runs").iterdir()) == [tmp_path / "runs" / "evaluate"]
+    assert list((tmp_path / "runs" / "evaluate").iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (
+            ["evaluate", "--policy", "sac", "p", "--env", "Foo-v0"],
+            "--env: unknown environment id 'Foo-v0'; valid ids: Pendulum-v0, GymPendulum-v1, "
+            "Qube-100-v0, Qube-250-v0, Qube-500-v0",
+        ),
+        (
+            ["sngp-dynamics", "--env", "Foo-v0"],
+            "--env: unknown environment id 'Foo-v0'; valid ids: Pendulum-v0, Qube-500-v0",
+        ),
+        (
+            ["sngp-dynamics", "--env", "Qube-100-v0"],
+            "--env: Qube-100-v0 is an environment id, but this experiment runs Pendulum-v0, "
+            "Qube-500-v0",
+        ),
+        (["pendulum-sac", "--resume", "runs/no-such-run"], "the path does not exist"),
+        (["dagger-pendulum", "--resume", "runs/no-such-run"], "the path does not exist"),
+        (["mbrl-pendulum", "--resume", "runs/no-such-run"], "the path does not exist"),
+    ],
+)
+def test_unknown_envs_and_mistyped_resume_paths_say_so(argv, message, tmp_path, capsys):
+    """Reference: the environment ids of jmbrl.envs and the file system: exit code 2 before
+    any work, the message as written, nothing made."""
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_resume_on_a_directory_that_is_not_a_run_says_so(tmp_path, capsys):
+    """Reference: a directory without ``config.json`` is no run's."""
+    (tmp_path / "other").mkdir()
+    args = ["pendulum-sac", "--resume", str(tmp_path / "other"), "--out", str(tmp_path / "o")]
+    assert main(args) == 2
+    assert "is not a run directory (it has no config.json)" in capsys.readouterr().err
+
+
+@dataclasses.dataclass(frozen=True)
+class _FailingConfig:
+    seed: int = 0
+    learning_rate: float = 1e12
+    fail_with: str = "fpe"
+
+
+def _failing_run(config, ctx):
+    if config.fail_with == "fpe":
+        raise FloatingPointError("epoch loop diverged at epoch 0 (lower the learning rate)")
+    if config.fail_with == "nan":
+        raise FloatingPointError("roll-out states contains 3 non-finite value(s) (NaN or inf)")
+    from experiments.core import ConfigError
+
+    raise ConfigError(f"--resume {ctx.out_dir}: state.npz is truncated (damaged)")
+
+
+@pytest.mark.parametrize(
+    "fail_with, code, message",
+    [
+        ("fpe", 1, "(lower the learning rate); the setting to change: --learning_rate 1e+12"),
+        ("nan", 1, "settings that can make a run diverge: --learning_rate 1e+12"),
+        ("config", 2, "state.npz is truncated (damaged)"),
+    ],
+)
+def test_a_diverging_run_and_a_damaged_file_fail_in_one_line(
+    fail_with, code, message, tmp_path, capsys, monkeypatch
+):
+    """Reference: the exception the run raised. A FloatingPointError (a diverging fit) is one
+    line naming the setting to change, exit code 1 and ``failed.json``; a ConfigError raised
+    while loading (a truncated ``state.npz``) exits with 2 and removes the run directory."""
+    from experiments.core import Experiment
+
+    experiment = Experiment("failing", _FailingConfig, _failing_run, "fails")
+    monkeypatch.setitem(REGISTRY, "failing", experiment)
+    out = tmp_path / "out"
+    assert main(["failing", "--fail_with", fail_with, "--quiet", "--out", str(out)]) == code
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    if code == 1:
+        assert json.loads((out / "failed.json").read_text())["type"] == "FloatingPointError"
+    else:
+        assert not out.exists()
