@@ -266,7 +266,7 @@ def _load_model(path: str, env):
 
 #: wall seconds one compiled chunk of I2C iterations aims at: the host sees the solve between
 #: chunks (progress lines, SIGINT/SIGTERM), so a stop waits for at most about this long
-CHUNK_S = 0.5
+CHUNK_S = 1.0
 #: seconds between progress lines of a long solve
 PROGRESS_S = 3.0
 

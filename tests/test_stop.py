@@ -1,7 +1,7 @@
 """Every run stoppable (issue 25 §3): a real SIGTERM or SIGINT to a long compiled run.
 
 ``i2c-pendulum`` with a million iterations and no early stop would run for about an hour;
-its solve runs in compiled chunks of about half a second, so the signal is handled between
+its solve runs in compiled chunks of about a second, so the signal is handled between
 two chunks. Reference: the wall clock from the signal to the process's exit, which must be
 within 5 s, and the run directory, marked failed (``failed.json``, interrupted) without
 ``metrics.json``; the exit code is 128 + the signal.
