@@ -267,12 +267,16 @@ def _show(value) -> str:
     return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
-def config_from_args(config_cls: type, args: list[str]):
-    """Build ``config_cls`` from ``["--key", "value", "--other=value", ...]``."""
+def config_from_args(config_cls: type, args: list[str], defaults: dict | None = None):
+    """Build ``config_cls`` from ``["--key", "value", "--other=value", ...]``; keys not on
+    the command line take ``defaults`` (e.g. a resumed run's recorded settings,
+    :func:`recorded_settings`) before the config's own defaults."""
     hints = typing.get_type_hints(config_cls)
     valid = [f.name for f in dataclasses.fields(config_cls)]
     nan_ok = {f.name for f in dataclasses.fields(config_cls) if f.metadata.get("allow_nan")}
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in (defaults or {}).items() if k in valid
+    }
     i = 0
     while i < len(args):
         token = args[i]
@@ -654,6 +658,45 @@ def remove_run_dir(path: Path, created=()) -> None:
     for directory in sorted(map(Path, created), key=lambda p: len(p.parts), reverse=True):
         if directory.is_dir() and not any(directory.iterdir()):
             directory.rmdir()
+
+
+def resume_argument(args: list[str]) -> str | None:
+    """The value of ``--resume`` in ``args`` (``--resume DIR`` or ``--resume=DIR``), or
+    ``None``."""
+    for i, token in enumerate(args):
+        if token == "--resume" and i + 1 < len(args):
+            return args[i + 1]
+        if token.startswith("--resume="):
+            return token.split("=", 1)[1]
+    return None
+
+
+def recorded_settings(run_dir: str, experiment: str) -> dict:
+    """The settings a run in ``run_dir`` recorded (its ``config.json``), so that ``--resume
+    DIR`` alone continues it as it was started; a missing path, a directory that is not a
+    run or a run of another experiment is a :class:`ConfigError` saying which."""
+    path = Path(run_dir)
+    if not path.exists():
+        raise ConfigError(f"--resume {run_dir}: the path does not exist")
+    if not path.is_dir():
+        raise ConfigError(f"--resume {run_dir} is a file, not a run directory")
+    try:
+        saved = json.loads((path / "config.json").read_text())
+    except FileNotFoundError:
+        raise ConfigError(
+            f"--resume {run_dir} is not a run directory (it has no config.json)"
+        ) from None
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"--resume {run_dir}: cannot read its config.json: {err}") from None
+    if not isinstance(saved, dict) or not isinstance(saved.get("config", {}), dict):
+        raise ConfigError(f"--resume {run_dir}: its config.json is not a run's record")
+    if saved.get("experiment", experiment) != experiment:
+        raise ConfigError(
+            f"--resume {run_dir} is a {saved.get('experiment')} run, not {experiment}"
+        )
+    settings = dict(saved.get("config", {}))
+    settings.pop("resume", None)
+    return settings
 
 
 def check_resume_path(config) -> None:

@@ -53,8 +53,11 @@ class MBRLConfig:
     initial_states: int = option(
         10, "controllers acting: the planning and evaluation initial states N (thesis: 10)"
     )
-    plan_states: int = option(
-        20, "policy acting: planning starts drawn afresh each iteration (1/4 env, 3/4 spread)"
+    plan_states: int = option(20, "policy acting: planning starts drawn afresh each iteration")
+    plan_spread: float = option(
+        0.75,
+        "policy acting: the share of the planning starts spread over the state space (the "
+        "rest from the env's initial distribution, where the policy acts)",
     )
     eval_states: int = option(20, "policy acting: evaluation starts per set (env, spread)")
     layers: int = option(2, "SNGP hidden layers")
@@ -91,6 +94,8 @@ class MBRLConfig:
         for key in self.POSITIVE_FLOATS:
             if not getattr(self, key) > 0:  # also NaN
                 raise ValueError(f"--{key} must be > 0, got {getattr(self, key)}")
+        if not 0.0 <= self.plan_spread <= 1.0:
+            raise ValueError(f"--plan_spread must be in [0, 1], got {self.plan_spread}")
         if self.explore_episodes * self.explore_horizon > self.budget:
             raise ValueError(
                 "the exploration alone (--explore_episodes x --explore_horizon = "
@@ -205,15 +210,16 @@ def _eval_starts(config: MBRLConfig, task: Task) -> dict:
 
 
 def _plan_starts(config: MBRLConfig, env):
-    """``plan_starts(key) -> [N, n]``: a quarter from the env's initial distribution (where
-    the policy acts), the rest spread (where it is judged), drawn afresh each iteration."""
+    """``plan_starts(key) -> [N, n]``: ``--plan_spread`` of them spread over the state space
+    (where the policy is judged), the rest, at least one, from the env's initial
+    distribution (where it acts); drawn afresh each iteration."""
     import jax
     import jax.numpy as jnp
 
     from jmbrl.loop import initial_states, spread_states
 
-    n_env = max(1, config.plan_states // 4)
-    n_spread = config.plan_states - n_env
+    n_spread = min(int(round(config.plan_spread * config.plan_states)), config.plan_states - 1)
+    n_env = config.plan_states - n_spread
 
     def plan_starts(key):
         k_env, k_spread = jax.random.split(key)

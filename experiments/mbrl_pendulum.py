@@ -2,40 +2,46 @@
 
 Iteration 0 explores: 5 episodes of 100 steps of smooth random actions (no planner, no
 hand-written controller) from the env's own reset, the pendulum hanging. Then each iteration
+(the library's :func:`jmbrl.loop.make_loop`), with the policy acting (the default):
 
 1. fits the SNGP dynamics on all data so far (afresh, with the iteration's key);
-2. runs I2C on the model's mean from the ``N`` evaluation initial states, planning
-   ``plan_margin`` steps past the episode, warm-started from the previous iteration's plan;
-3. acts with the I2C controllers themselves (each from its own initial state): they are the
-   planner's output, and distilling them into one policy (DAgger, ``dagger-pendulum``) would
-   add its own error before the loop has shown it works;
-4. runs them (optionally dithered) in the true environment for ``episodes`` episodes (one by
-   default, cycling through the initial states over the iterations) — the only real
-   interaction: every step is counted and added to the data;
-5. evaluates them (deterministic) from the ``N`` initial states; these episodes are counted
-   apart and never enter the data.
+2. runs I2C on the model's mean from ``--plan_states`` starts drawn afresh (a quarter from the
+   env's distribution, the rest spread over the circle), ``plan_margin`` steps past the
+   episode;
+3. distils the plans into one SNGP policy by DAgger in the model (the mixture of the I2C
+   controllers as the expert; ``--dagger_rounds`` rounds, the first executing the expert),
+   warm-started from the last iteration's policy;
+4. acts with the policy in the true environment from its reset (hanging), ``episodes``
+   episodes (optionally dithered): the only real interaction, every step counted and added
+   to the data;
+5. evaluates the policy apart from two fixed sets of ``--eval_states`` starts no plan used:
+   the env's distribution (``env``) and a spread (``spread``: angle on the circle, velocity
+   in [-2, 2] rad/s); these episodes are counted apart and never enter the data.
 
-It stops when solved (every evaluation episode swings up and stays up, the env's
-``success``, with a mean cost of at most ``solved_cost``) or when the next iteration would
-pass the step budget. Per iteration it logs and records the real env steps so far, the
-evaluation cost (mean and per state), the model's one-step error on the new data *before*
-it is trained on, I2C's convergence and the wall time of each stage.
+With ``--acting controllers`` the I2C controllers themselves act from the ``N`` fixed
+evaluation starts (cycling) and are evaluated from them: bound to those starts.
+
+Solved: the policy swings up and holds from every ``env`` start and all but
+``--spread_misses`` of the ``spread`` starts (controllers: all ``N``), with a mean cost of at
+most ``--solved_cost`` over every evaluation episode; else the run stops when the next
+iteration would pass the step budget. Per iteration it logs and records the real env steps,
+the evaluation cost and successes per start set, the model's one-step error on the new data
+*before* it is trained on, I2C's convergence, DAgger's kept round and the wall time of each
+stage.
 
 Writes ``metrics.json`` (``env_steps`` and ``eval_cost`` lists, one entry per iteration,
-``solved``, ``solved_at_env_steps``, ``history``), ``learning_curve.png``,
-``model_vs_env.png`` (the last iteration's controllers in the model and in the env),
-``iter_<k>/controllers.npz`` (the acting policy of every iteration; ``evaluate --policy
-tvlgc`` loads it) and ``state.npz`` (the data and plan after the last finished iteration).
-``--resume DIR`` continues the run in ``DIR`` from its ``state.npz``: every key is derived
-from the seed and the iteration, so the result equals an uninterrupted run's.
-
-The iteration is :func:`jmbrl.loop.mbrl.iterate`; the driver around it (exploration, budget,
-logs, resume, plots) is :mod:`experiments.mbrl_common`, shared with ``mbrl-qube``.
+``solved``, ``solved_at_env_steps``, ``history`` with ``eval_success_<set>`` and
+``eval_cost_<set>``), ``learning_curve.png``, ``model_vs_env.png``, ``iter_<k>/model/``
+(``load_dynamics``), ``iter_<k>/policy/`` (``evaluate --policy sngp``; controllers:
+``iter_<k>/controllers.npz``, ``evaluate --policy tvlgc``) and ``loop_state/`` (what
+``--resume DIR`` continues from, with the settings recorded in ``DIR``: every key derives
+from the seed and the iteration, so the result equals an uninterrupted run's).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import numpy as np
 
@@ -49,7 +55,14 @@ __all__ = ["MBRLPendulumConfig", "run"]
 class MBRLPendulumConfig(MBRLConfig):
     """Settings of ``mbrl-pendulum`` (the shared ones: :class:`MBRLConfig`)."""
 
-    solved_cost: float = option(150.0, "solved: all N successful and mean cost at most this")
+    acting: Literal["controllers", "policy"] = option(
+        "policy",
+        "what acts in the real system: one global SNGP policy distilled from each plan by "
+        "DAgger in the model (thesis Fig. 5.1), or the per-start I2C controllers",
+    )
+    solved_cost: float = option(
+        150.0, "solved: mean cost over every evaluation episode at most this"
+    )
     spread_misses: int = option(
         1, "policy acting, solved: spread evaluation starts allowed to miss (of --eval_states)"
     )

@@ -40,11 +40,14 @@ from experiments.core import (
     ConfigError,
     RunContext,
     check_memory,
+    check_resume,
     config_from_args,
     describe_config,
     new_run_dir,
     print_list,
+    recorded_settings,
     remove_run_dir,
+    resume_argument,
 )
 
 DEFAULT_EXPERIMENT = "i2c-pendulum"
@@ -163,6 +166,7 @@ class _Invocation(NamedTuple):
     out_dir: Path
     quiet: bool
     created: tuple[Path, ...] = ()  # the directories new_run_dir made (removed if refused)
+    in_place: bool = False  # --resume DIR alone: the run goes on in DIR
 
 
 def _parse(argv: list[str]) -> _Invocation | int:
@@ -191,15 +195,50 @@ def _parse(argv: list[str]) -> _Invocation | int:
             )
             print("  --out DIR (default runs/<name>/<timestamp>)  --quiet")
             return 0
-        config = config_from_args(experiment.config_cls, rest)
+        resume = resume_argument(rest) if _resumable(experiment) else None
+        recorded = None if resume is None else recorded_settings(resume, name)
+        config = config_from_args(experiment.config_cls, rest, recorded)
         check_memory(name, config)  # sizes that cannot fit: refused before any work
         created: list[Path] = []
+        if resume is not None:  # only the keys the experiment frees may differ
+            free = tuple(getattr(config, "RESUME_FREE", ("resume",)))
+            check_resume(Path(resume), config, name, free)
+        if resume is not None and opts["out"] is None:  # --resume DIR alone: on in DIR
+            return _Invocation(name, experiment, config, Path(resume), opts["quiet"], (), True)
         out_dir = new_run_dir(name, opts["out"], created=created)
         return _Invocation(name, experiment, config, out_dir, opts["quiet"], tuple(created))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
         return 2
+
+
+def _record_resume(ctx: RunContext, run: _Invocation, argv: list[str], finished: bool) -> None:
+    """A run resumed in its own directory keeps its ``config.json`` (what a later resume is
+    checked against) and appends this resume to ``resumes.json``; once it ``finished``, the
+    killed run's stale ``failed.json`` goes (a directory holds results exactly when it has
+    ``metrics.json``)."""
+    import json
+
+    path = run.out_dir / "resumes.json"
+    try:
+        resumes = json.loads(path.read_text()) if path.is_file() else []
+    except ValueError:
+        resumes = []
+    resumes.append(
+        {
+            "started": _dt.datetime.now().isoformat(timespec="seconds"),
+            "argv": argv,
+            "config": dataclasses.asdict(run.config),
+        }
+    )
+    ctx.write_json("resumes.json", resumes)
+    if finished:
+        (run.out_dir / "failed.json").unlink(missing_ok=True)
+
+
+def _resumable(experiment) -> bool:
+    return any(f.name == "resume" for f in dataclasses.fields(experiment.config_cls))
 
 
 def _write_config(ctx: RunContext, run: _Invocation, argv: list[str]) -> None:
@@ -286,6 +325,8 @@ def _run_experiment(run: _Invocation, ctx: RunContext, started: float) -> dict |
             return run.experiment.run(run.config, ctx)
     except ConfigError as err:  # e.g. a missing or mismatched checkpoint named in the config
         print(f"error: {err}", file=sys.stderr)
+        if run.in_place:  # the resumed run's directory stays as it was
+            return 2
         if sorted(p.name for p in run.out_dir.iterdir()) == ["config.json"]:
             remove_run_dir(run.out_dir, run.created)  # and runs/<name>/ if made for it
         else:
@@ -324,10 +365,13 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(run, int):
         return run
     ctx = RunContext(name=run.name, out_dir=run.out_dir, quiet=run.quiet)
-    _write_config(ctx, run, argv)
+    if not run.in_place:
+        _write_config(ctx, run, argv)
     ctx.log(f"writing to {run.out_dir}")
     t0 = time.perf_counter()
     metrics = _run_experiment(run, ctx, t0)
+    if run.in_place and metrics != 2:  # a refused resume leaves the directory as it was
+        _record_resume(ctx, run, argv, finished=not isinstance(metrics, int))
     if isinstance(metrics, int):
         return metrics
     metrics = dict(metrics)

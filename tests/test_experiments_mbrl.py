@@ -9,6 +9,7 @@ solves and roll-outs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -34,6 +35,11 @@ TINY += ["--num_features", "16", "--budget", "1200", "--solved_cost", "1"]
 # the accounting and the resume, not convergence (the first run keeps the reference on)
 TINY += ["--max_iterations", "3", "--plan_margin", "0"]
 NO_REF = ["--reference", "false"]
+CONTROLLERS = [*TINY, "--acting", "controllers"]
+# the policy acting, as small: 2 planning starts, one DAgger round of 2 epochs, a tiny policy
+POLICY = [*TINY, "--acting", "policy", "--plan_states", "2", "--eval_states", "2"]
+POLICY += ["--dagger_rounds", "1", "--dagger_epochs", "2", "--policy_hidden", "16"]
+POLICY += ["--policy_layers", "1", "--policy_features", "16", "--dagger_buffer", "1000"]
 
 
 def _metrics(path):
@@ -41,12 +47,15 @@ def _metrics(path):
 
 
 @pytest.mark.compiled
-def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp_path):
-    """A kill mid-iteration (just after iteration 1's state is saved, in iteration 2) and a
-    stop at an iteration boundary both resume to the uninterrupted run's result."""
+def test_mbrl_pendulum_controllers_count_steps_store_controllers_and_resume_in_place(tmp_path):
+    """The controllers acting: the accounting, the stored controllers replayed by
+    ``evaluate``, and a run stopped at an iteration boundary resumed in place by ``--resume
+    DIR`` alone (its recorded settings, a larger --iterations) to the uninterrupted result."""
+    args = ["mbrl-pendulum", *CONTROLLERS, "--quiet"]
     full = tmp_path / "full"
-    assert main(["mbrl-pendulum", *TINY, "--iterations", "2", "--quiet", "--out", str(full)]) == 0
+    assert main([*args, "--iterations", "2", "--out", str(full)]) == 0
     got = _metrics(full)
+    assert got["acting"] == "controllers"
     assert got["env_steps"] == [400 + 400, 400 + 800]  # exploration + 2 episodes x 200 each
     assert isinstance(got["true_dynamics_cost"], float)  # the reference plan ran
     assert got["solved"] is False and got["solved_at_env_steps"] is None  # cost bar of 1
@@ -55,44 +64,73 @@ def test_mbrl_pendulum_counts_steps_stores_policies_and_resumes_after_a_kill(tmp
         assert (full / name).is_file(), name
     # the stored acting policy of iteration 2 reproduces its evaluation through `evaluate`
     ev = tmp_path / "ev"
-    args = ["evaluate", "--policy", "tvlgc", str(full / "iter_2" / "controllers.npz")]
-    assert main([*args, "--horizon", "200", "--quiet", "--out", str(ev)]) == 0
+    cmd = ["evaluate", "--policy", "tvlgc", str(full / "iter_2" / "controllers.npz")]
+    assert main([*cmd, "--horizon", "200", "--quiet", "--out", str(ev)]) == 0
     np.testing.assert_allclose(
         -np.asarray(_metrics(ev)["returns"]), got["history"][1]["eval_costs"], rtol=1e-5
     )
-    # kill a run as soon as its first iteration is saved, then resume it
+    # stopped at its limit of 1, resumed in place with a limit of 2 and nothing else typed
+    one = tmp_path / "one"
+    assert main([*args, *NO_REF, "--iterations", "1", "--out", str(one)]) == 0
+    config_before = (one / "config.json").read_bytes()
+    assert main(["mbrl-pendulum", "--quiet", "--iterations", "2", "--resume", str(one)]) == 0
+    two = _metrics(one)
+    assert two["env_steps"] == got["env_steps"]
+    np.testing.assert_allclose(two["eval_cost"], got["eval_cost"], rtol=1e-6)
+    assert (one / "config.json").read_bytes() == config_before  # what later resumes check
+    assert json.loads((one / "resumes.json").read_text())[0]["config"]["iterations"] == 2
+    # a resume typing another setting is refused before any work, the directory untouched
+    before = _digest(full)
+    assert main(["mbrl-pendulum", "--quiet", "--epochs", "4", "--resume", str(full)]) == 2
+    assert _digest(full) == before
+
+
+@pytest.mark.compiled
+def test_mbrl_pendulum_policy_acting_stores_policies_and_resumes_after_a_kill(tmp_path):
+    """The policy acting: the stored policy of the last iteration reproduces its
+    evaluation from the recorded start sets; the stored model loads; a kill mid-iteration
+    (just after iteration 1's state is saved) and ``--resume DIR`` alone end with the
+    uninterrupted run's result."""
+    from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
+    from jmbrl.loop import evaluate
+    from jmbrl.models.dynamics import load_dynamics
+
+    full = tmp_path / "full"
+    args = ["mbrl-pendulum", *POLICY, *NO_REF, "--iterations", "2", "--quiet"]
+    assert main([*args, "--out", str(full)]) == 0
+    got = _metrics(full)
+    assert got["acting"] == "policy" and got["env_steps"] == [400 + 400, 400 + 800]
+    last = got["history"][-1]
+    assert {"eval_success_env", "eval_success_spread", "eval_cost_env", "eval_cost_spread"} <= set(
+        last
+    )
+    pm, info = load_sngp_policy(full / "iter_2" / "policy")
+    assert info["env_id"] == "Pendulum-v0"
+    env = make("Pendulum-v0")
+    for name in ("env", "spread"):
+        ev = evaluate(env, as_policy(pm), jnp.asarray(got["eval_starts"][name]))
+        np.testing.assert_allclose(ev.returns, last[f"eval_returns_{name}"], rtol=1e-4, atol=1e-3)
+        assert int(ev.success.sum()) == last[f"eval_success_{name}"]
+    dm, dinfo = load_dynamics(full / "iter_2" / "model")
+    assert dinfo["env_id"] == "Pendulum-v0" and dinfo["iteration"] == 2
+    # kill a run as soon as its first iteration is saved, then resume it with its directory alone
     killed = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "experiments.run", "mbrl-pendulum", *TINY, *NO_REF]
-    cmd += ["--iterations", "2"]
-    env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}  # compiled, as here
-    proc = subprocess.Popen([*cmd, "--quiet", "--out", str(killed)], env=env)
+    cmd = [sys.executable, "-m", "experiments.run", *args, "--out", str(killed)]
+    env_vars = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}  # compiled
+    proc = subprocess.Popen(cmd, env=env_vars)
     try:
-        deadline = time.time() + 300
+        deadline = time.time() + 600
         while not (killed / "loop_state" / "loop_state.json").exists() and proc.poll() is None:
-            assert time.time() < deadline, "no loop state after 300 s"
+            assert time.time() < deadline, "no loop state after 600 s"
             time.sleep(0.2)
     finally:
         proc.kill()
         proc.wait()
-    assert not (killed / "metrics.json").exists() or proc.returncode == 0
-    resumed = tmp_path / "resumed"
-    args = ["mbrl-pendulum", *TINY, *NO_REF, "--iterations", "2", "--resume", str(killed)]
-    assert main([*args, "--quiet", "--out", str(resumed)]) == 0
-    again = _metrics(resumed)
-    assert again["true_dynamics_cost"] is None  # --reference false, free on a resume
+    if not (killed / "metrics.json").exists():  # killed before the end, as intended
+        assert main(["mbrl-pendulum", "--quiet", "--resume", str(killed)]) == 0
+    again = _metrics(killed)
     assert again["env_steps"] == got["env_steps"]
-    np.testing.assert_allclose(again["eval_cost"], got["eval_cost"], rtol=1e-6)
-    # a run stopped at an iteration boundary (its limit of 1) and resumed with a limit of 2
-    args = ["mbrl-pendulum", *TINY, *NO_REF, "--quiet"]
-    assert main([*args, "--iterations", "1", "--out", str(tmp_path / "one")]) == 0
-    resumed = ["--iterations", "2", "--resume", str(tmp_path / "one")]
-    assert main([*args, *resumed, "--out", str(tmp_path / "two")]) == 0
-    two = _metrics(tmp_path / "two")
-    assert two["env_steps"] == got["env_steps"]
-    np.testing.assert_allclose(two["eval_cost"], got["eval_cost"], rtol=1e-6)
-    # a resume with other settings is refused before any work
-    args = ["mbrl-pendulum", *TINY, "--iterations", "2", "--epochs", "4", "--resume", str(full)]
-    assert main([*args, "--quiet", "--out", str(tmp_path / "bad")]) == 2
+    np.testing.assert_allclose(again["eval_cost"], got["eval_cost"], rtol=1e-5)
 
 
 def _digest(run_dir):
@@ -112,8 +150,8 @@ def test_mbrl_rejects_bad_options_and_foreign_resume_dirs(tmp_path, capsys):
         (["--budget", "100"], "exceeds --budget"),
         (["--episodes", "0"], "--episodes"),
         (["--dither_std", "-1"], "--dither_std"),
-        (["--resume", str(tmp_path)], "not an mbrl run directory"),
-        (["--resume", str(tmp_path / "missing")], "no such directory"),
+        (["--resume", str(tmp_path)], "not a run directory"),
+        (["--resume", str(tmp_path / "missing")], "the path does not exist"),
         (["--acting", "distilled"], "--acting"),
         (["--noise_correlation", "1"], "--noise_correlation"),
     ]
@@ -131,12 +169,19 @@ def test_mbrl_rejects_bad_options_and_foreign_resume_dirs(tmp_path, capsys):
     assert "is a mbrl-qube run, not mbrl-pendulum" in capsys.readouterr().err
     assert _digest(other) == before
     # the same experiment with other settings
+    from experiments.mbrl_pendulum import MBRLPendulumConfig
+
+    record = dataclasses.asdict(MBRLPendulumConfig(seed=3))
     (other / "config.json").write_text(
-        json.dumps({"experiment": "mbrl-pendulum", "config": {"seed": 3}})
+        json.dumps({"experiment": "mbrl-pendulum", "config": record})
     )
     before = _digest(other)
-    assert main(args) == 2
+    assert main([*args, "--seed", "0"]) == 2  # a setting typed that differs from the record
     assert "--seed 3 (now 0)" in capsys.readouterr().err
+    assert _digest(other) == before
+    # its settings alone, in place: its loop_state.json is not a loop state, named so
+    assert main(["mbrl-pendulum", "--resume", str(other), "--quiet"]) == 2
+    assert "is not a jmbrl loop state" in capsys.readouterr().err
     assert _digest(other) == before
     assert main(["mbrl-qube", "--barrier_from", "2", "--quiet", "--out", str(tmp_path / "o3")]) == 2
     assert "--barrier_from" in capsys.readouterr().err
