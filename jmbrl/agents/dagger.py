@@ -288,6 +288,7 @@ def dagger(
     state: DAggerState | None = None,
     on_round: Callable[[DAggerState], None] | None = None,
     terminated: Callable[[jax.Array], jax.Array] | None = None,
+    nonfinite: str = "raise",
 ) -> DAggerResult:
     """Distil ``expert`` into ``learner`` by DAgger.
 
@@ -309,7 +310,14 @@ def dagger(
             in the history (and so ``keep_best``'s choice) count the rewards up to the first
             step that reports ``done``, as gym and :func:`jmbrl.loop.evaluate` do. The
             roll-outs, and the pairs the buffer takes from them, still run the whole horizon.
+        nonfinite: a roll-out or its labels with NaN or inf: ``"raise"`` a
+            ``FloatingPointError`` (the default), or ``"drop"`` the episode (its count in the
+            round's ``dropped_episodes``; a learned model may diverge far from its data) and
+            raise only when every episode of a round is non-finite. A non-finite validation
+            return (``keep_best``) counts as the worst.
     """
+    if nonfinite not in ("raise", "drop"):
+        raise ValueError(f"nonfinite must be 'raise' or 'drop', got {nonfinite!r}")
     T, E = config.horizon, config.episodes_per_round
     if state is None:
         key, key_init = jax.random.split(key)
@@ -328,10 +336,16 @@ def dagger(
         key, k_x0, k_ep, k_fit = jax.random.split(key, 4)
         x0 = initial_states(k_x0, E)
         xs, labels, ret = episodes(params, beta, x0, jax.random.split(k_ep, E))
-        xs, labels = np.asarray(xs), np.asarray(labels)
-        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(labels))):
-            raise FloatingPointError(f"DAgger round {r}: the roll-outs or labels are not finite")
-        visited.append(xs)
+        xs, labels, ret = np.asarray(xs), np.asarray(labels), np.asarray(ret)
+        ok = np.isfinite(xs).all(axis=(1, 2)) & np.isfinite(labels).all(axis=(1, 2))
+        if not ok.all() and (nonfinite == "raise" or not ok.any()):
+            raise FloatingPointError(
+                f"DAgger round {r}: the roll-outs or labels are not finite ({int((~ok).sum())} "
+                f"of {E} episodes)"
+            )
+        visited.append(xs)  # every episode, so that the rounds stack (a dropped one with NaN)
+        if not ok.all():  # nonfinite == "drop": the finite episodes only
+            xs, labels, ret = xs[ok], labels[ok], ret[ok]
         buf_x, buf_u = _aggregate((buf_x, buf_u), xs, labels, config.buffer_size)
         params, info = learner.fit(params, buf_x, buf_u, k_fit)
         entry = {
@@ -341,6 +355,8 @@ def dagger(
             "executed_return": float(np.mean(ret)),
             **info,
         }
+        if not ok.all():
+            entry["dropped_episodes"] = int((~ok).sum())
         line = (
             f"DAgger round {r + 1}/{config.rounds}: beta {beta:.2f}, buffer "
             f"{entry['buffer_size']}, executed return {entry['executed_return']:.1f}"
@@ -348,7 +364,8 @@ def dagger(
         if config.keep_best:
             key, k_x0v, k_epv = jax.random.split(key, 3)
             _, _, val = episodes(params, 0.0, initial_states(k_x0v, E), jax.random.split(k_epv, E))
-            entry["learner_return"] = float(np.mean(val))
+            val = float(np.mean(val))
+            entry["learner_return"] = val if np.isfinite(val) else -np.inf  # diverged: worst
             line += f", learner alone {entry['learner_return']:.1f}"
             if best is None or entry["learner_return"] > best[0]:
                 best = (entry["learner_return"], r, params)

@@ -467,6 +467,7 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
         key,
         log=None,
         terminated=terminated if hasattr(env, "terminated") else None,
+        nonfinite="drop",  # the model may diverge far from its data: drop such roll-outs
     )
 
 
@@ -476,4 +477,5 @@ def _dagger_columns(out) -> dict:
         "dagger_best_round": int(out.best_round),
         "dagger_model_return": float(last.get("learner_return", last["executed_return"])),
         "dagger_train_rmse": float(last.get("train_rmse", np.nan)),
+        "dagger_dropped_episodes": int(sum(h.get("dropped_episodes", 0) for h in out.history)),
     }

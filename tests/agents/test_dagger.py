@@ -367,3 +367,33 @@ def test_a_run_resumed_from_its_saved_state_ends_as_the_uninterrupted_run(tmp_pa
     payload.write_bytes(bytes(data))
     with pytest.raises(ValueError, match=r"dagger_state\.[0-9a-f]+\.msgpack .*checksum"):
         load_dagger_state(tmp_path, learner, config)
+
+
+def test_nonfinite_roll_outs_are_dropped_or_raise():
+    """Reference: the float32 overflow of ``x_t = 10^t x0`` in NumPy: from the large start
+    the roll-out passes float32's range within the horizon, from the small one it does not.
+    ``nonfinite="drop"`` trains on the finite episode only (its rows in the buffer) and
+    counts the dropped one; the default raises naming the round."""
+    x0s = jnp.array([[1.0, 0.0], [1e30, 0.0]], jnp.float32)
+    horizon = 12
+    with np.errstate(over="ignore"):
+        grown = np.float32(1e30) * np.float32(10.0) ** np.arange(horizon, dtype=np.float32)
+    assert np.isinf(grown).any() and np.isfinite(1.0 * 10.0 ** np.arange(horizon)).all()
+    kwargs = dict(
+        expert=lambda key, x, t: jnp.zeros(1, x.dtype) + 0.1 * x[:1],
+        learner=_linear_learner(),
+        step=lambda x, u: 10.0 * x,
+        reward=lambda x, u: -(x @ x),
+        initial_states=lambda key, n: x0s[:n],
+        config=DAggerConfig(rounds=1, episodes_per_round=2, horizon=horizon, beta0=1.0),
+        key=jax.random.key(0),
+        log=None,
+    )
+    with pytest.raises(FloatingPointError, match=r"round 0: .*not finite \(1 of 2 episodes\)"):
+        dagger(**kwargs)
+    result = dagger(**kwargs, nonfinite="drop")
+    assert result.history[0]["dropped_episodes"] == 1
+    assert result.buffer[0].shape == (horizon, 2)  # the finite episode's pairs only
+    np.testing.assert_allclose(result.buffer[0][:, 0], 10.0 ** np.arange(horizon), rtol=1e-5)
+    with pytest.raises(ValueError, match="nonfinite"):
+        dagger(**kwargs, nonfinite="ignore")
