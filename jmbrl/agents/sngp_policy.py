@@ -234,7 +234,8 @@ def load_sngp_policy(path) -> LoadedPolicy:
     model, variables, extra, info = checkpoint.load_kind(
         path,
         POLICY_KIND,
-        "the policy/ directory of dagger-pendulum, mm-pendulum or qube-chapter4",
+        "the policy/ directory of dagger-pendulum, mm-pendulum, qube-chapter4 or an mbrl run's "
+        "iter_<k>/policy/",
     )
     params = PolicyParams(variables, extra["input_whitening"], extra["output_whitening"])
     low, high = float(info["low"]), float(info["high"])

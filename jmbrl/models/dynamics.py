@@ -279,7 +279,10 @@ def load_dynamics(path) -> LoadedDynamics:
     from jmbrl.models import checkpoint
 
     model, variables, extra, info = checkpoint.load_kind(
-        path, DYNAMICS_KIND, "the model/ or dynamics/ directory of sngp-dynamics or qube-chapter4"
+        path,
+        DYNAMICS_KIND,
+        "the model/ or dynamics/ directory of sngp-dynamics or qube-chapter4, or an mbrl run's "
+        "iter_<k>/model/",
     )
     for name in ("input_whitening", "target_whitening"):
         if name not in extra:
