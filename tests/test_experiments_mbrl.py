@@ -47,7 +47,9 @@ def _metrics(path):
 
 
 @pytest.mark.compiled
-def test_mbrl_pendulum_controllers_count_steps_store_controllers_and_resume_in_place(tmp_path):
+def test_mbrl_pendulum_controllers_count_steps_store_controllers_and_resume_in_place(
+    tmp_path, capsys
+):
     """The controllers acting: the accounting, the stored controllers replayed by
     ``evaluate``, and a run stopped at an iteration boundary resumed in place by ``--resume
     DIR`` alone (its recorded settings, a larger --iterations) to the uninterrupted result."""
@@ -82,6 +84,13 @@ def test_mbrl_pendulum_controllers_count_steps_store_controllers_and_resume_in_p
     # a resume typing another setting is refused before any work, the directory untouched
     before = _digest(full)
     assert main(["mbrl-pendulum", "--quiet", "--epochs", "4", "--resume", str(full)]) == 2
+    assert _digest(full) == before
+    # a truncated loop state: exit code 2 naming the file, the directory left as it was
+    payload = next((full / "loop_state").glob("loop_state.*.msgpack"))
+    payload.write_bytes(payload.read_bytes()[:100])
+    before = _digest(full)
+    assert main(["mbrl-pendulum", "--quiet", "--resume", str(full)]) == 2
+    assert payload.name in capsys.readouterr().err
     assert _digest(full) == before
 
 
