@@ -29,11 +29,15 @@ own, known software) rather than the raw voltage it replaces discontinuously nea
 definiteness on the first models, 1e-5 already ruins the plan on the true dynamics.
 
 **Solved**: every evaluation episode swings up and stays up (the env's ``success``) with a
-mean return of at least ``solved_return`` (default 90 % of SAC's 520.8).
+mean return of at least ``solved_return`` (default 90 % of SAC's 520.8). With ``--acting
+policy`` (one SNGP policy distilled by DAgger in the model, as ``mbrl-pendulum``'s) the judged
+episodes are the 20 from the env's reset; the far starts (``jmbrl.loop.spread_states``: arm
+in [-0.5, 0.5] rad, the pendulum anywhere) are reported beside them. ``--plan_spread 0``
+plans from the env's reset only (one swing-up for the policy to learn).
 
 Outputs as ``mbrl-pendulum``: ``metrics.json`` (``env_steps``, ``eval_return``, ``solved``,
 ``solved_at_env_steps``, ``history``), ``learning_curve.png``, ``model_vs_env.png``,
-``iter_<k>/controllers.npz`` (``evaluate --policy tvlgc`` loads them) and ``state.npz``
+``iter_<k>/controllers.npz`` (``evaluate --policy tvlgc`` loads them) and ``loop_state/``
 (``--resume``).
 """
 
