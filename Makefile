@@ -1,20 +1,53 @@
 # jmbrl: every target sets up .venv from pyproject.toml when it is missing or stale.
-PYTHON ?= python3
+#
+# The CPython versions the pinned stack has wheels for, all tested (requires-python and the
+# classifiers in pyproject.toml say the same; tests/test_install.py checks it). .venv is made
+# with PYTHON=... when given, else with the first of PYTHON_CANDIDATES that is one of them. A
+# .venv left by a setup that did not finish, or made by another Python, is made again.
+PY_VERSIONS       := 3.11 3.12 3.13
+PYTHON_CANDIDATES := python3.11 python3.12 python3.13 python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # pytest-xdist workers; CI and the dev machines have 2 cores
 WORKERS ?= 2
 
-.PHONY: run test test-jit lab bench multihost-demo lint format setup clean
+# "cpython-3.11" for the interpreter $(1); nothing when it does not run
+py_version = $(if $(1),$(shell $(1) -c 'import sys; print(sys.implementation.name + "-%d.%d" % sys.version_info[:2])' 2>/dev/null))
+# $(1) when it is a supported CPython, else nothing
+if_supported = $(if $(filter $(PY_VERSIONS:%=cpython-%),$(call py_version,$(1))),$(1))
+# the first supported candidate, looked up once and only when .venv is (re)made
+PYTHON ?= $(eval PYTHON := $(firstword $(foreach p,$(PYTHON_CANDIDATES),$(call if_supported,$(p)))))$(PYTHON)
+explicit := $(filter command line environment%,$(origin PYTHON))
+# the problem, in one line, when there is no interpreter to make .venv with
+no_python = $(if $(explicit),PYTHON=$(PYTHON) is $(or $(call py_version,$(PYTHON)),not a Python that runs),no supported Python on PATH ($(foreach p,$(PYTHON_CANDIDATES),$(p): $(or $(call py_version,$(p)),none)))). jmbrl needs CPython $(firstword $(PY_VERSIONS)) to $(lastword $(PY_VERSIONS)): install one or pass PYTHON=/path/to/python3.x
+pip_runs = $(shell $(PY) -m pip --version >/dev/null 2>&1 && echo yes)
+# .venv is kept when its setup finished, its python and pip run, its python is supported
+# and, when PYTHON=... is given, of the same version
+venv_kept = $(and $(wildcard $(STAMP)),$(call if_supported,$(PY)),$(pip_runs),$(if $(explicit),$(filter $(call py_version,$(PY)),$(call py_version,$(PYTHON))),yes))
+venv_problem = $(if $(wildcard $(STAMP)),$(if $(call if_supported,$(PY)),$(if $(pip_runs),it has $(call py_version,$(PY)) and PYTHON=$(PYTHON) is $(call py_version,$(PYTHON)),its pip does not run),its python is $(or $(call py_version,$(PY)),one that does not run)),a setup that did not finish left it)
+make_venv = $(if $(call if_supported,$(PYTHON)),,$(error $(no_python)))$(if $(wildcard $(VENV)),echo "make: making $(VENV) again ($(venv_problem))" && rm -rf $(VENV) && )echo "make: $(PYTHON) -m venv $(VENV) ($(call py_version,$(PYTHON)))" && $(PYTHON) -m venv $(VENV)
+
+.PHONY: run test test-jit lab bench multihost-demo lint format setup clean which-python FORCE
+
+# set up again, however new the stamp, when .venv's python is gone (its interpreter removed)
+# or PYTHON=... names another version than .venv's
+$(STAMP): $(if $(realpath $(PY)),,FORCE)
+ifneq ($(explicit),)
+$(STAMP): $(if $(filter $(call py_version,$(PY)),$(call py_version,$(PYTHON))),,FORCE)
+endif
 
 $(STAMP): pyproject.toml
-	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(if $(venv_kept),,$(make_venv))
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[dev]"
-	@touch $(STAMP)
+	@$(PY) -c 'import sys; print(sys.version)' > $(STAMP)
 
 setup: $(STAMP)
+
+## make which-python: the interpreter `make setup` makes .venv with, and its version
+which-python:
+	@echo "$(or $(call if_supported,$(PYTHON)),$(error $(no_python))) $(call py_version,$(PYTHON))"
 
 ## make run: the default experiment (i2c-pendulum); ARGS="--seed 1" passes options
 run: $(STAMP)
@@ -62,3 +95,5 @@ format: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
+
+FORCE:
