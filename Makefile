@@ -54,14 +54,15 @@ run: $(STAMP)
 	$(PY) -m experiments.run $(ARGS)
 
 ## make test: the fast suite, jit disabled throughout (no `compiled` or `slow` test); the
-## suite's own `make -n` calls see this Makefile's defaults, not this call's VAR=value
+## suite's own `make -n` calls see this Makefile's defaults, not this call's ARGS=... (make
+## passes command-line variables on in MAKEFLAGS and in the environment)
 test: $(STAMP)
-	MAKEFLAGS= JAX_DISABLE_JIT=1 JMBRL_JIT=0 $(PY) -m pytest -n $(WORKERS) --durations=15 \
+	MAKEFLAGS= ARGS= JAX_DISABLE_JIT=1 JMBRL_JIT=0 $(PY) -m pytest -n $(WORKERS) --durations=15 \
 		-m "not compiled and not slow" $(ARGS)
 
 ## make test-jit: the whole suite with jit on (the compiled and slow tests included)
 test-jit: $(STAMP)
-	MAKEFLAGS= JMBRL_JIT=1 $(PY) -m pytest -n $(WORKERS) --durations=15 $(ARGS)
+	MAKEFLAGS= ARGS= JMBRL_JIT=1 $(PY) -m pytest -n $(WORKERS) --durations=15 $(ARGS)
 
 ## make lab: JupyterLab on the notebooks in examples/ (installs the `notebook` extra once)
 lab: $(STAMP)

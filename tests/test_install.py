@@ -181,7 +181,7 @@ def test_a_finished_venv_is_kept_and_updated_in_place_when_pyproject_changes(pro
     # the suite's own make calls (tests/test_readme.py) see the defaults, not ARGS=...
     for target in ("test", "test-jit"):
         lines = _make(project, target, "ARGS=tests/test_install.py").stdout.splitlines()
-        assert any(line.startswith("MAKEFLAGS= ") and "pytest" in line for line in lines)
+        assert any(line.startswith("MAKEFLAGS= ARGS= ") and "pytest" in line for line in lines)
 
 
 def test_python_naming_another_version_than_the_venv_makes_it_again(project):
