@@ -437,7 +437,8 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
 def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
     """DAgger in the model: the mixture of the plan's controllers (failed starts weighted 0)
     as the expert, the learner started from ``previous`` (or afresh), roll-outs from the
-    planning starts (where the mixture's labels are good)."""
+    planning starts (where the mixture's labels are good), each frozen at its first ``done``
+    and dropped if the model still diverges."""
     from jmbrl.agents.dagger import Learner, dagger, mixture_from_i2c, mixture_policy
 
     env, distill = spec.env, spec.distill
@@ -457,16 +458,21 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
     def terminated(x):
         return env.terminated(env.params, x)
 
+    def step(x, u):
+        # a real episode ends at its done; in the model the state stays where it ended
+        # (the Qube's box) instead of running on where the model has no data and diverges
+        return jnp.where(terminated(x), x, spec.dynamics(params, x, u))
+
     return dagger(
         mixture_policy(mix),
         learner,
-        functools.partial(spec.dynamics, params),
+        step,
         reward,
         starts,
         distill.config,
         key,
         log=None,
-        terminated=terminated if hasattr(env, "terminated") else None,
+        terminated=terminated,
         nonfinite="drop",  # the model may diverge far from its data: drop such roll-outs
     )
 
