@@ -274,8 +274,17 @@ def config_from_args(config_cls: type, args: list[str], defaults: dict | None = 
     hints = typing.get_type_hints(config_cls)
     valid = [f.name for f in dataclasses.fields(config_cls)]
     nan_ok = {f.name for f in dataclasses.fields(config_cls) if f.metadata.get("allow_nan")}
+    # a recorded null is a NaN or inf (JSON has neither): NaN where the key takes NaN, None
+    # where it is optional; else the key keeps its default (the resume check names it if the
+    # run differed)
+    optional = {f.name for f in dataclasses.fields(config_cls) if f.default is None}
+    recorded = {
+        k: math.nan if v is None and k in nan_ok else v for k, v in (defaults or {}).items()
+    }
     overrides: dict[str, Any] = {
-        k: tuple(v) if isinstance(v, list) else v for k, v in (defaults or {}).items() if k in valid
+        k: tuple(v) if isinstance(v, list) else v
+        for k, v in recorded.items()
+        if k in valid and (v is not None or k in optional)
     }
     i = 0
     while i < len(args):

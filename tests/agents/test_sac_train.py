@@ -84,7 +84,11 @@ def test_the_loop_trains_the_parameters_brax_trains(full_run):
             ),
             progress_fn=lambda step, m: returns.append(float(m["eval/episode_reward"])),
         )
-    assert _max_diff(params, brax_params) < 1e-5
+    # float32 rounding, scaled: the normaliser's sums (about 100) may differ in their last
+    # bit (1.5e-5 on an EPYC), the weights (order 1) by 1e-5 at most
+    scaled = jax.tree.map(lambda x, y: np.abs(np.asarray(x) - y) / np.maximum(1, np.abs(y)),
+                          params, brax_params)  # fmt: skip
+    assert max(float(np.max(d)) for d in jax.tree.leaves(scaled)) < 1e-5
     np.testing.assert_allclose(history["eval_return"], returns, rtol=1e-5)
     for key in ("critic_loss", "actor_loss", "alpha"):
         np.testing.assert_allclose(
