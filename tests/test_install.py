@@ -58,8 +58,7 @@ def test_requires_python_classifiers_makefile_and_docs_name_the_same_pythons():
 @pytest.fixture
 def project(tmp_path):
     """A copy of the Makefile and pyproject.toml, and an empty ``bin/`` for stand-ins."""
-    if MAKE is None:
-        pytest.skip("no make")
+    assert MAKE is not None, "GNU make is needed: the Makefile is the install path under test"
     for name in ("Makefile", "pyproject.toml"):
         shutil.copy(ROOT / name, tmp_path / name)
     (tmp_path / "bin").mkdir()
