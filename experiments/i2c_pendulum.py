@@ -314,33 +314,27 @@ def _solve(problem, i2c_config, x0, ctx, label: str, hint: str = ""):
 
 
 def _run_in_chunks(run, state, limit: int, ctx: RunContext, label: str):
-    """``run(state, until)`` chunk after chunk until no state is active or ``limit``
-    iterations ran. Each chunk's length aims at :data:`CHUNK_S` seconds (1, 4, 16, ...
-    iterations, then by the measured time per iteration), so a signal is handled within about
-    that long and a progress line comes every :data:`PROGRESS_S` seconds."""
-    import jax.numpy as jnp
+    """:func:`jmbrl.utils.chunks.run_in_chunks` (chunks of about :data:`CHUNK_S` seconds, so
+    a signal is handled within about that long) with a progress line every
+    :data:`PROGRESS_S` seconds."""
+    from jmbrl.utils.chunks import run_in_chunks
 
-    chunk, started = 1, time.perf_counter()
-    last_log = started
-    while True:
-        done = int(state.iteration)
-        if done >= limit or not bool(jnp.any(state.active)):
-            return state
-        t0 = time.perf_counter()
-        state = run(state, np.int32(min(done + chunk, limit)))
-        ran = int(state.iteration) - done  # waits for the chunk
-        per_iteration = (time.perf_counter() - t0) / max(ran, 1)
-        chunk = int(max(1, min(4 * chunk, CHUNK_S / max(per_iteration, 1e-9))))
+    last_log = [time.perf_counter()]
+
+    def progress(state, per_iteration):
         now = time.perf_counter()
-        if now - last_log >= PROGRESS_S:
-            last_log = now
-            active = np.asarray(state.active)
-            ctx.log(
-                f"  {label}: iteration {int(state.iteration)}/{limit}, {int(active.sum())}/"
-                f"{active.size} states still iterating, mean policy cost "
-                f"{float(np.mean(np.asarray(state.policy_cost))):.2f} "
-                f"({1e3 * per_iteration:.1f} ms per iteration)"
-            )
+        if now - last_log[0] < PROGRESS_S:
+            return
+        last_log[0] = now
+        active = np.asarray(state.active)
+        ctx.log(
+            f"  {label}: iteration {int(state.iteration)}/{limit}, {int(active.sum())}/"
+            f"{active.size} states still iterating, mean policy cost "
+            f"{float(np.mean(np.asarray(state.policy_cost))):.2f} "
+            f"({1e3 * per_iteration:.1f} ms per iteration)"
+        )
+
+    return run_in_chunks(run, state, limit, CHUNK_S, progress)
 
 
 class _Effect(NamedTuple):

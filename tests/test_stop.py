@@ -2,8 +2,10 @@
 
 ``i2c-pendulum`` with a million iterations and no early stop would run for about an hour;
 its solve runs in compiled chunks of about a second, so the signal is handled between
-two chunks. Reference: the wall clock from the signal to the process's exit, which must be
-within 5 s, and the run directory, marked failed (``failed.json``, interrupted) without
+two chunks. ``qube-sac``'s epochs (25 000 training steps, about 25 s each) run in chunks the
+same way (:func:`jmbrl.utils.chunks.run_in_chunks`), as does the MBRL loop's I2C.
+Reference: the wall clock from the signal to the process's exit, which must be within 5 s,
+and the run directory, marked failed (``failed.json``, interrupted) without
 ``metrics.json``; the exit code is 128 + the signal.
 """
 
@@ -25,12 +27,19 @@ STARTUP_S = 120  # imports and the compile, on two shared cores
 STOP_S = 5.0
 
 
-def _start(out: Path) -> subprocess.Popen:
+#: the long runs: their arguments and the output line that says the long work is under way
+I2C_RUN = (
+    ["i2c-pendulum", "--initial_states", "2", "--max_iterations", "1000000", "--threshold", "0"],
+    "states still iterating",
+)
+SAC_RUN = (["qube-sac", "--num_evals", "2"], "SAC env steps        0/")  # then one 480k epoch
+
+
+def _start(out: Path, args: list[str]) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}
     env["JAX_PLATFORMS"] = "cpu"
-    args = ["i2c-pendulum", "--initial_states", "2", "--max_iterations", "1000000"]
     return subprocess.Popen(
-        [sys.executable, "-m", "experiments.run", *args, "--threshold", "0", "--out", str(out)],
+        [sys.executable, "-m", "experiments.run", *args, "--out", str(out)],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,
@@ -39,8 +48,8 @@ def _start(out: Path) -> subprocess.Popen:
     )
 
 
-def _wait_for_progress(proc: subprocess.Popen) -> list[str]:
-    """The output lines up to the first progress line of the solve (it is iterating)."""
+def _wait_for_progress(proc: subprocess.Popen, marker: str) -> list[str]:
+    """The output lines up to the first line with ``marker`` (the long work is under way)."""
     lines: list[str] = []
     selector = selectors.DefaultSelector()
     selector.register(proc.stdout, selectors.EVENT_READ)
@@ -52,19 +61,26 @@ def _wait_for_progress(proc: subprocess.Popen) -> list[str]:
         if not line:  # the process ended before iterating
             break
         lines.append(line)
-        if "states still iterating" in line:
+        if marker in line:
             return lines
     proc.kill()
-    raise AssertionError("no progress line from the solve:\n" + "".join(lines))
+    raise AssertionError(f"no line with {marker!r}:\n" + "".join(lines))
 
 
-@pytest.mark.slow  # a subprocess that compiles I2C (about 15-25 s)
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_long_compiled_run_stops_within_5_s(tmp_path, sig):
+@pytest.mark.slow  # a subprocess that compiles I2C or SAC (about 15-40 s)
+@pytest.mark.parametrize(
+    ("run", "sig"),
+    [(I2C_RUN, signal.SIGTERM), (I2C_RUN, signal.SIGINT), (SAC_RUN, signal.SIGTERM)],
+    ids=["i2c-SIGTERM", "i2c-SIGINT", "sac-SIGTERM"],
+)
+def test_a_long_compiled_run_stops_within_5_s(tmp_path, run, sig):
     out = tmp_path / "run"
-    proc = _start(out)
+    args, marker = run
+    proc = _start(out, args)
     try:
-        lines = _wait_for_progress(proc)
+        lines = _wait_for_progress(proc, marker)
+        if run is SAC_RUN:
+            time.sleep(10.0)  # past the pre-fill and the epoch's compile, into its steps
         sent = time.monotonic()
         proc.send_signal(sig)
         rest, _ = proc.communicate(timeout=30)

@@ -126,17 +126,30 @@ class LoopSpec:
 
     @functools.cached_property
     def planner(self):
-        """``plan(params, x0 [N, n], start) -> I2CResult``, compiled once per spec (the model's
-        parameters are an argument, so refitting does not recompile)."""
-        from jmbrl.control import make_i2c
+        """``plan(params, x0 [N, n], start) -> I2CResult``: I2C on the model, compiled once per
+        spec (the model's parameters are an argument, so refitting does not recompile) and run
+        in chunks of about a second (:func:`jmbrl.utils.chunks.run_in_chunks`: a Ctrl-C or
+        SIGTERM is handled between two chunks, not after the whole solve); the result is the
+        one-program solve's."""
+        from jmbrl.control import make_i2c_solver
+        from jmbrl.utils.chunks import run_in_chunks
 
-        def plan(params, x0, start):
+        def solver(params):
             problem = dataclasses.replace(
                 self.problem, dynamics=functools.partial(self.dynamics, params)
             )
-            return make_i2c(problem, self.i2c)(x0, None, start)
+            return make_i2c_solver(problem, self.i2c)
 
-        return jax.jit(plan)
+        init = jax.jit(lambda params, x0, start: solver(params).init(x0, None, start))
+        run = jax.jit(lambda params, state, until: solver(params).run(state, until))
+        result = jax.jit(lambda params, state: solver(params).result(state))
+
+        def plan(params, x0, start):
+            state = init(params, x0, start)
+            state = run_in_chunks(functools.partial(run, params), state, self.i2c.max_iterations)
+            return result(params, state)
+
+        return plan
 
 
 class Iteration(NamedTuple):

@@ -464,3 +464,34 @@ def test_running_in_chunks_is_solve():
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(run(jax.jit(solver.init)(x0), 10**6).iteration) == int(np.max(want.iterations))
+
+
+@pytest.mark.compiled
+def test_run_in_chunks_is_solve_and_reports_each_chunk():
+    """Reference: ``solve`` in one compiled program. :func:`jmbrl.utils.chunks.run_in_chunks`
+    with chunks of one iteration (``chunk_s`` tiny) calls back after every chunk and ends
+    with every output bit for bit; a chunk of no time is refused."""
+    from jmbrl.utils.chunks import run_in_chunks
+
+    p, problem = _pendulum_problem()
+    x0 = jnp.array([[3.1, 0.0], [2.5, 0.3]])
+    config = I2CConfig(
+        horizon=30, threshold=1.0, max_iterations=20, temperature=temperature.Constant(5.0)
+    )
+    solver = make_i2c_solver(problem, config)
+    want = jax.jit(solver.solve)(x0)
+    seen = []
+    state = run_in_chunks(
+        jax.jit(solver.run),
+        jax.jit(solver.init)(x0),
+        config.max_iterations,
+        chunk_s=1e-12,
+        on_chunk=lambda s, per_iteration: seen.append((int(s.iteration), per_iteration > 0)),
+    )
+    got = jax.jit(solver.result)(state)
+    used = int(np.max(want.iterations))
+    assert seen == [(i, True) for i in range(1, used + 1)]
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="chunk_s"):
+        run_in_chunks(solver.run, state, 1, chunk_s=0.0)

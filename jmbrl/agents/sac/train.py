@@ -203,7 +203,7 @@ def _pieces(env: Env, config: SACConfig, episode_length: int):
     return (
         functools.partial(_init, p),
         jax.jit(functools.partial(_prefill, p)),
-        jax.jit(functools.partial(_epoch, p)),
+        _epoch_runner(p),
         jax.jit(functools.partial(_evaluate, p)),
         p.schedule,
         p.make_policy,
@@ -344,11 +344,70 @@ def _training_step(p: _Pieces, s, env_state, buffer, key):
     return s, env_state, buffer, metrics
 
 
-def _epoch(p: _Pieces, carry: Carry) -> tuple[Carry, dict[str, jax.Array]]:
-    """``steps_per_epoch`` training steps; the metrics are their means."""
-    step = functools.partial(_training_step, p)
-    carry, metrics = _scan_steps(carry, step, p.schedule.steps_per_epoch)
-    return carry, jax.tree.map(jnp.mean, metrics)
+class _EpochState(NamedTuple):
+    """An epoch under way (:func:`_epoch_steps`): the scan's carry of :func:`_scan_steps`,
+    the per-step metrics summed (float32) and the steps done."""
+
+    learner: TrainState
+    env_state: Any
+    buffer: Any
+    key: jax.Array
+    sums: dict
+    steps: jax.Array
+
+
+def _epoch_start(p: _Pieces, carry: Carry) -> tuple[_EpochState, jax.Array]:
+    """:func:`_scan_steps`'s key discipline: ``(the epoch's first state, the carry's next
+    key)``."""
+    scan_key, local_key = jax.random.split(carry.key)
+    key = jax.random.split(scan_key, 1)[0]
+    shapes = jax.eval_shape(
+        functools.partial(_training_step, p), carry.learner, carry.env_state, carry.buffer, key
+    )[3]
+    sums = jax.tree.map(lambda a: jnp.zeros(a.shape, jnp.float32), shapes)
+    return _EpochState(
+        carry.learner, carry.env_state, carry.buffer, key, sums, jnp.int32(0)
+    ), local_key
+
+
+def _epoch_steps(p: _Pieces, state: _EpochState, until) -> _EpochState:
+    """Training steps until ``until`` (traced) of the epoch's ran: :func:`_scan_steps`'s body
+    in a ``while_loop``, so that an epoch runs in host-visible chunks
+    (:func:`jmbrl.utils.chunks.run_in_chunks`) with the parameters of one scan."""
+
+    def body(e: _EpochState) -> _EpochState:
+        key, next_key = jax.random.split(e.key)
+        s, env_state, buffer, metrics = _training_step(p, e.learner, e.env_state, e.buffer, key)
+        sums = jax.tree.map(lambda a, m: a + m.astype(jnp.float32), e.sums, metrics)
+        return _EpochState(s, env_state, buffer, next_key, sums, e.steps + 1)
+
+    return jax.lax.while_loop(lambda e: e.steps < until, body, state)
+
+
+def _epoch_runner(p: _Pieces):
+    """``epoch(carry) -> (carry, metrics)``: ``steps_per_epoch`` training steps, run in
+    chunks of about a second (a Ctrl-C or SIGTERM waits for one chunk, not for the epoch: on
+    the Qube an epoch is ~25 s); the metrics are the steps' means."""
+    from jmbrl.utils.chunks import run_in_chunks
+
+    start = jax.jit(functools.partial(_epoch_start, p))
+    steps = jax.jit(functools.partial(_epoch_steps, p), donate_argnums=0)
+
+    def epoch(carry: Carry):
+        state, local_key = start(carry)
+        state = run_in_chunks(
+            steps,
+            state,
+            p.schedule.steps_per_epoch,
+            count=lambda e: int(e.steps),
+            active=lambda e: True,
+        )
+        carry = carry._replace(
+            learner=state.learner, env_state=state.env_state, buffer=state.buffer, key=local_key
+        )
+        return carry, jax.tree.map(lambda a: jnp.mean(a) / p.schedule.steps_per_epoch, state.sums)
+
+    return epoch
 
 
 def _evaluate(p: _Pieces, learner: TrainState, eval_key: jax.Array):
