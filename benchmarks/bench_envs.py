@@ -51,12 +51,17 @@ What is measured (all in one process, on this machine, in this run):
   step rate), reset at truncation, for a few seconds; ``gymnasium.vector.SyncVectorEnv`` with
   16 and 64 envs (steps/s counting env steps, i.e. ``num_envs`` per ``step`` call). The single
   env is measured again at the end to show drift from other load on the machine.
+* **jmbrl's gymnasium ids, one env**: ``gymnasium.make("jmbrl/Pendulum-v0")`` (the thesis
+  pendulum) and ``"jmbrl/GymPendulum-v1"`` (``Pendulum-v1``'s physics) stepped the same way,
+  right after gymnasium's own (each env reset and stepped 10 times first, so that the
+  compile of jmbrl's step is not timed).
 
 Targets (the issue, on the 2-core machine): pendulum env roll-outs at batch 1024 at least
 1000x gymnasium's single-env step rate (the faster of the single-env measurements is used, the
 stricter choice); Qube env roll-outs at batch 1024 at least 1e7 steps/s. Both use the median
 and the faster of the two env layouts (``env``, ``env batch-last``), which return the same
-trajectory.
+trajectory. One ``jmbrl/Pendulum-v0`` gymnasium env fed pre-drawn actions at least 2e4
+steps/s (issue 26; printed beside gymnasium's ``Pendulum-v1`` of the same run).
 
 Process settings (recorded in the JSON's ``machine``):
 
@@ -103,6 +108,9 @@ from benchmarks.common import (
 
 PENDULUM_TARGET_RATIO = 1000.0
 QUBE_TARGET_STEPS_PER_S = 1e7
+GYM_SINGLE_TARGET_STEPS_PER_S = 2e4
+#: jmbrl's gymnasium ids measured as single envs beside gymnasium's Pendulum-v1
+JMBRL_GYM_IDS = ("jmbrl/Pendulum-v0", "jmbrl/GymPendulum-v1")
 TARGET_BATCH = 1024
 
 
@@ -434,13 +442,23 @@ def _action_label(presampled: bool) -> str:
     return "(actions drawn in advance)" if presampled else "(action_space.sample())"
 
 
-def bench_gym_single(seconds: float, presampled: bool) -> dict[str, Any]:
+def bench_gym_single(
+    seconds: float, presampled: bool, gym_id: str = "Pendulum-v1"
+) -> dict[str, Any]:
+    """One ``gymnasium.make(gym_id)`` env stepped for ``seconds`` (reset at each episode's
+    end), after a reset and 10 untimed steps (jmbrl's ids compile their step there)."""
     import gymnasium as gym
 
-    env = gym.make("Pendulum-v1")
+    if gym_id.startswith("jmbrl/"):
+        import jmbrl  # noqa: F401  (registers the jmbrl/... ids)
+
+    env = gym.make(gym_id)
     env.reset(seed=0)
     env.action_space.seed(0)
     low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    for _ in range(10):
+        env.step(env.action_space.sample())
+    env.reset(seed=0)
     rng = np.random.default_rng(0)
     chunk = 1000
     steps = resets = 0
@@ -465,10 +483,13 @@ def bench_gym_single(seconds: float, presampled: bool) -> dict[str, Any]:
             break
     elapsed = time.perf_counter() - t0
     env.close()
+    jmbrl_id = gym_id.startswith("jmbrl/")
     return {
-        "name": "single "
+        "name": (f"{gym_id} " if jmbrl_id else "")
+        + "single "
         + ("(actions drawn in advance)" if presampled else "(action_space.sample())"),
-        "kind": "single",
+        "kind": "jmbrl_single" if jmbrl_id else "single",
+        "gym_id": gym_id,
         "num_envs": 1,
         "presampled_actions": presampled,
         "env_steps": steps,
@@ -631,6 +652,10 @@ def run_gym(cfg: Config) -> list[dict[str, Any]]:
     for presampled in (False, True):
         log(f"gymnasium Pendulum-v1 single env, presampled={presampled} ...")
         gym_results.append(bench_gym_single(cfg.gym_seconds, presampled))
+    for gym_id in JMBRL_GYM_IDS:
+        for presampled in (False, True):
+            log(f"{gym_id} single env (gymnasium.make), presampled={presampled} ...")
+            gym_results.append(bench_gym_single(cfg.gym_seconds, presampled, gym_id))
     for n in cfg.gym_vector_sizes:
         for presampled in (False, True):
             log(f"gymnasium SyncVectorEnv x{n}, presampled={presampled} ...")
@@ -703,7 +728,7 @@ def print_results(
     unroll_check: dict[str, float],
 ) -> None:
     print()
-    print("== gymnasium Pendulum-v1 (one Python process, one core)")
+    print("== gymnasium Pendulum-v1 and jmbrl's gymnasium ids (one Python process, one core)")
     print_table(
         ["measurement", "env steps", "seconds", "steps/s"],
         [
@@ -775,6 +800,40 @@ def judge_pendulum(
     }
 
 
+def judge_gym_single(gym_results: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The single gymnasium env target (``jmbrl/Pendulum-v0`` fed pre-drawn actions, beside
+    gymnasium's own ``Pendulum-v1`` measured the same way in the same run); prints it."""
+
+    def rate(kind, gym_id):
+        found = [
+            g["steps_per_s"]
+            for g in gym_results
+            if g["kind"] == kind and g.get("gym_id") == gym_id and g["presampled_actions"]
+        ]
+        return max(found) if found else None
+
+    ours, theirs = rate("jmbrl_single", JMBRL_GYM_IDS[0]), rate("single", "Pendulum-v1")
+    if ours is None:
+        print(f"  gymnasium single env target: not measured ({JMBRL_GYM_IDS[0]})")
+        return None
+    ok = ours >= GYM_SINGLE_TARGET_STEPS_PER_S
+    beside = ""
+    if theirs:
+        beside = f", {ours / theirs:.2f}x gymnasium's Pendulum-v1 ({fmt_rate(theirs)})"
+    print(
+        f"  {JMBRL_GYM_IDS[0]} single env: {fmt_rate(ours)} steps/s{beside} "
+        f"(target >= {fmt_rate(GYM_SINGLE_TARGET_STEPS_PER_S)}): {'PASS' if ok else 'FAIL'}"
+    )
+    return {
+        "gym_id": JMBRL_GYM_IDS[0],
+        "steps_per_s": ours,
+        "gymnasium_pendulum_v1_steps_per_s": theirs,
+        "ratio_to_gymnasium": ours / theirs if theirs else None,
+        "target": GYM_SINGLE_TARGET_STEPS_PER_S,
+        "pass": ok,
+    }
+
+
 def judge_qube(results: list[dict[str, Any]]) -> dict[str, Any] | None:
     """The Qube target (env roll-outs' steps/s); prints it."""
     qube = _find_env(results, "qube")
@@ -831,6 +890,9 @@ def main(argv: list[str] | None = None) -> int:
     qube = judge_qube(results)
     if qube is not None:
         targets["qube_steps_per_s"] = qube
+    gym_single = judge_gym_single(gym_results)
+    if gym_single is not None:
+        targets["gym_single_steps_per_s"] = gym_single
     print(
         f"  load average start {info['loadavg_start']}, end {info['loadavg_end']} "
         f"(other processes on the machine inflate the times); total {info['total_wall_s']} s"

@@ -25,7 +25,6 @@ This is the Python API boundary: a wrong action shape or a non-finite action rai
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium
@@ -33,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
+from jax.flatten_util import ravel_pytree
 
 from jmbrl.envs.base import FunctionalEnv
 from jmbrl.envs.pendulum import PendulumEnv
@@ -45,6 +45,15 @@ __all__ = ["JmbrlGymEnv", "JmbrlVectorEnv", "register_envs"]
 class JmbrlGymEnv(gymnasium.Env):
     """A :class:`gymnasium.Env` around a jmbrl :class:`~jmbrl.envs.base.FunctionalEnv`.
 
+    One environment, stepped one call at a time from Python (a gymnasium user's loop, or a
+    library such as Stable-Baselines3). **For many environments use the vector env**, which
+    steps all copies in one compiled call (thousands of times the steps per second)::
+
+        envs = gymnasium.make_vec("jmbrl/Pendulum-v0", 64,
+                                  vectorization_mode="vector_entry_point")
+
+    and for training in JAX use the brax env itself (``jmbrl.envs.make``) under ``vmap``.
+
     Args:
         env_id: a :data:`jmbrl.envs.ENV_IDS` id, or ``None`` with ``env`` given.
         render_mode: ``None`` or ``"rgb_array"``.
@@ -53,6 +62,13 @@ class JmbrlGymEnv(gymnasium.Env):
 
     ``info`` carries ``"state"`` (the physical state after the step, float64 copy) and
     ``"u_applied"`` (the command that reached the system).
+
+    Speed: the brax ``State`` is kept as one flat vector (``jax.flatten_util.ravel_pytree``)
+    and each ``step`` is one call of a compiled ``vector, action -> next vector`` (the env's
+    own ``step`` between an unravel and a ravel), read back as one numpy array. So the
+    per-step cost is one dispatch instead of a pytree's flattening and a host copy per
+    field (BENCHMARKS.md, environments: about 4x faster than ``jit(env.step)`` on the
+    ``State``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -70,19 +86,36 @@ class JmbrlGymEnv(gymnasium.Env):
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, render_fps=int(round(1.0 / self.env.dt)))
         self.observation_space, self.action_space = _spaces(self.env)
-        self._reset = jax.jit(self.env.reset)
-        self._step = jax.jit(self.env.step)
-        self._state = None
+        self._reset, self._step, self._unravel, self._fields = _packed_env(self.env)
+        self._vec = None  # the State as one flat jax vector
+        self._host = None  # the same as a numpy array (read-only view)
+
+    @property
+    def _state(self):
+        """The brax ``State`` (rebuilt from the flat vector; ``None`` before ``reset``)."""
+        return None if self._vec is None else self._unravel(self._vec[:-1])
+
+    @_state.setter
+    def _state(self, state) -> None:
+        if state is None:
+            self._set_vec(None)
+            return
+        flat = ravel_pytree(state)[0]
+        self._set_vec(jnp.append(flat, jnp.all(jnp.isfinite(flat)).astype(flat.dtype)))
+
+    def _set_vec(self, vec) -> None:
+        self._vec = vec
+        self._host = None if vec is None else np.asarray(vec)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         del options
         key = jax.random.key(int(self.np_random.integers(0, 2**31 - 1)))
-        self._state = self._reset(key)
+        self._set_vec(self._reset(key))
         return self._obs(), self._info()
 
     def step(self, action):
-        if self._state is None:
+        if self._vec is None:
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float64)
         if action.shape == () and self.action_space.shape == (1,):
@@ -91,48 +124,110 @@ class JmbrlGymEnv(gymnasium.Env):
             raise ValueError(
                 f"action must have shape {self.action_space.shape}, got {action.shape}"
             )
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action.tolist()}")
-        if np.any(np.abs(action) > np.finfo(np.float32).max):
+        # -max <= u <= max is False for NaN and +-inf too
+        if not all(-_F32_MAX <= v <= _F32_MAX for v in action.tolist()):
+            if not np.isfinite(action).all():
+                raise ValueError(f"action must be finite, got {action.tolist()}")
             raise ValueError(f"action {action.tolist()} does not fit in float32")
+        # Python floats (rounded to float32, the action space's dtype) are the cheapest
+        # arguments of a jitted call (no array to transfer).
+        u = tuple(action.astype(np.float32).tolist())
         # The new state is kept only once it is known to be finite: a failed step leaves the
         # environment where it was.
-        state = self._step(self._state, jnp.asarray(action, jnp.float32))
-        obs = np.asarray(state.obs, dtype=np.float32)
-        if not np.all(np.isfinite(obs)):
-            raise FloatingPointError(
-                f"the simulation produced a non-finite state {np.asarray(state.pipeline_state)}"
-            )
-        reward = float(state.reward)
-        if not math.isfinite(reward):
-            raise FloatingPointError(
-                f"action {action.tolist()} gives a non-finite reward ({reward}): the reward "
-                "penalises the action itself, which overflows float32 this far outside the "
-                f"action space [{self.action_space.low.tolist()}, "
-                f"{self.action_space.high.tolist()}]"
-            )
-        self._state = state
-        terminated = bool(state.done)
-        return obs, reward, terminated, False, self._info()
+        vec = self._step(self._vec, u)
+        host = np.asarray(vec)
+        f = self._fields
+        if not host[-1]:  # the step's own all-finite flag
+            if not np.isfinite(host[f["obs"]]).all():
+                raise FloatingPointError(
+                    f"the simulation produced a non-finite state {host[f['pipeline_state']]}"
+                )
+            if not np.isfinite(host[f["reward"]]):
+                raise FloatingPointError(
+                    f"action {action.tolist()} gives a non-finite reward "
+                    f"({float(host[f['reward']])}): the reward penalises the action itself, "
+                    "which overflows float32 this far outside the action space "
+                    f"[{self.action_space.low.tolist()}, {self.action_space.high.tolist()}]"
+                )
+        self._vec, self._host = vec, host
+        obs = host[f["obs"]].astype(np.float32)
+        return obs, float(host[f["reward"]]), bool(host[f["done"]]), False, self._info()
 
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        if self._state is None:
+        if self._vec is None:
             raise RuntimeError("call reset() before render()")
-        x = np.asarray(self._state.pipeline_state, dtype=np.float64)
+        x = self._host[self._fields["pipeline_state"]].astype(np.float64)
         if isinstance(self.env, PendulumEnv):
             return render_pendulum(float(x[0]))
         return render_qube(float(x[0]), float(x[1]))
 
     def _obs(self) -> np.ndarray:
-        return np.asarray(self._state.obs, dtype=np.float32)
+        return self._host[self._fields["obs"]].astype(np.float32)
 
     def _info(self) -> dict:
+        f = self._fields
         return {
-            "state": np.asarray(self._state.pipeline_state, dtype=np.float64),
-            "u_applied": np.asarray(self._state.info["u_applied"], dtype=np.float64),
+            "state": self._host[f["pipeline_state"]].astype(np.float64),
+            "u_applied": self._host[f["u_applied"]].astype(np.float64),
         }
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _packed_env(env: FunctionalEnv):
+    """The env's reset and step on its ``State`` raveled into one flat vector.
+
+    Returns ``(reset, step, unravel, fields)``: ``reset(key) -> vec`` and ``step(vec, u) ->
+    vec`` (both jitted; ``u`` a tuple of ``action_size`` numbers), ``unravel(vec) ->
+    State``, and ``fields``, where each of ``pipeline_state``, ``obs``, ``u_applied``
+    (slices) and ``reward``, ``done`` (indices) lies in ``vec``. ``vec`` is the raveled
+    ``State`` followed by one flag, 1 when all of it is finite (read without scanning the
+    vector in numpy). ``step`` raises ``ValueError`` at trace time if ``env.step`` returns
+    a ``State`` of another structure than ``env.reset`` (its layout would not match).
+    """
+    template = jax.eval_shape(env.reset, jax.random.key(0))
+    zeros = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), template)
+    _, unravel = ravel_pytree(zeros)
+    treedef = jax.tree.structure(template)
+
+    def pack(state):
+        flat = ravel_pytree(state)[0]
+        return jnp.append(flat, jnp.all(jnp.isfinite(flat)).astype(flat.dtype))
+
+    def reset(key):
+        return pack(env.reset(key))
+
+    def step(vec, u):
+        state = unravel(vec[:-1])
+        action = jnp.stack([jnp.asarray(v, state.pipeline_state.dtype) for v in u])
+        nxt = env.step(state, action)
+        if jax.tree.structure(nxt) != treedef:
+            raise ValueError(
+                f"{type(env).__name__}.step returns a State of another structure than reset "
+                f"({jax.tree.structure(nxt)} vs {treedef})"
+            )
+        return pack(nxt)
+
+    # Where each field lies: unravel the positions 0, 1, 2, ... (exact in float32 below 2**24).
+    size = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(template))
+    where = unravel(np.arange(size))
+    fields = {}
+    for name, leaf in (
+        ("pipeline_state", where.pipeline_state),
+        ("obs", where.obs),
+        ("u_applied", where.info["u_applied"]),
+        ("reward", where.reward),
+        ("done", where.done),
+    ):
+        index = np.asarray(leaf, dtype=np.int64).ravel()
+        if leaf.ndim == 0:
+            fields[name] = int(index[0])
+        else:
+            fields[name] = slice(int(index[0]), int(index[-1]) + 1)
+    return jax.jit(reset), jax.jit(step), unravel, fields
 
 
 def _spaces(env: FunctionalEnv) -> tuple[spaces.Box, spaces.Box]:

@@ -191,7 +191,7 @@ def test_bad_actions_raise(gym_id, wrapped):
     env = gymnasium.make(gym_id)
     target = env if wrapped else env.unwrapped
     target.reset(seed=0)
-    before = env.unwrapped._state
+    before = np.asarray(env.unwrapped._vec).copy()
     for bad in (
         np.zeros((2,), np.float32),
         np.zeros((1, 1), np.float32),
@@ -202,7 +202,7 @@ def test_bad_actions_raise(gym_id, wrapped):
     for bad in (np.nan, np.inf, -np.inf):
         with pytest.raises(ValueError, match="finite"):
             target.step(np.array([bad], dtype=np.float32))
-    assert env.unwrapped._state is before
+    np.testing.assert_array_equal(np.asarray(env.unwrapped._vec), before)
     # a scalar is accepted for the one-dimensional action and equals the (1,) action
     obs_scalar, r_scalar, *_ = target.step(np.float32(0.5))
     target.reset(seed=0)
@@ -292,6 +292,71 @@ def test_qube_reward_kwarg(kwargs, action, expected):
     _, reward, terminated, truncated, _ = env.step(np.array([action], np.float32))
     assert not terminated and not truncated
     np.testing.assert_allclose(reward, expected, rtol=1e-5)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("gym_id", "kwargs"),
+    [("jmbrl/Pendulum-v0", {}), ("jmbrl/Qube-100-v0", {"reward": "modified"})],
+    ids=["Pendulum-v0", "Qube-100-modified"],
+)
+def test_single_env_steps_as_the_brax_env(gym_id, kwargs):
+    """Reference: the brax env itself (``jmbrl.envs.make``), reset with the key the gym env
+    draws from its seeded ``np_random`` (gymnasium's ``seeding.np_random``) and stepped with
+    the same float32 actions (some beyond the bounds) by its own ``step`` on the ``State``:
+    observations, rewards, ``terminated``, ``info["state"]`` and ``info["u_applied"]`` agree
+    at every step, as does ``terminated`` once the Qube's state is outside its box."""
+    import jax
+    import jax.numpy as jnp
+    from gymnasium.utils import seeding
+
+    from jmbrl.envs import make
+
+    env = gymnasium.make(gym_id, **kwargs)
+    brax_env = make(gym_id.removeprefix("jmbrl/"), **kwargs)
+    obs, info = env.reset(seed=11)
+    key = jax.random.key(int(seeding.np_random(11)[0].integers(0, 2**31 - 1)))
+    with jax.disable_jit():  # the reference: eager, on the State pytree
+        state = brax_env.reset(key)
+        # compiled (the gym env) against eager (the reference): the last float32 bits differ
+        np.testing.assert_allclose(obs, np.asarray(state.obs), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(info["state"], state.pipeline_state, rtol=1e-6, atol=1e-7)
+        bound = brax_env.action_bound
+        actions = np.random.default_rng(0).uniform(-1.5 * bound, 1.5 * bound, (8, 1))
+        for action in actions.astype(np.float32):
+            obs, reward, terminated, truncated, info = env.step(action)
+            state = brax_env.step(state, jnp.asarray(action))
+            assert obs.dtype == np.float32 and isinstance(reward, float)
+            np.testing.assert_allclose(obs, np.asarray(state.obs), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(reward, float(state.reward), rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(info["state"], state.pipeline_state, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(info["u_applied"], state.info["u_applied"], rtol=1e-6)
+            assert (terminated, truncated) == (bool(state.done), False)
+        if "Qube" in gym_id:  # the arm past the box |theta| <= 2: done on the next step
+            _with_state(env.unwrapped, [2.5, 0.0, 0.0, 0.0])
+            ref = brax_env.step(env.unwrapped._state, jnp.zeros(1))
+            _, _, terminated, _, _ = env.step(np.zeros(1, np.float32))
+            assert terminated and bool(ref.done)
+    env.close()
+
+
+@pytest.mark.compiled
+def test_single_env_step_is_one_compiled_program():
+    """Reference: jit's own trace cache. Every step, whatever the action's value and dtype
+    (numpy float32 or float64, a scalar), and a reset in between, calls the same compiled
+    program (no retrace), and the step's outputs are fresh numpy arrays (writing to one
+    leaves the env alone)."""
+    env = gymnasium.make("jmbrl/Pendulum-v0")
+    env.reset(seed=0)
+    for action in (np.float32([0.5]), np.float64([-3.0]), np.float32(1.0), [0.2]):
+        obs, _, _, _, info = env.step(action)
+    env.reset(seed=1)
+    obs, _, _, _, info = env.step(np.zeros(1, np.float32))
+    assert env.unwrapped._step._cache_size() == 1
+    before = env.unwrapped._state.obs
+    obs[:] = 7.0
+    info["state"][:] = 7.0
+    np.testing.assert_array_equal(env.unwrapped._state.obs, before)
     env.close()
 
 
