@@ -1,4 +1,5 @@
-"""Run a test script in a fresh Python process and read back its result.
+"""Run a test script in a fresh Python process and read back its result; the command line a
+make target runs.
 
 For what one process cannot undo: the number of (CPU) devices is fixed when JAX starts, and
 glibc's ``malloc`` settings are process-wide.
@@ -8,9 +9,28 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def make_command_line(target: str, args: list[str]) -> str:
+    """The command line ``make <target> ARGS=...`` runs (from ``make -n`` in the repository),
+    with the venv's interpreter replaced by this one (the steps that set up the venv left
+    out): to run a documented make target as written, from any directory."""
+    dry = subprocess.run(
+        ["make", "-n", target, "ARGS=" + " ".join(args)],
+        cwd=ROOT, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    lines = [line for line in dry.stdout.splitlines() if "experiments.run" in line]
+    assert len(lines) == 1, dry.stdout
+    interpreter, rest = lines[0].split(" ", 1)
+    assert interpreter == ".venv/bin/python", lines[0]
+    return f"{shlex.quote(sys.executable)} {rest}"
 
 
 def run_json_script(

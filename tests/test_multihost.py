@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shlex
 import signal
 import subprocess
 import sys
@@ -21,6 +20,7 @@ import pytest
 
 from experiments.core import config_from_args
 from experiments.multihost import MultihostConfig, _config_args, main, supervise
+from tests.subprocess_script import make_command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -45,20 +45,6 @@ def _gone(pid: int) -> bool:
         return True
 
 
-def _make_command(target: str, args: list[str]) -> str:
-    """The command line ``make <target> ARGS=...`` runs (from ``make -n``), with the venv's
-    interpreter replaced by this one (the steps that set up the venv left out)."""
-    dry = subprocess.run(
-        ["make", "-n", target, "ARGS=" + " ".join(args)],
-        cwd=ROOT, capture_output=True, text=True, check=True,
-    )  # fmt: skip
-    lines = [line for line in dry.stdout.splitlines() if "experiments.run" in line]
-    assert len(lines) == 1, dry.stdout
-    interpreter, rest = lines[0].split(" ", 1)
-    assert interpreter == ".venv/bin/python", lines[0]
-    return f"{shlex.quote(sys.executable)} {rest}"
-
-
 @pytest.mark.compiled
 def test_two_processes_equal_one(tmp_path):
     """Reference: the one-process solve, roll-outs and ``fit``. Two processes launched by
@@ -69,7 +55,9 @@ def test_two_processes_equal_one(tmp_path):
     env = dict(os.environ)
     env.pop("JAX_DISABLE_JIT", None)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    cmd = _make_command("multihost-demo", [*TINY, "--timeout", str(LAUNCH_TIMEOUT_S), "--quiet"])
+    cmd = make_command_line(
+        "multihost-demo", [*TINY, "--timeout", str(LAUNCH_TIMEOUT_S), "--quiet"]
+    )
     assert " --out runs/multihost/" in cmd, cmd
     # a session of its own: on a timeout the launcher and both processes die together
     proc = subprocess.Popen(

@@ -7,12 +7,15 @@ Every ``make <target>`` that the README and ``docs/`` show (in ``bash`` blocks a
 code) is a target of the Makefile whose command lines (``make -n``) are well formed: each
 runs in bash with the interpreter replaced by ``printf``, each ``python -m MODULE`` names a
 module that exists, and each ``experiments.run`` line passes the CLI's parser and validation.
-``make multihost-demo``'s own command line (a relative ``--out``) is run for real in
-``tests/test_multihost.py``."""
+The ``make run`` lines are run for real, as written, from a directory of their own (their
+default relative ``runs/<name>/<timestamp>``); ``make multihost-demo``'s own command line (a
+relative ``--out``) is run for real in ``tests/test_multihost.py``."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
+import os
 import re
 import shlex
 import subprocess
@@ -24,6 +27,7 @@ import pytest
 
 import experiments.run as cli
 from experiments.core import REGISTRY, config_from_args
+from tests.subprocess_script import make_command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -137,6 +141,33 @@ def test_make_command_is_a_target_with_well_formed_command_lines(command):
             _check_cli_argv(argv)
     if shlex.split(command)[1] not in ("lab", "setup", "clean"):
         assert modules, f"{command}: no $(PY) -m line in {lines}"
+
+
+#: the ``make run`` lines the README and docs show, run for real below
+RUN_COMMANDS = [c for c in MAKE_COMMANDS if shlex.split(c)[1] == "run"]
+
+
+@pytest.mark.slow  # each is a whole default-sized run (about a minute on two shared cores)
+@pytest.mark.parametrize("command", RUN_COMMANDS)
+def test_make_run_runs_as_written(command, tmp_path):
+    """Reference: the CLI's promise. The command line ``make run [ARGS=...]`` runs, run from
+    a directory of its own as a newcomer would from the clone (the default, relative
+    ``runs/<name>/<timestamp>``), exits 0 and leaves one finished run directory there:
+    ``config.json`` naming the experiment, ``metrics.json``, no ``failed.json``."""
+    argv = shlex.split(command)
+    args = [a.split("=", 1)[1] for a in argv[2:] if a.startswith("ARGS=")]
+    args = shlex.split(args[0]) if args else []
+    name = args[0] if args and not args[0].startswith("-") else cli.DEFAULT_EXPERIMENT
+    env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    done = subprocess.run(
+        make_command_line("run", [*args, "--quiet"]), shell=True, cwd=tmp_path, env=env,
+        capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert done.returncode == 0, f"{command}: {done.stderr[-3000:]}"
+    (run,) = list((tmp_path / "runs" / name).iterdir())
+    assert json.loads((run / "config.json").read_text())["experiment"] == name
+    assert (run / "metrics.json").is_file() and not (run / "failed.json").exists()
 
 
 def test_multihost_demo_writes_under_a_relative_out():
