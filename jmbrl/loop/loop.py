@@ -463,8 +463,17 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
         # (the Qube's box) instead of running on where the model has no data and diverges
         return jnp.where(terminated(x), x, spec.dynamics(params, x, u))
 
+    mixture = mixture_policy(mix)
+    bound = env.action_bound
+
+    def expert(key, x, t):
+        # label what the expert does: the env clips its commands to the action bound, so an
+        # unclipped label (tens of volts where the learner strays from a plan) is an outlier
+        # the learner's standardised fit would chase for nothing
+        return jnp.clip(mixture(key, x, t), -bound, bound)
+
     return dagger(
-        mixture_policy(mix),
+        expert,
         learner,
         step,
         reward,
