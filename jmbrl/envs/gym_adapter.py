@@ -67,8 +67,8 @@ class JmbrlGymEnv(gymnasium.Env):
     and each ``step`` is one call of a compiled ``vector, action -> next vector`` (the env's
     own ``step`` between an unravel and a ravel), read back as one numpy array. So the
     per-step cost is one dispatch instead of a pytree's flattening and a host copy per
-    field (BENCHMARKS.md, environments: about 4x faster than ``jit(env.step)`` on the
-    ``State``).
+    field: about 10x the steps/s of ``jit(env.step)`` on the ``State``, and 0.65-1x
+    gymnasium's own numpy ``Pendulum-v1`` (BENCHMARKS.md, environments).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
