@@ -28,6 +28,7 @@ import gc
 import os
 import platform
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -241,8 +242,47 @@ def _resumable(experiment) -> bool:
     return any(f.name == "resume" for f in dataclasses.fields(experiment.config_cls))
 
 
+def _git_commit() -> str | None:
+    """The repository's commit (with ``+dirty`` when tracked files differ from it), or
+    ``None`` outside a git checkout or without git."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def _versions() -> dict:
+    """What produced a run: jmbrl's version and git commit, jax's, flax's, optax's, Python's."""
+    import flax
+    import jax
+    import optax
+
+    import jmbrl
+
+    return {
+        "jmbrl": jmbrl.__version__,
+        "commit": _git_commit(),
+        "jax": jax.__version__,
+        "flax": flax.__version__,
+        "optax": optax.__version__,
+        "python": platform.python_version(),
+    }
+
+
 def _write_config(ctx: RunContext, run: _Invocation, argv: list[str]) -> None:
-    """``config.json``, the first file of a run: the config, the argv and the versions."""
+    """``config.json``, the first file of a run: the config, the argv and the versions
+    (:func:`_versions`: jmbrl's and its git commit among them)."""
     import jax
 
     ctx.write_json(
@@ -252,7 +292,7 @@ def _write_config(ctx: RunContext, run: _Invocation, argv: list[str]) -> None:
             "config": dataclasses.asdict(run.config),
             "started": _dt.datetime.now().isoformat(timespec="seconds"),
             "argv": argv,
-            "versions": {"jax": jax.__version__, "python": platform.python_version()},
+            "versions": _versions(),
             "backend": jax.default_backend(),
         },
     )

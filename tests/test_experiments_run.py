@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import math
 import os
@@ -11,9 +12,12 @@ import sys
 from pathlib import Path
 from typing import Literal
 
+import flax
+import jax
 import numpy as np
 import pytest
 
+import jmbrl
 from experiments import REGISTRY
 from experiments.core import ConfigError, check_finite, config_from_args
 from experiments.run import main
@@ -142,6 +146,15 @@ def test_envs_demo_writes_config_metrics_plots_and_is_repeatable(tmp_path):
     config = json.loads(files["config.json"].read_text())
     assert config["experiment"] == "envs-demo"
     assert config["config"]["seed"] == 3 and config["config"]["qube_steps"] == 12
+    # what produced it, against git and the installed packages
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
+        capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    versions = config["versions"]
+    assert versions["commit"].removesuffix("+dirty") == head, versions
+    assert versions["jmbrl"] == importlib.metadata.version("jmbrl") == jmbrl.__version__
+    assert versions["jax"] == jax.__version__ and versions["flax"] == flax.__version__
     metrics = json.loads(files["metrics.json"].read_text())
     costs = np.asarray(metrics["pendulum"]["cumulative_cost"])
     assert costs.shape == (2,)
