@@ -190,7 +190,7 @@ def _packed_env(env: FunctionalEnv):
     """
     template = jax.eval_shape(env.reset, jax.random.key(0))
     zeros = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), template)
-    _, unravel = ravel_pytree(zeros)
+    flat, unravel = ravel_pytree(zeros)
     treedef = jax.tree.structure(template)
 
     def pack(state):
@@ -212,8 +212,7 @@ def _packed_env(env: FunctionalEnv):
         return pack(nxt)
 
     # Where each field lies: unravel the positions 0, 1, 2, ... (exact in float32 below 2**24).
-    size = sum(int(np.prod(a.shape)) for a in jax.tree.leaves(template))
-    where = unravel(np.arange(size))
+    where = unravel(np.arange(flat.size).astype(flat.dtype))
     fields = {}
     for name, leaf in (
         ("pipeline_state", where.pipeline_state),
