@@ -3,6 +3,8 @@ strategies, and the LQR / iLQR baselines.
 
 * :mod:`jmbrl.control.i2c` — :class:`Problem`, :class:`I2CConfig`, :func:`make_i2c` (one
   ``solve``) and :func:`make_i2c_solver` (``init``/``update``/``result`` to step it).
+* :mod:`jmbrl.control.i2c_parallel` — the time-parallel I2C iteration
+  (``I2CConfig(time_parallel=True)``).
 * :mod:`jmbrl.control.controllers` — :class:`TVLGC`.
 * :mod:`jmbrl.control.temperature` — ``Constant``, ``Polyak``, ``MaximumLikelihood``,
   ``KLConstrained``, ``QuadraticModel``, ``Annealing``.

@@ -175,6 +175,9 @@ class I2CConfig:
         max_iterations: iteration limit.
         threshold: the stopping threshold on cost changes (0 disables early stopping).
         window: the number of consecutive iterations the changes must stay below it.
+        time_parallel: run each iteration's filter and smoother as associative scans over
+            time, linearised along the previous iterate's posterior
+            (:mod:`jmbrl.control.i2c_parallel`, which says where the result differs).
     """
 
     horizon: int = 200
@@ -191,6 +194,7 @@ class I2CConfig:
     max_iterations: int = 100
     threshold: float = 1.0
     window: int = 5
+    time_parallel: bool = False
 
     def __post_init__(self):
         if self.action_cov not in ("marginal", "conditional"):
@@ -774,8 +778,16 @@ def _iterate(
     """Filter, smooth, update the controllers and evaluate them, for every state."""
     n, dtype = problem.state_dim, state.alpha.dtype
     low, high = _bounds(problem, dtype)
-    filt = passes.forward(state.optimised, state.s0, state.alpha, low, high)
-    post = passes.smooth(filt)
+    if config.time_parallel:
+        from jmbrl.control.i2c_parallel import parallel_posterior  # imports this module
+
+        post, ess, ok_filter = parallel_posterior(
+            problem, config, state.optimised, state.s0, state.alpha, state.posterior, low, high
+        )
+    else:
+        filt = passes.forward(state.optimised, state.s0, state.alpha, low, high)
+        post = passes.smooth(filt)
+        ess, ok_filter = filt.ess, filt.ok
     closed, opened = passes.update_controller(post, low, high)
     joints, policy_cost, node_costs, weights, ok_eval = passes.evaluate(closed, state.s0)
     cost = partial(_cost_z, problem)
@@ -786,11 +798,11 @@ def _iterate(
     )
     alpha = jax.vmap(config.temperature.update, in_axes=(0, _STATS_AXES))(state.alpha, stats)
     row = _iteration_metrics(
-        n, closed, joints, post_cost, policy_cost, node_costs, weights, state.alpha, filt.ess
+        n, closed, joints, post_cost, policy_cost, node_costs, weights, state.alpha, ess
     )
     return _Iterate(
         closed, opened, post, joints, policy_cost, post_cost, alpha.astype(dtype),
-        jnp.all(filt.ok, axis=0) & ok_eval, row,
+        jnp.all(ok_filter, axis=0) & ok_eval, row,
     )  # fmt: skip
 
 

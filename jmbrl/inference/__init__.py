@@ -17,6 +17,8 @@
   ``linear_conditional``, ``sigma_points``, ``propagate``, ``nudge``, ...) for a batch held
   with its axes *last* (``mean [n, *B]``, ``cov [n, n, *B]``): thousands of small Gaussians
   at once, as I2C's batched passes hold them (``from jmbrl.inference import batch_last``).
+* :mod:`jmbrl.inference.parallel` — the linear-Gaussian Kalman filter and RTS smoother in
+  parallel over time (``jax.lax.associative_scan``), with information-form likelihood sites.
 
 The functions above are unbatched and free of ``jax.jit``: ``vmap`` over batches (or use
 :mod:`~jmbrl.inference.batch_last`) and jit at the call site. A covariance that is not
