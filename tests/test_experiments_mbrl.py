@@ -101,7 +101,7 @@ def test_mbrl_pendulum_policy_acting_stores_policies_and_resumes_after_a_kill(tm
     (just after iteration 1's state is saved) and ``--resume DIR`` alone end with the
     uninterrupted run's result."""
     from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
-    from jmbrl.loop import evaluate
+    from jmbrl.loop import evaluate, load_run
     from jmbrl.models.dynamics import load_dynamics
 
     full = tmp_path / "full"
@@ -122,6 +122,17 @@ def test_mbrl_pendulum_policy_acting_stores_policies_and_resumes_after_a_kill(tm
         assert int(ev.success.sum()) == last[f"eval_success_{name}"]
     dm, dinfo = load_dynamics(full / "iter_2" / "model")
     assert dinfo["env_id"] == "Pendulum-v0" and dinfo["iteration"] == 2
+    # the same from the run directory alone (jmbrl.loop.load_run)
+    run = load_run(full)
+    assert (run.experiment, run.iterations, run.failed) == ("mbrl-pendulum", (1, 2), None)
+    assert run.metrics == got and run.config["acting"] == "policy"
+    stored = run.policy()  # the last iteration's
+    assert (stored.label, stored.env_id) == ("SNGP", "Pendulum-v0")
+    ev = evaluate(env, stored.as_loop_policy(), jnp.asarray(got["eval_starts"]["env"]))
+    np.testing.assert_allclose(ev.returns, last["eval_returns_env"], rtol=1e-4, atol=1e-3)
+    assert run.model(iteration=1).info["iteration"] == 1
+    with pytest.raises(FileNotFoundError, match="no iter_5/"):
+        run.model(iteration=5)
     # kill a run as soon as its first iteration is saved, then resume it with its directory alone
     killed = tmp_path / "killed"
     cmd = [sys.executable, "-m", "experiments.run", *args, "--out", str(killed)]

@@ -28,6 +28,10 @@ Fig. 5.1 on any model given as a pure ``fit``/``dynamics`` pair (:class:`LoopSpe
 all data, plan with I2C on the model, act in the true system (counted, added to the data),
 evaluate.
 
+**Stored runs.** :func:`load_run` reads a run directory (``runs/<name>/<ts>/``): its
+settings, metrics, and its policies and models, per iteration for the loop
+(:mod:`jmbrl.loop.runs`).
+
 **Facts on the env.** ``env.action_bound``, ``env.angle_dims``, ``env.state_size``,
 ``env.dynamics(params, x, u)`` and ``env.success(states, dones)`` (the env's one definition of
 "swung up and held") live on :class:`jmbrl.envs.base.FunctionalEnv`.
@@ -71,10 +75,13 @@ from jmbrl.loop.mbrl import (
     state_error,
 )
 from jmbrl.loop.policies import PerState, dithered, from_observation, uniform
+from jmbrl.loop.runs import StoredRun, load_run
 from jmbrl.loop.starts import nearest_rows, spread_bounds, spread_states
 from jmbrl.loop.steps import check_model_fits_env, env_step, mean_dynamics, model_step
 
 __all__ = [
+    "StoredRun",
+    "load_run",
     "BufferRows",
     "Collected",
     "Distill",
