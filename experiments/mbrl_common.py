@@ -48,6 +48,12 @@ class MBRLConfig:
     noise_correlation: float = option(0.9, "iteration 0: AR(1) correlation of the actions")
     episodes: int = option(1, "real episodes of the acting policy per iteration")
     dither_std: float = option(0.0, "white dither on the acting policy's actions")
+    guide_episodes: int = option(
+        0,
+        "policy acting: real episodes per iteration of the plan's mixture (DAgger's expert) "
+        "from the env's reset besides the policy's, for data along the plans (0: the policy "
+        "alone, as thesis Fig. 5.1)",
+    )
     iterations: int = option(20, "iteration limit")
     budget: int = option(4_000, "real env steps, exploration included")
     initial_states: int = option(
@@ -298,6 +304,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         eval_starts=_eval_starts(config, task),
         distill=distill,
         solved=solved,
+        guide_episodes=config.guide_episodes,
         **common,
     )
     return spec, as_model

@@ -408,8 +408,22 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
 
     t0 = time.perf_counter()
     policy = spec.distill.learner.policy(out.params)
+    key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
     _, traj = collect(env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std)
     new = real_transitions(traj)
+    guide_steps = 0
+    if spec.guide_episodes:
+        _, guided = collect(
+            env,
+            _expert(spec, plan, ok),
+            key_guide,
+            spec.guide_episodes,
+            spec.episode,
+            dither_std=spec.dither_std,
+        )
+        guided = real_transitions(guided)
+        guide_steps = int(guided.states.shape[0])
+        new = jax.tree.map(lambda a, b: np.concatenate([a, b]), new, guided)
     if not np.all(np.isfinite(np.asarray(new.next_states))):
         raise FloatingPointError("the collected transitions contain NaN or inf")
     pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
@@ -427,6 +441,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     env_steps = state.env_steps + int(new.states.shape[0])
     row = _common_row(k, env_steps, new, model_info, plan, model_error, times)
     row.update(**_eval_columns(spec, evaluations), **_dagger_columns(out))
+    row["guide_steps"] = guide_steps
     row["solved"] = _solved(spec, evaluations)
     new_state = LoopState(
         k, buffer, env_steps, params, plan.controller, out.params, (*state.history, row), state.key
@@ -434,16 +449,33 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     return new_state, IterationInfo(row, model_info, plan, x0, new, traj, evaluations, out)
 
 
+def _expert(spec: LoopSpec, plan, ok):
+    """DAgger's expert ``expert(key, x, t) -> u``: the mixture of the plan's controllers
+    (failed starts weighted 0), its action clipped to the env's bound."""
+    from jmbrl.agents.dagger import mixture_from_i2c, mixture_policy
+
+    mix = mixture_from_i2c(plan, bandwidth=spec.distill.bandwidth)
+    mix = mix._replace(log_prior=jnp.where(jnp.asarray(ok), mix.log_prior, -jnp.inf))
+    mixture = mixture_policy(mix)
+    bound = spec.env.action_bound
+
+    def expert(key, x, t):
+        # label what the expert does: the env clips its commands to the action bound, so an
+        # unclipped label (tens of volts where the learner strays from a plan) is an outlier
+        # the learner's standardised fit would chase for nothing
+        return jnp.clip(mixture(key, x, t), -bound, bound)
+
+    return expert
+
+
 def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
     """DAgger in the model: the mixture of the plan's controllers (failed starts weighted 0)
     as the expert, the learner started from ``previous`` (or afresh), roll-outs from the
     planning starts (where the mixture's labels are good), each frozen at its first ``done``
     and dropped if the model still diverges."""
-    from jmbrl.agents.dagger import Learner, dagger, mixture_from_i2c, mixture_policy
+    from jmbrl.agents.dagger import Learner, dagger
 
     env, distill = spec.env, spec.distill
-    mix = mixture_from_i2c(plan, bandwidth=distill.bandwidth)
-    mix = mix._replace(log_prior=jnp.where(jnp.asarray(ok), mix.log_prior, -jnp.inf))
     learner = distill.learner
     if previous is not None:
         learner = Learner(lambda key: previous, learner.fit, learner.policy, learner.spec)
@@ -463,17 +495,8 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
         # (the Qube's box) instead of running on where the model has no data and diverges
         return jnp.where(terminated(x), x, spec.dynamics(params, x, u))
 
-    mixture = mixture_policy(mix)
-    bound = env.action_bound
-
-    def expert(key, x, t):
-        # label what the expert does: the env clips its commands to the action bound, so an
-        # unclipped label (tens of volts where the learner strays from a plan) is an outlier
-        # the learner's standardised fit would chase for nothing
-        return jnp.clip(mixture(key, x, t), -bound, bound)
-
     return dagger(
-        expert,
+        _expert(spec, plan, ok),
         learner,
         step,
         reward,

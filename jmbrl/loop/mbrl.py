@@ -95,6 +95,11 @@ class LoopSpec:
             swung up and held).
         explore: the :class:`jmbrl.loop.Exploration` of iteration 0.
         capacity: the real-data buffer's capacity (FIFO past it).
+        guide_episodes: policy acting: real episodes per iteration of DAgger's expert (the
+            plan's mixture, :func:`jmbrl.agents.dagger.mixture_policy`) from the env's reset,
+            besides the policy's own; they add data along the plans while the policy cannot
+            yet follow them (thesis Fig. 5.1 acts with the policy alone: 0). Counted as real
+            steps like every other.
     """
 
     env: Any
@@ -113,10 +118,13 @@ class LoopSpec:
     solved: Callable[[dict], bool] | None = None
     explore: Any = None
     capacity: int = 100_000
+    guide_episodes: int = 0
 
     def __post_init__(self):
         if int(self.episodes) < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if int(self.guide_episodes) < 0:
+            raise ValueError(f"guide_episodes must be >= 0, got {self.guide_episodes}")
         if not self.dither_std >= 0:
             raise ValueError(f"dither_std must be >= 0, got {self.dither_std}")
 

@@ -143,6 +143,41 @@ def test_dagger_in_the_model_learns_the_lqr_gain_as_data_grow():
 
 @pytest.mark.x64
 @pytest.mark.compiled
+def test_guide_episodes_add_the_mixtures_own_episodes_to_the_policys():
+    """Reference: the same loop without guide episodes, and the mixture's action computed
+    from the iteration's plan (:func:`jmbrl.agents.dagger.mixture_action`). With
+    ``guide_episodes=1`` the policy's episode (the same rows) is followed by one of DAgger's
+    expert from the env's reset, whose actions are the mixture's at its states and times,
+    clipped (no dither here; the guide episodes are dithered as the policy's); every step
+    counted."""
+    from jmbrl.agents.dagger import mixture_action, mixture_from_i2c
+
+    root = jax.random.key(0)
+    spec = dataclasses.replace(_policy_spec(), dither_std=0.0)  # the mixture's own actions
+    data = _exploration(spec.env)
+    plain, _ = make_loop(spec).update(make_loop(spec).init(root, data))
+    guided_loop = make_loop(dataclasses.replace(spec, guide_episodes=1))
+    state, info = guided_loop.update(guided_loop.init(root, data))
+    assert info.row["guide_steps"] == T and info.row["new_steps"] == 2 * T
+    assert state.env_steps == plain.env_steps + T
+    new, own = info.new, jax.tree.map(lambda a: a[-T:], state.buffer.ordered())
+    np.testing.assert_array_equal(
+        np.asarray(plain.buffer.ordered()[0]), state.buffer.ordered()[0][:-T]
+    )
+    mix = mixture_from_i2c(info.plan)
+    bound = spec.env.action_bound
+    want = [
+        np.clip(np.asarray(mixture_action(mix, t, x).mean), -bound, bound)
+        for t, x in enumerate(np.asarray(new.states[T:]))
+    ]
+    np.testing.assert_allclose(np.asarray(new.actions[T:]), np.stack(want), rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(own[0]), np.asarray(new.states[T:]))
+    with pytest.raises(ValueError, match="guide_episodes must be >= 0"):
+        dataclasses.replace(spec, guide_episodes=-1)
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
 def test_a_saved_and_resumed_loop_ends_as_the_uninterrupted_one(tmp_path):
     """Reference: the uninterrupted run (three iterations with the policy acting); the
     resumed one saved after the first, read back and continued."""
