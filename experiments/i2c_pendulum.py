@@ -449,10 +449,16 @@ def _receding(plan: _Plan, problem, label: str, config: I2CPendulumConfig, ctx: 
     from jmbrl.loop.mpc import make_receding_horizon
 
     t0 = time.perf_counter()
-    run_mpc = jax.jit(
-        make_receding_horizon(
-            problem, plan.i2c_config, plan.env, config.episode, config.replan_every
-        )
+    last_log = [time.perf_counter()]
+
+    def progress(done: int, plans: int) -> None:
+        now = time.perf_counter()
+        if now - last_log[0] >= PROGRESS_S:
+            last_log[0] = now
+            ctx.log(f"  receding horizon on {label}: plan {done}/{plans}")
+
+    run_mpc = make_receding_horizon(  # one compiled call per re-plan, the host between them
+        problem, plan.i2c_config, plan.env, config.episode, config.replan_every, on_plan=progress
     )
     out = jax.tree.map(np.asarray, run_mpc(plan.x0))
     ctx.log(

@@ -256,7 +256,7 @@ def test_receding_horizon_equals_a_python_loop_of_plans_and_rollouts():
         horizon=10, temperature=temperature.Constant(value=5.0), max_iterations=3, threshold=0.0
     )
     x0 = initial_states(p, jax.random.key(0), 2)
-    got = jax.jit(make_receding_horizon(problem, config, env, 8, 4))(x0)
+    got = make_receding_horizon(problem, config, env, 8, 4)(x0)
     solve = make_i2c(problem, config)
 
     def act(ctrl, x):

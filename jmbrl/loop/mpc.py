@@ -6,8 +6,10 @@ trajectory that no longer exists. Re-planning every ``replan_every`` steps from 
 *true* system reached, warm-started from the previous plan shifted by those steps, corrects
 it (BENCHMARKS.md, "I2C on a learned model").
 
-The whole episode (every re-plan of every initial state) is one ``lax.scan`` over segments, so
-``jax.jit`` compiles it into one program.
+Each re-plan (of every initial state at once) and its segment of acting is one compiled call
+(two programs: the cold first plan and the warm ones), the host between them: a Ctrl-C or
+SIGTERM waits for one plan, not for the whole episode. ``run`` is called as it is (its pieces
+are jitted; wrapping it in ``jax.jit`` would unroll the segments into one program).
 """
 
 from __future__ import annotations
@@ -46,13 +48,17 @@ def shift_controller(ctrl, steps: int):
     return jax.tree.map(lambda a: a[:, idx], ctrl)
 
 
-def make_receding_horizon(problem, config, env, episode: int, replan_every: int, step=None):
-    """``run(x0 [N, n]) -> RecedingHorizonResult``: I2C on ``problem`` (e.g. a learned
+def make_receding_horizon(
+    problem, config, env, episode: int, replan_every: int, step=None, on_plan=None
+):
+    """``run(x0 [N, n]) -> RecedingHorizonResult`` (host-level, its pieces compiled; see the
+    module): I2C on ``problem`` (e.g. a learned
     model's mean dynamics) re-planned every ``replan_every`` of the ``episode`` steps, acting
     in ``step`` (default: ``env``'s true dynamics) with the env's reward and ``done``.
 
     Each plan spans ``config.horizon`` steps from the current state (a receding window);
-    ``episode`` must be a multiple of ``replan_every``.
+    ``episode`` must be a multiple of ``replan_every``. ``on_plan(done, plans)``, if given,
+    is called after each plan and its segment (e.g. a progress line).
     """
     from jmbrl.control import make_i2c
 
@@ -82,34 +88,36 @@ def make_receding_horizon(problem, config, env, episode: int, replan_every: int,
 
         return jax.vmap(one)(ctrl, x)
 
+    def first(x0):  # the cold plan and its segment: (carry, segment)
+        res = solve(x0)
+        traj = act(res.controller, x0)
+        carry = (traj.states[:, -1], shift_controller(res.controller, every))
+        return carry, (traj, res.converged, res.iterations)
+
+    def segment(carry):  # a warm plan from the reached state and its segment
+        x, ctrl = carry
+        res = solve(x, None, ctrl)
+        traj = act(res.controller, x)
+        nxt = (traj.states[:, -1], shift_controller(res.controller, every))
+        return nxt, (traj, res.converged, res.iterations)
+
+    first, segment = jax.jit(first), jax.jit(segment)
+
     def run(x0) -> RecedingHorizonResult:
         x0 = jnp.asarray(x0)
-        first = solve(x0)
-        seg0 = act(first.controller, x0)
-
-        def segment(carry, _):
-            x, ctrl = carry
-            res = solve(x, None, ctrl)
-            traj = act(res.controller, x)
-            nxt = (traj.states[:, -1], shift_controller(res.controller, every))
-            return nxt, (traj, res.converged, res.iterations)
-
-        carry0 = (seg0.states[:, -1], shift_controller(first.controller, every))
-        segments = episode // every - 1
-        if segments:
-            _, (trajs, conv, iters) = jax.lax.scan(segment, carry0, None, length=segments)
-
-            # [S-1, N, every, ...] -> [N, (S-1) * every, ...]
-            def flat(a):
-                a = jnp.moveaxis(a, 0, 1)
-                return a.reshape(a.shape[0], -1, *a.shape[3:])
-
-            rest = jax.tree.map(flat, trajs)
-            acted = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), seg0, rest)
-            converged = jnp.concatenate([first.converged[:, None], conv.T], axis=1)
-            iterations = jnp.concatenate([first.iterations[:, None], iters.T], axis=1)
-        else:
-            acted, converged, iterations = seg0, first.converged[:, None], first.iterations[:, None]
+        plans = episode // every
+        carry, out = first(x0)
+        outs = [out]
+        for done in range(1, plans + 1):  # the host between two plans (a stop waits for one
+            if on_plan is not None:  # plan, not for the episode)
+                on_plan(done, plans)
+            if done == plans:
+                break
+            carry, out = segment(carry)
+            outs.append(out)
+        acted = jax.tree.map(lambda *a: jnp.concatenate(a, axis=1), *(o[0] for o in outs))
+        converged = jnp.stack([o[1] for o in outs], axis=1)
+        iterations = jnp.stack([o[2] for o in outs], axis=1)
         obs0 = jax.vmap(lambda s: env.observe(env.params, s))(x0)
         traj = acted._replace(
             states=jnp.concatenate([x0[:, None], acted.states], axis=1),
