@@ -3,7 +3,8 @@
 ``i2c-pendulum`` with a million iterations and no early stop would run for about an hour;
 its solve runs in compiled chunks of about a second, so the signal is handled between
 two chunks. ``qube-sac``'s epochs (25 000 training steps, about 25 s each) run in chunks the
-same way (:func:`jmbrl.utils.chunks.run_in_chunks`), as does the MBRL loop's I2C.
+same way (:func:`jmbrl.utils.chunks.run_in_chunks`), as does the MBRL loop's I2C; the
+receding horizon (``--replan_every``) is one compiled call per re-plan.
 Reference: the wall clock from the signal to the process's exit, which must be within 5 s,
 and the run directory, marked failed (``failed.json``, interrupted) without
 ``metrics.json``; the exit code is 128 + the signal.
@@ -33,6 +34,8 @@ I2C_RUN = (
     "states still iterating",
 )
 SAC_RUN = (["qube-sac", "--num_evals", "2"], "SAC env steps        0/")  # then one 480k epoch
+#: 200 re-plans of the receding horizon, each its own compiled call
+MPC_RUN = (["i2c-pendulum", "--initial_states", "2", "--replan_every", "1"], "receding horizon on")
 
 
 def _start(out: Path, args: list[str]) -> subprocess.Popen:
@@ -70,8 +73,13 @@ def _wait_for_progress(proc: subprocess.Popen, marker: str) -> list[str]:
 @pytest.mark.slow  # a subprocess that compiles I2C or SAC (about 15-40 s)
 @pytest.mark.parametrize(
     ("run", "sig"),
-    [(I2C_RUN, signal.SIGTERM), (I2C_RUN, signal.SIGINT), (SAC_RUN, signal.SIGTERM)],
-    ids=["i2c-SIGTERM", "i2c-SIGINT", "sac-SIGTERM"],
+    [
+        (I2C_RUN, signal.SIGTERM),
+        (I2C_RUN, signal.SIGINT),
+        (SAC_RUN, signal.SIGTERM),
+        (MPC_RUN, signal.SIGTERM),
+    ],
+    ids=["i2c-SIGTERM", "i2c-SIGINT", "sac-SIGTERM", "mpc-SIGTERM"],
 )
 def test_a_long_compiled_run_stops_within_5_s(tmp_path, run, sig):
     out = tmp_path / "run"
