@@ -176,7 +176,7 @@ class I2CConfig:
         threshold: the stopping threshold on cost changes (0 disables early stopping).
         window: the number of consecutive iterations the changes must stay below it.
         time_parallel: run each iteration's filter and smoother as associative scans over
-            time, linearised along the previous iterate's posterior
+            time, linearised where the previous iteration's filter was
             (:mod:`jmbrl.control.i2c_parallel`, which says where the result differs).
     """
 
@@ -554,6 +554,10 @@ class I2CState(NamedTuple):
         moved: ``[N]`` bool, ``policy_cost`` moved from ``initial_cost`` by at least
             ``threshold`` (and by more than 0) in some iteration; True from the start for a
             warm start.
+        linearisation: ``(prior, nudged)``, the last iteration's filter joints before and
+            after the nudge (``mean [T, n+m, N]``), where the time-parallel pass fits its
+            sites and its dynamics (:mod:`jmbrl.control.i2c_parallel`); before the first
+            iteration, the initial controller's evaluation pass for both.
     """
 
     iteration: jax.Array
@@ -574,6 +578,7 @@ class I2CState(NamedTuple):
     metrics: I2CMetrics
     initial_cost: jax.Array
     moved: jax.Array
+    linearisation: tuple[Gaussian, Gaussian] | None = None
 
 
 class I2CSolver(NamedTuple):
@@ -697,6 +702,7 @@ class _Iterate(NamedTuple):
     alpha: jax.Array
     ok: jax.Array
     metrics: I2CMetrics
+    points: tuple[Gaussian, Gaussian]  # the filter's joints before and after the nudge
 
 
 def make_i2c_solver(problem: Problem, config: I2CConfig | None = None) -> I2CSolver:
@@ -769,6 +775,7 @@ def _init(
         metrics=I2CMetrics(nan, nan, nan, nan, nan, nan),
         initial_cost=pc0,
         moved=jnp.full((N,), warm),
+        linearisation=(joints0, joints0),
     )
 
 
@@ -781,13 +788,15 @@ def _iterate(
     if config.time_parallel:
         from jmbrl.control.i2c_parallel import parallel_posterior  # imports this module
 
-        post, ess, ok_filter = parallel_posterior(
-            problem, config, state.optimised, state.s0, state.alpha, state.posterior, low, high
-        )
+        prior, nudged = state.linearisation
+        post, ess, ok_filter, points = parallel_posterior(
+            problem, config, state.optimised, state.s0, state.alpha, prior, low, high,
+            dynamics_at=nudged,
+        )  # fmt: skip
     else:
         filt = passes.forward(state.optimised, state.s0, state.alpha, low, high)
         post = passes.smooth(filt)
-        ess, ok_filter = filt.ess, filt.ok
+        ess, ok_filter, points = filt.ess, filt.ok, (filt.prior, filt.nudged)
     closed, opened = passes.update_controller(post, low, high)
     joints, policy_cost, node_costs, weights, ok_eval = passes.evaluate(closed, state.s0)
     cost = partial(_cost_z, problem)
@@ -802,7 +811,7 @@ def _iterate(
     )
     return _Iterate(
         closed, opened, post, joints, policy_cost, post_cost, alpha.astype(dtype),
-        jnp.all(ok_filter, axis=0) & ok_eval, row,
+        jnp.all(ok_filter, axis=0) & ok_eval, row, points,
     )  # fmt: skip
 
 
@@ -846,6 +855,7 @@ def _advance(config: I2CConfig, state: I2CState, new: _Iterate) -> I2CState:
         metrics=metrics,
         initial_cost=state.initial_cost,
         moved=keep(moved, state.moved),
+        linearisation=keep(new.points, state.linearisation),
     )
 
 

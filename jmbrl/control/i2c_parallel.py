@@ -8,61 +8,68 @@ iterated extended and sigma-point Kalman smoothers", ICASSP 2021). The controlle
 the evaluation pass (steps 3 and 4), the temperature and the stopping rule are unchanged.
 
 **Linearisation.** Both non-linear pieces of the filter are replaced, for the whole horizon at
-once, by linear-Gaussian ones fitted along the *previous iterate's* smoothed joint posteriors
-``q_t = N(m_t, S_t)`` of ``z_t = [s_t; u_t]`` (``I2CState.posterior``; before the first
-iteration, the initial controller's evaluation pass), with the same rules as the sequential
-filter:
+once, by linear-Gaussian ones fitted where the *previous* iteration's filter was
+(``I2CState.linearisation``: its joints ``z_t = [s_t; u_t]`` before the nudge, ``p_t``, and
+after it, ``f_t``; before the first iteration, the initial controller's evaluation pass for
+both), with the same rules as the sequential filter:
 
-* dynamics, by ``dynamics_rule`` (:func:`jmbrl.inference.batch_last.propagate` on ``q_t``):
-  statistical linear regression ``s_{t+1} ~ N(A_t z_t + b_t, Omega_t)`` with
-  ``A_t = C_t^T S_t^-1``, ``b_t = mu_t - A_t m_t``, ``Omega_t = Sigma_t - A_t C_t`` plus
-  ``dynamics_jitter`` (``mu_t, Sigma_t, C_t`` the propagated moments); for
-  ``Linearization()`` this is the first-order ``A_t = df/dz(m_t)``, ``Omega_t`` the model's
-  predictive covariance (0 for deterministic dynamics) plus the jitter;
+* dynamics, by ``dynamics_rule`` (:func:`jmbrl.inference.batch_last.propagate` on ``f_t``,
+  mean ``m_t``, covariance ``S_t``): statistical linear regression
+  ``s_{t+1} ~ N(A_t z_t + b_t, Omega_t)`` with ``A_t = C_t^T S_t^-1``, ``b_t = mu_t - A_t m_t``,
+  ``Omega_t = Sigma_t - A_t C_t`` plus ``dynamics_jitter`` (``mu_t, Sigma_t, C_t`` the
+  propagated moments); for ``Linearization()`` this is the first order ``A_t = df/dz(m_t)``,
+  ``Omega_t`` the model's predictive covariance (0 for deterministic dynamics) plus the jitter;
 * the cost likelihood ``exp(-alpha c~(z))`` (``c~`` the cost plus the action-bound penalty),
-  by the Gaussian *site* that turns ``q_t`` into its nudge: the importance weights
-  ``pi_i`` of ``cost_rule``'s nodes ``z_i = m_t + L xi_i`` (``S_t = L L^T``), exactly as
-  :func:`jmbrl.inference.nudge`, give the nudged Gaussian ``N(m_t + L mu~, L R L^T)``
-  (``mu~ = sum_i pi_i xi_i``, ``R = sum_i pi_i (xi_i - mu~)(xi_i - mu~)^T``), and the site
-  is the ratio of the two in information form, computed in the whitened coordinates (no
+  by the Gaussian *site* that turns ``p_t = N(m, S)`` into its nudge: the importance weights
+  ``pi_i`` of ``cost_rule``'s nodes ``z_i = m + L xi_i`` (``S = L L^T``), exactly as
+  :func:`jmbrl.inference.nudge`, give the nudged Gaussian ``N(m + L mu~, L R L^T)``
+  (``mu~ = sum_i pi_i xi_i``, ``R = sum_i pi_i (xi_i - mu~)(xi_i - mu~)^T``), and the site is
+  the ratio of the two in information form, computed in the whitened coordinates (no
   difference of two large inverses)::
 
-      Lambda_t = L^-T (R^-1 - I) L^-1,      eta_t = Lambda_t m_t + L^-T R^-1 mu~
+      Lambda = L^-T (R^-1 - I)_+ L^-1,      eta = Lambda m + L^-T R^-1 mu~
 
-  For a quadratic cost with ``cost_rule=None`` the site is exact and independent of ``q_t``:
-  ``Lambda = alpha W``, ``eta = alpha W z*``.
+  ``(.)_+`` projects onto the PSD cone (negative eigenvalues to 0, as iLQR's ``make_psd``):
+  where the cost is concave (the hanging pendulum) the site has a negative-curvature
+  direction, and applied to another prior than the one it was fitted on, it made the chain's
+  joint precision indefinite (improper posteriors, NaN, in every pendulum run without it).
+  For a quadratic cost with ``cost_rule=None`` the site is exact and independent of the
+  point: ``Lambda = alpha W``, ``eta = alpha W z*``.
 
 With the controller's exact conditional ``u_t | s_t ~ N(K_t s_t + k_t, U_t)`` the joint
 ``z_t`` is a linear-Gaussian chain, ``z_{t+1} = [A_t; K_{t+1} A_t] z_t + [b_t;
 K_{t+1} b_t + k_{t+1}] + noise`` with covariance
-``[[Omega, Omega K^T], [K Omega, K Omega K^T + U]]``, a site on each ``z_t``, and the prior
-``z_0 = [s_0; K_0 s_0 + k_0]``; its smoothed marginals are the iteration's posterior.
+``[[Omega, Omega K^T], [K Omega, K Omega K^T + U]]``, a site on each ``z_t`` and the prior
+``z_0 = [s_0; K_0 s_0 + k_0]``; its smoothed marginals are the iteration's posterior, its
+filtered and predicted ones the next iteration's linearisation points.
 
 **Where it differs from the sequential pass.** The sequential filter propagates and nudges
-each step's *current* filtered belief, so its linearisation points move within the iteration;
-here they are the previous iterate's posterior for the whole horizon (as in the iterated
-smoothers), and the nudge's site, fitted on ``q_t``, is applied to this iteration's prior.
+each step's *current* belief, so its linearisation points move within the iteration; here
+they are the previous iteration's for the whole horizon (as in the iterated smoothers).
 Consequences:
 
+* fitted at the sequential filter's own points (and without the projection) the chain *is*
+  the sequential pass, to round-off, on the non-linear pendulum too
+  (``tests/control/test_i2c_parallel.py``); so where the iterations settle (the points stop
+  moving) and no site is concave, the two strategies share their fixed points;
 * on a linear-quadratic problem (affine dynamics, which every rule propagates exactly, and
-  the exact quadratic nudge) nothing depends on the linearisation point: every iteration,
-  and so the result, equals the sequential one to round-off
-  (``tests/control/test_i2c_parallel.py``);
-* on a non-linear problem an iteration is a different (Gauss-Newton-like) step: the same
-  fixed points where the posterior stops moving (there ``q_t`` is the filter's own
-  linearisation point up to the smoothing), but a different path to them. A site fitted where
-  the cost is concave (the hanging pendulum) has a negative-curvature direction; the chain's
-  transition noise keeps the filter's precision positive there in the tests, but a step with
-  a far-off linearisation point is less reliable than the sequential filter's: it is flagged
-  (``ok = False``) when a moment is not finite. On the thesis pendulum both strategies swing
-  up and reach costs within a few per cent (``tests/control/test_i2c_parallel.py``; the
-  figures and the iterations are in ``BENCHMARKS.md``).
-* The nudge's ESS reported in the metrics is that of the site's fit on ``q_t``.
+  the exact quadratic nudge) nothing depends on the points: every iteration, and so the
+  result, equals the sequential one to round-off;
+* on the thesis pendulum (10 initial states, Polyak, float32) it swings up to the same
+  environment cost (135.5 against the sequential's 137.0 mean) but needs more iterations
+  (61-100 against 38-43), and 8 of its 10 controllers let the pendulum drop in the last
+  10 steps of the horizon (the sequential's: none); with a constant ``alpha = 5`` its
+  iterations oscillate (mean cost 199 against 128): the lagged points make a large
+  temperature's steps overshoot. Linearising along the previous *posterior* instead (the
+  iterated smoothers' choice) stalled like iLQR from zero actions (mean cost about 400);
+* the scans' covariance updates are not square-root forms: in float32 a posterior
+  covariance can come out a round-off below PSD, and is clipped to it (eigenvalues >= 0);
+* the ESS in the metrics is that of the sites' fits on the previous points.
 
 Work per iteration: the linearisation is one batched propagation and nudge over ``T`` (no
 scan), and the two associative scans do about twice the sequential arithmetic on ``(n+m)``-
 dimensional blocks in ``O(log T)`` steps: a win where many lanes wait (a GPU), not on a
-two-core CPU (``benchmarks/bench_i2c_parallel.py``).
+two-core CPU (``benchmarks/bench_i2c_parallel.py``; the figures are in ``BENCHMARKS.md``).
 """
 
 from __future__ import annotations
@@ -77,7 +84,12 @@ from jmbrl.control.controllers import TVLGC
 from jmbrl.inference import Gaussian, LinearGaussian, unit_nodes
 from jmbrl.inference import batch_last as bl
 from jmbrl.inference.nudge import check_nudge_rule, log_weights
-from jmbrl.inference.parallel import LinearGaussianChain, Site, parallel_smoother
+from jmbrl.inference.parallel import (
+    LinearGaussianChain,
+    Site,
+    parallel_filter,
+    parallel_smoother,
+)
 
 if TYPE_CHECKING:
     from jmbrl.control.i2c import I2CConfig, Problem
@@ -198,7 +210,9 @@ def _chain_posterior(dyn: LinearGaussian, precision, shift, ctrl: TVLGC, s0: Gau
         axis=1,
     )
     site = Site(precision, shift, jnp.zeros(shift.shape[:1], shift.dtype))
-    return parallel_smoother(LinearGaussianChain(z0, LinearGaussian(F, c, Q), site))
+    chain = LinearGaussianChain(z0, LinearGaussian(F, c, Q), site)
+    filtered = parallel_filter(chain)
+    return parallel_smoother(chain, filtered), filtered.predicted, filtered.filtered
 
 
 def parallel_posterior(
@@ -212,18 +226,22 @@ def parallel_posterior(
             ``cov [T, m, m, N]``.
         s0: the initial states, ``mean [n, N]``, ``cov [n, n, N]``.
         alpha: ``[N]`` the temperatures.
-        linearise_at: the joints the dynamics and the cost sites are fitted on (I2C: the
-            previous iterate's posterior), ``mean [T, n+m, N]``, ``cov [T, n+m, n+m, N]``.
+        linearise_at: the joints the cost sites (and, without ``dynamics_at``, the dynamics)
+            are fitted on (I2C: the previous filter's priors), ``mean [T, n+m, N]``,
+            ``cov [T, n+m, n+m, N]``.
         low, high: ``[m]`` the action bounds.
-        dynamics_at: other joints (same shapes) for the dynamics alone: with the sequential
-            filter's nudged joints here and its priors as ``linearise_at`` (and
-            ``psd_sites=False``) the result is the sequential pass's, which the tests check.
+        dynamics_at: other joints (same shapes) for the dynamics alone (I2C: the previous
+            filter's nudged joints): with the sequential filter's here and its priors as
+            ``linearise_at`` (and ``psd_sites=False``) the result is the sequential pass's,
+            which the tests check.
         psd_sites: project each site's precision onto the PSD cone (see the module
             docstring).
 
     Returns:
-        ``(posterior, ess [T, N], ok [T, N])``: the smoothed joints ``mean [T, n+m, N]``,
-        ``cov [T, n+m, n+m, N]``, the nudge sites' ESS and the flags.
+        ``(posterior, ess [T, N], ok [T, N], (prior, nudged))``: the smoothed joints
+        ``mean [T, n+m, N]``, ``cov [T, n+m, n+m, N]``, the nudge sites' ESS, the flags, and
+        the chain's predicted and filtered joints (the same shapes; the next iteration's
+        linearisation points).
     """
     q = _matrix_first(linearise_at)  # [d, T, N], [d, d, T, N]
     q_dyn = q if dynamics_at is None else _matrix_first(dynamics_at)
@@ -235,10 +253,15 @@ def parallel_posterior(
         return jnp.moveaxis(a, -2, 0)
 
     per_state = jax.vmap(_chain_posterior, in_axes=-1, out_axes=-1)
-    post = per_state(
+    post, prior, nudged = per_state(
         jax.tree.map(time_first, dyn), time_first(precision), time_first(shift),
         TVLGC(ctrl.K, ctrl.k, ctrl.cov), s0,
     )  # fmt: skip
+    # the scans' covariance updates are not square-root forms: in float32 a covariance whose
+    # smallest eigenvalue is the 1e-6 of the initial state can come out of them a round-off
+    # below zero, which the controller update's factorisation would flag; clip it to 0
+    cov = jnp.moveaxis(_psd_part(jnp.moveaxis(post.cov, 0, 2)), 2, 0)
+    post = Gaussian(post.mean, cov)
     finite = jnp.all(jnp.isfinite(post.mean), axis=1) & jnp.all(jnp.isfinite(post.cov), axis=(1, 2))
     ok_dyn = jnp.concatenate([ok_dyn, jnp.ones_like(ok_dyn[-1:])])
-    return post, ess, ok_site & ok_dyn & finite
+    return post, ess, ok_site & ok_dyn & finite, (prior, nudged)

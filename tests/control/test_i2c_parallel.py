@@ -54,13 +54,15 @@ def test_parallel_chain_at_the_sequential_points_is_the_sequential_pass():
     low, high = _bounds(problem, state.alpha.dtype)
     filt = passes.forward(state.optimised, state.s0, state.alpha, low, high)
     want = passes.smooth(filt)
-    post, ess, ok = parallel_posterior(
+    post, ess, ok, (prior, nudged) = parallel_posterior(
         problem, config, state.optimised, state.s0, state.alpha, filt.prior, low, high,
         dynamics_at=filt.nudged, psd_sites=False,
     )  # fmt: skip
     assert bool(jnp.all(ok))
     _assert_trees_close(post, want, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(ess, filt.ess, rtol=1e-10)
+    # the chain's predicted and filtered joints are the sequential filter's priors and nudges
+    _assert_trees_close((prior, nudged), (filt.prior, filt.nudged), rtol=1e-8, atol=1e-10)
 
 
 @pytest.mark.x64
@@ -138,13 +140,13 @@ def test_parallel_closed_loop_gains_converge_to_lqr():
 
 @pytest.mark.compiled
 @pytest.mark.slow  # two I2C solves of 10 states at T = 200 (about a minute on two cores)
-def test_pendulum_parallel_improves_but_stalls_where_the_sequential_swings_up():
+def test_pendulum_parallel_reaches_the_sequential_cost():
     """Reference: the true pendulum rolled out with each strategy's controllers, 10 thesis
-    initial states, Polyak temperature. What the module docstring states, measured: the
-    sequential pass swings all ten up (mean cost <= 138.52, the original's); the parallel
-    pass, linearised along the previous posterior, is numerically sound (ok, bounded
-    actions) and lowers the initial controller's cost, but like iLQR from zero actions it
-    stalls in a local optimum (its mean cost stays above 250, about 400 measured)."""
+    initial states, Polyak temperature (float32). Both are numerically sound (ok, actions
+    within the bounds); the sequential pass swings all ten up (mean cost <= 138.52, the
+    original's) and the parallel one reaches its mean cost within 5 % (135.5 against 137.0
+    measured), though not its last steps (module docstring: 8 of 10 drop in the last 10
+    steps, so no upright check here)."""
     p, problem = _pendulum_problem()
     keys = jax.random.split(jax.random.key(5), 10)
     x0 = jax.vmap(lambda k: pendulum.sample_initial_state(p, k))(keys)
@@ -155,6 +157,6 @@ def test_pendulum_parallel_improves_but_stalls_where_the_sequential_swings_up():
     seq_cost, _, _ = _env_rollouts(p, problem, seq.controller, x0)
     par_cost, _, actions = _env_rollouts(p, problem, par.controller, x0)
     assert float(jnp.mean(seq_cost)) <= 138.52
-    assert bool(jnp.all(par.cost_change < 0)), np.asarray(par.cost_change)
+    seq_mean, par_mean = float(jnp.mean(seq_cost)), float(jnp.mean(par_cost))
+    assert abs(par_mean - seq_mean) <= 0.05 * seq_mean, (np.asarray(seq_cost), np.asarray(par_cost))
     assert float(jnp.max(jnp.abs(actions))) <= 2.0 + 1e-6
-    assert float(jnp.mean(par_cost)) > 250.0, np.asarray(par_cost)
