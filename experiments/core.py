@@ -752,7 +752,30 @@ class RunContext:
     name: str
     out_dir: Path
     quiet: bool = False
+    tensorboard: bool = False  # --log tensorboard: progress() also writes event files
     _t0: float = dataclasses.field(default_factory=time.perf_counter)
+    _writers: dict = dataclasses.field(default_factory=dict)
+
+    def progress(self, step: int, metrics: dict, stream: str = "progress") -> None:
+        """brax's ``progress_fn(step, metrics)`` of the run: one JSON line appended to
+        ``<stream>.jsonl`` in the run directory and flushed (a resumed run appends), and with
+        ``--log tensorboard`` the scalars as ``<stream>/<name>`` in ``tensorboard/``
+        (:mod:`jmbrl.utils.progress`)."""
+        from jmbrl.utils.progress import JsonlWriter, TensorBoardWriter
+
+        if stream not in self._writers:
+            self._writers[stream] = JsonlWriter(self.out_dir / f"{stream}.jsonl")
+        self._writers[stream](step, metrics)
+        if self.tensorboard:
+            if "tensorboard" not in self._writers:
+                self._writers["tensorboard"] = TensorBoardWriter(self.out_dir / "tensorboard")
+            self._writers["tensorboard"](step, {f"{stream}/{k}": v for k, v in metrics.items()})
+
+    def close(self) -> None:
+        """Close the progress writers (the CLI calls it when the run ends, however)."""
+        for writer in self._writers.values():
+            writer.close()
+        self._writers.clear()
 
     def log(self, message: str) -> None:
         """A progress line with the elapsed time, flushed at once."""

@@ -143,7 +143,10 @@ def _run_dagger(config: DaggerPendulumConfig, ctx: RunContext, experts, expert, 
         key=experts.key,
         log=ctx.log,
         state=state,
-        on_round=lambda s: save_dagger_state(ctx.out_dir / config.STATE_DIR, s, dcfg),
+        on_round=lambda s: (
+            save_dagger_state(ctx.out_dir / config.STATE_DIR, s, dcfg),
+            ctx.progress(s.next_round, s.history[-1], "dagger"),  # dagger.jsonl, by round
+        ),
     )
     return out, time.perf_counter() - t0
 

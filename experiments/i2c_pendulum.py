@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import re
 import time
 from typing import Literal, NamedTuple
 
@@ -322,6 +323,15 @@ def _run_in_chunks(run, state, limit: int, ctx: RunContext, label: str):
     last_log = [time.perf_counter()]
 
     def progress(state, per_iteration):
+        ctx.progress(
+            int(state.iteration),
+            {
+                "mean_policy_cost": float(np.mean(np.asarray(state.policy_cost))),
+                "states_iterating": int(np.sum(np.asarray(state.active))),
+                "seconds_per_iteration": per_iteration,
+            },
+            "i2c_" + re.sub(r"\W+", "_", label).strip("_"),  # e.g. i2c_the_true_dynamics.jsonl
+        )
         now = time.perf_counter()
         if now - last_log[0] < PROGRESS_S:
             return

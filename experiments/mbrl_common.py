@@ -446,6 +446,7 @@ def _record_iteration(ctx: RunContext, task: Task, spec, saving, state, info, re
             task.reward,
         )
     save_loop_state(ctx.out_dir / STATE_DIR, state, record)
+    ctx.progress(int(info.row["env_steps"]), info.row, "loop")  # loop.jsonl, by real steps
     _log_iteration(ctx, task, info)
 
 

@@ -25,6 +25,7 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import gc
+import importlib.util
 import os
 import platform
 import signal
@@ -52,6 +53,8 @@ from experiments.core import (
 )
 
 DEFAULT_EXPERIMENT = "i2c-pendulum"
+#: ``--log``: the progress writers (``progress.jsonl`` is always written)
+LOG_CHOICES = ("jsonl", "tensorboard")
 
 __all__ = ["DEFAULT_EXPERIMENT", "Interrupted", "main"]
 
@@ -126,15 +129,16 @@ def _mark_failed(ctx: RunContext, err: BaseException, started: float) -> None:
 
 
 USAGE = (
-    "usage: python -m experiments.run [NAME] [--key value ...] [--out DIR] [--quiet]\n"
+    "usage: python -m experiments.run [NAME] [--key value ...] [--out DIR] [--quiet] "
+    "[--log tensorboard]\n"
     f"  NAME defaults to {DEFAULT_EXPERIMENT}; --list shows the experiments, NAME --help "
     "their keys"
 )
 
 
 def _split_global(argv: list[str]) -> tuple[dict, list[str]]:
-    """Pull ``--out``, ``--quiet``, ``--list`` and ``--help`` out of ``argv``."""
-    opts = {"out": None, "quiet": False, "list": False, "help": False}
+    """Pull ``--out``, ``--quiet``, ``--log``, ``--list`` and ``--help`` out of ``argv``."""
+    opts = {"out": None, "quiet": False, "list": False, "help": False, "log": "jsonl"}
     rest: list[str] = []
     i = 0
     while i < len(argv):
@@ -145,6 +149,20 @@ def _split_global(argv: list[str]) -> tuple[dict, list[str]]:
             opts["help"] = True
         elif token == "--quiet":
             opts["quiet"] = True
+        elif token == "--log" or token.startswith("--log="):
+            if token == "--log":
+                if i + 1 >= len(argv):
+                    raise ConfigError("--log needs a value: jsonl or tensorboard")
+                value, i = argv[i + 1], i + 1
+            else:
+                value = token.split("=", 1)[1]
+            if value not in LOG_CHOICES:
+                raise ConfigError(f"--log must be one of {', '.join(LOG_CHOICES)}, got {value!r}")
+            if value == "tensorboard" and importlib.util.find_spec("tensorboardX") is None:
+                raise ConfigError(
+                    "--log tensorboard needs tensorboardX: pip install -e '.[log]' (or make setup)"
+                )
+            opts["log"] = value
         elif token == "--out":
             if i + 1 >= len(argv):
                 raise ConfigError("--out needs a directory")
@@ -168,6 +186,7 @@ class _Invocation(NamedTuple):
     quiet: bool
     created: tuple[Path, ...] = ()  # the directories new_run_dir made (removed if refused)
     in_place: bool = False  # --resume DIR alone: the run goes on in DIR
+    tensorboard: bool = False  # --log tensorboard
 
 
 def _parse(argv: list[str]) -> _Invocation | int:
@@ -194,7 +213,10 @@ def _parse(argv: list[str]) -> _Invocation | int:
             print(
                 f"{name}: {experiment.summary}\n\nkeys:\n{describe_config(experiment.config_cls)}"
             )
-            print("  --out DIR (default runs/<name>/<timestamp>)  --quiet")
+            print(
+                "  --out DIR (default runs/<name>/<timestamp>)  --quiet  --log jsonl|tensorboard "
+                "(progress.jsonl always; tensorboard adds event files in DIR/tensorboard)"
+            )
             return 0
         resume = resume_argument(rest) if _resumable(experiment) else None
         recorded = None if resume is None else recorded_settings(resume, name)
@@ -204,10 +226,15 @@ def _parse(argv: list[str]) -> _Invocation | int:
         if resume is not None:  # only the keys the experiment frees may differ
             free = tuple(getattr(config, "RESUME_FREE", ("resume",)))
             check_resume(Path(resume), config, name, free)
+        tensorboard = opts["log"] == "tensorboard"
         if resume is not None and opts["out"] is None:  # --resume DIR alone: on in DIR
-            return _Invocation(name, experiment, config, Path(resume), opts["quiet"], (), True)
+            return _Invocation(
+                name, experiment, config, Path(resume), opts["quiet"], (), True, tensorboard
+            )
         out_dir = new_run_dir(name, opts["out"], created=created)
-        return _Invocation(name, experiment, config, out_dir, opts["quiet"], tuple(created))
+        return _Invocation(
+            name, experiment, config, out_dir, opts["quiet"], tuple(created), False, tensorboard
+        )
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
@@ -404,12 +431,17 @@ def main(argv: list[str] | None = None) -> int:
     run = _parse(argv)
     if isinstance(run, int):
         return run
-    ctx = RunContext(name=run.name, out_dir=run.out_dir, quiet=run.quiet)
+    ctx = RunContext(
+        name=run.name, out_dir=run.out_dir, quiet=run.quiet, tensorboard=run.tensorboard
+    )
     if not run.in_place:
         _write_config(ctx, run, argv)
     ctx.log(f"writing to {run.out_dir}")
     t0 = time.perf_counter()
-    metrics = _run_experiment(run, ctx, t0)
+    try:
+        metrics = _run_experiment(run, ctx, t0)
+    finally:
+        ctx.close()  # the progress files, complete however the run ended
     if run.in_place and metrics != 2:  # a refused resume leaves the directory as it was
         _record_resume(ctx, run, argv, finished=not isinstance(metrics, int))
     if isinstance(metrics, int):

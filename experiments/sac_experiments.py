@@ -230,6 +230,7 @@ def _train_and_evaluate(config: _SACSettings, ctx: RunContext, env, env_id: str,
         checkpoint_dir=ctx.out_dir / config.STATE_DIR,
         resume_from=resume_from,
         log=ctx.log,  # the library's line of every evaluation
+        on_eval=lambda step, metrics: ctx.progress(step, metrics, "sac"),  # sac.jsonl
     )
     history = train_metrics["history"]
     check_finite("training losses", np.asarray(history["critic_loss"][1:]))
