@@ -174,16 +174,18 @@ def _plot_metrics(metrics: dict, iterations: np.ndarray):
 def _plot_rollouts(states: np.ndarray, actions: np.ndarray, dt: float, bound: float):
     import matplotlib.pyplot as plt
 
+    from jmbrl.loop.plots import angle_line
+
     t = np.arange(states.shape[1]) * dt
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    theta = np.angle(np.exp(1j * states[..., 0]))
     for i in range(states.shape[0]):
-        axes[0].plot(t, theta[i], lw=1)
+        axes[0].plot(*angle_line(t, states[i, :, 0]), lw=1)  # broken at the wrap, no stroke
         axes[1].plot(t, states[i, :, 1], lw=1)
         axes[2].plot(t[:-1], actions[i, :, 0], lw=1)
-    for ax, label in zip(axes, ["theta (rad, 0 = upright)", "theta_dot (rad/s)", "u"], strict=True):
+    labels = ["theta (rad, 0 = upright)", "theta_dot (rad/s)", "torque u (N m)"]
+    for ax, label in zip(axes, labels, strict=True):
         ax.set_xlabel("t (s)")
-        ax.set_title(label)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     for b in (-bound, bound):
         axes[2].axhline(b, color="k", ls="--", lw=0.8)
@@ -238,8 +240,9 @@ def plot_model_vs_env(model_traj, env_traj, env):
         for i in range(theta.shape[0]):
             axes[0, col].plot(t, theta[i], lw=1)
             axes[1, col].plot(t[:-1], traj.actions[i, :, 0], lw=1)
-        axes[0, col].set_title(f"angle from upright, {label}")
-        axes[1, col].set_title(f"u, {label}")
+        axes[0, col].set_title(label)
+        axes[0, col].set_ylabel("angle from upright (rad)")
+        axes[1, col].set_ylabel("torque u (N m)")
         axes[1, col].set_xlabel("t (s)")
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)

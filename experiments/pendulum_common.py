@@ -111,13 +111,16 @@ def plot_policy_rollouts(states, actions, dt: float, title: str):
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from jmbrl.loop.plots import angle_line
+
     t = np.arange(states.shape[1]) * dt
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
     for i in range(states.shape[0]):
-        axes[0].plot(t, np.angle(np.exp(1j * states[i, :, 0])), lw=1)
+        axes[0].plot(*angle_line(t, states[i, :, 0]), lw=1)  # broken at the wrap, no stroke
         axes[1].plot(t[:-1], actions[i, :, 0], lw=1)
-    axes[0].set_title(f"theta (0 = upright), {title}")
-    axes[1].set_title("u")
+    axes[0].set_title(title)
+    axes[0].set_ylabel("theta (rad, 0 = upright)")
+    axes[1].set_ylabel("torque u (N m)")
     for ax in axes:
         ax.set_xlabel("t (s)")
         ax.grid(alpha=0.3)

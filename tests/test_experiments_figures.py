@@ -100,3 +100,63 @@ def test_loss_and_dagger_figures_plot_the_history_they_are_given():
     np.testing.assert_array_equal(fig.axes[2].get_lines()[0].get_ydata(), [0.0, 0.1, 0.2])
     assert len(dagger_figure(history[:1]).axes[0].get_lines()[0].get_xdata()) == 1
     assert state_names(4)[1].startswith("alpha") and state_names(2) == ["theta", "theta_dot"]
+
+
+def test_angle_line_breaks_at_the_wrap_and_is_the_wrapped_angle_elsewhere():
+    """Reference: NumPy's wrap ``angle(exp(i a))``. A pendulum swinging through its hanging
+    angle (pi) crosses the wrap at every pass: the line gets a NaN there, no stroke."""
+    from jmbrl.loop.plots import angle_line
+
+    t = np.linspace(0.0, 4.0, 81)
+    angle = np.pi + 0.5 * np.sin(3 * t)  # oscillating about hanging
+    tt, a = angle_line(t, angle)
+    finite = ~np.isnan(a)
+    np.testing.assert_allclose(a[finite], np.angle(np.exp(1j * angle)))
+    np.testing.assert_allclose(tt[finite], t)
+    crossings = int(np.sum(np.abs(np.diff(np.angle(np.exp(1j * angle)))) > np.pi))
+    assert crossings > 3 and int(np.sum(~finite)) == crossings
+    steps = np.abs(np.diff(a))
+    assert np.nanmax(steps) < 0.2  # what is drawn moves smoothly: no jump of 2 pi
+
+
+@pytest.mark.parametrize("episodes", [3, 40])
+def test_plot_rollouts_labels_every_axis_and_bands_many_rollouts(episodes):
+    """Reference: NumPy's percentiles and median of the roll-outs' values. A few roll-outs
+    are drawn line by line; many as the 10-90 % band, three examples and the median; every
+    panel has a y label with units."""
+    from matplotlib.collections import PolyCollection
+
+    from jmbrl.envs import make
+    from jmbrl.envs.rollout import Trajectory
+    from jmbrl.loop.plots import plot_rollouts
+
+    env = make("Pendulum-v0")
+    rng = np.random.default_rng(0)
+    T = 20
+    states = rng.normal(size=(episodes, T + 1, 2))
+    traj = Trajectory(
+        states=states,
+        observations=np.zeros((episodes, T + 1, 3)),
+        actions=rng.uniform(-2, 2, size=(episodes, T, 1)),
+        rewards=-rng.uniform(0, 1, size=(episodes, T)),
+        dones=np.zeros((episodes, T), bool),
+    )
+    fig = plot_rollouts(env, traj, "test")
+    axes = fig.axes
+    assert [ax.get_ylabel() for ax in axes] == [
+        "angle from upright (rad)", "angular velocity (rad/s)", "torque u (N m)", "return so far"
+    ]  # fmt: skip
+    velocity = axes[1]
+    if episodes <= 10:
+        assert len(velocity.lines) == episodes and not velocity.collections
+    else:
+        (band,) = [c for c in velocity.collections if isinstance(c, PolyCollection)]
+        low, median, high = np.percentile(states[..., 1], [10, 50, 90], axis=0)
+        # the band's outline runs along the high percentile and back along the low one
+        outline = band.get_paths()[0].vertices[:, 1]
+        for curve in (low, high):
+            assert all(np.isclose(outline, v).any() for v in curve)
+        assert np.isclose(outline.min(), low.min()) and np.isclose(outline.max(), high.max())
+        np.testing.assert_allclose(velocity.lines[-1].get_ydata(), median)
+        assert len(velocity.lines) == 3 + 1
+    matplotlib.pyplot.close(fig)

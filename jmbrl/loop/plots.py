@@ -4,7 +4,39 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_rollouts"]
+__all__ = ["angle_line", "plot_many", "plot_rollouts"]
+
+#: more roll-outs than this are drawn as a median and a percentile band (:func:`plot_many`)
+MAX_LINES = 10
+
+
+def angle_line(t, angle):
+    """``(t', a')``: ``angle [T]`` wrapped to (-pi, pi] with a NaN point inserted wherever
+    the wrapped value jumps by more than pi between two steps, so that a plotted line breaks
+    there instead of drawing a vertical stroke across the panel (a pendulum swinging through
+    its hanging angle crosses the wrap at every pass)."""
+    t, angle = np.asarray(t, float), np.asarray(angle, float)
+    wrapped = np.angle(np.exp(1j * angle))
+    jumps = np.flatnonzero(np.abs(np.diff(wrapped)) > np.pi) + 1
+    return np.insert(t, jumps, np.nan), np.insert(wrapped, jumps, np.nan)
+
+
+def plot_many(ax, t, values, max_lines: int = MAX_LINES, examples: int = 3, color="C0"):
+    """Draw ``values [E, T]`` against ``t [T]``: every line when ``E <= max_lines``, else
+    the median, the 10-90 % band between the percentiles and ``examples`` thin example lines
+    (a hundred lines read as one blot). Returns the drawn median (or ``None``)."""
+    values = np.asarray(values, float)
+    if values.shape[0] <= max_lines:
+        for row in values:
+            ax.plot(t, row, lw=0.9)
+        return None
+    low, median, high = np.nanpercentile(values, [10, 50, 90], axis=0)
+    ax.fill_between(t, low, high, color=color, alpha=0.25, lw=0, label="10-90 %")
+    for row in values[:examples]:
+        ax.plot(t, row, color=color, lw=0.5, alpha=0.6)
+    ax.plot(t, median, color=color, lw=1.6, label=f"median of {values.shape[0]}")
+    ax.legend(fontsize=7, loc="best")
+    return median
 
 
 def plot_rollouts(env, traj, title: str):
@@ -13,7 +45,9 @@ def plot_rollouts(env, traj, title: str):
 
     Panels: the pendulum's angle from upright (``env.angle_from_upright``); for a 2-state env
     (the pendulum) its velocity, otherwise (the Qube) the arm angle and the pendulum's
-    velocity; the action with the env's bound dashed; the cumulative reward.
+    velocity; the action with the env's bound dashed; the cumulative reward (the return so
+    far, higher is better). More than :data:`MAX_LINES` roll-outs are drawn as a median and a
+    band (:func:`plot_many`).
     """
     import matplotlib.pyplot as plt
 
@@ -26,14 +60,14 @@ def plot_rollouts(env, traj, title: str):
     else:
         panels.append(("arm angle theta (rad)", states[..., 0]))
         panels.append(("pendulum velocity (rad/s)", states[..., 3]))
-    panels.append(("action", np.asarray(traj.actions)[..., 0]))
-    panels.append(("cumulative reward", np.cumsum(np.asarray(traj.rewards), axis=1)))
+    action = "torque u (N m)" if env.state_size == 2 else "motor voltage u (V)"
+    panels.append((action, np.asarray(traj.actions)[..., 0]))
+    panels.append(("return so far", np.cumsum(np.asarray(traj.rewards), axis=1)))
     fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.2))
     for ax, (label, values) in zip(axes, panels, strict=True):
         tt = t if values.shape[1] == t.size else t[1:]
-        for e in range(values.shape[0]):
-            ax.plot(tt, values[e], lw=0.9)
-        ax.set_title(label, fontsize=9)
+        plot_many(ax, tt, values)
+        ax.set_ylabel(label, fontsize=9)
         ax.set_xlabel("t (s)")
         ax.grid(alpha=0.3)
     for b in (-env.action_bound, env.action_bound):
