@@ -1,7 +1,9 @@
-"""The README's code runs as written: every ``python`` block is executed (jit on, in a fresh
-namespace), and every ``python -m experiments.run`` / ``make run ARGS=...`` command of the
-``bash`` blocks names an experiment and keys that exist, with values the experiment accepts
-(parsed and validated as the CLI does, not run: they take minutes).
+"""The README's and the guides' code runs as written: every ``python`` block of README.md and
+``docs/*.md`` is executed (jit on, in a fresh namespace; a block whose first line is
+``# sketch`` shows names of the reader's own and is only compiled), and every ``python -m
+experiments.run`` / ``make run ARGS=...`` command of their ``bash`` blocks names an experiment
+and keys that exist, with values the experiment accepts (parsed and validated as the CLI
+does, not run: they take minutes).
 
 Every ``make <target>`` that the README and ``docs/`` show (in ``bash`` blocks and inline
 code) is a target of the Makefile whose command lines (``make -n``) are well formed: each
@@ -9,7 +11,11 @@ runs in bash with the interpreter replaced by ``printf``, each ``python -m MODUL
 module that exists, and each ``experiments.run`` line passes the CLI's parser and validation.
 The ``make run`` lines are run for real, as written, from a directory of their own (their
 default relative ``runs/<name>/<timestamp>``); ``make multihost-demo``'s own command line (a
-relative ``--out``) is run for real in ``tests/test_multihost.py``."""
+relative ``--out``) is run for real in ``tests/test_multihost.py``.
+
+The README is a front page: the two commands a newcomer types come first, it stays short, and
+every relative link of the README and the guides points to a file (and a heading) that
+exists."""
 
 from __future__ import annotations
 
@@ -31,16 +37,36 @@ from tests.subprocess_script import make_command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-BLOCKS = re.findall(r"```(\w*)\n(.*?)```", README.read_text(), re.S)
 DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]
-PYTHON = [code for lang, code in BLOCKS if lang == "python"]
+_FENCE = re.compile(r"```(\w*)\n(.*?)```", re.S)
+#: ``(doc, language, code)`` of every fenced block of the README and the guides
+BLOCKS = [(doc, lang, code) for doc in DOCS for lang, code in _FENCE.findall(doc.read_text())]
+
+
+def _sketch(code: str) -> bool:
+    """A block that shows names of the reader's own (its first line ``# sketch``)."""
+    return code.lstrip().startswith("# sketch")
+
+
+def _python_blocks() -> list[tuple[str, Path]]:
+    """``(code, doc)`` of the python blocks that run, once each under the first doc that
+    shows it (a guide may repeat the README's example)."""
+    first: dict[str, Path] = {}
+    for doc, lang, code in BLOCKS:
+        if lang == "python" and not _sketch(code):
+            first.setdefault(code, doc)
+    return list(first.items())
+
+
+PYTHON = _python_blocks()
+SKETCHES = [(c, d) for d, lang, c in BLOCKS if lang == "python" and _sketch(c)]
 
 
 def _commands() -> list[list[str]]:
-    """The experiment commands of the bash blocks, as argv lists after ``experiments.run``
-    (continuation lines joined, comments dropped)."""
+    """The experiment commands of the README's and the guides' bash blocks, as argv lists
+    after ``experiments.run`` (continuation lines joined, comments dropped)."""
     commands = []
-    for lang, code in BLOCKS:
+    for _, lang, code in BLOCKS:
         if lang != "bash":
             continue
         for line in code.replace("\\\n", " ").splitlines():
@@ -50,10 +76,11 @@ def _commands() -> list[list[str]]:
             elif tokens[:2] == ["make", "run"]:
                 args = [t.split("=", 1)[1] for t in tokens[2:] if t.startswith("ARGS=")]
                 commands.append(shlex.split(args[0]) if args else [])
-    return commands
+    return [list(c) for c in dict.fromkeys(map(tuple, commands))]
 
 
 COMMANDS = _commands()
+README_BLOCKS = [(lang, code) for doc, lang, code in BLOCKS if doc == README]
 
 
 def _make_commands() -> list[str]:
@@ -104,19 +131,101 @@ def _cli_argv(line: str) -> tuple[str, list[str]] | None:
 
 
 def test_the_readme_has_code_to_check():
-    assert len(PYTHON) >= 5 and len(COMMANDS) >= 10
+    """The README and the guides together hold enough code for these tests to mean something:
+    python blocks that run, experiment commands and the Makefile's main targets; the README
+    itself keeps a runnable example and a few commands."""
+    assert len(PYTHON) >= 8 and len(COMMANDS) >= 15, (len(PYTHON), len(COMMANDS))
+    assert any(d == README for _, d in PYTHON), "the README lost its runnable example"
+    readme_commands = [c for lang, c in README_BLOCKS if lang == "bash"]
+    assert "python -m experiments.run" in "".join(readme_commands)
     targets = {shlex.split(c)[1] for c in MAKE_COMMANDS}
     assert {"run", "test", "test-jit", "lint", "multihost-demo"} <= targets, targets
+    assert len(SKETCHES) <= 3, [d.name for _, d in SKETCHES]  # the rest runs
+
+
+def test_the_readme_starts_with_the_two_commands_and_stays_a_front_page():
+    """Reference: issue 26 §3. The first code of the README is the newcomer's ``make run``
+    then ``make test``; the README stays a front page (about 250 lines) whose details live in
+    the guides it links."""
+    lang, code = README_BLOCKS[0]
+    lines = [shlex.split(line, comments=True) for line in code.splitlines()]
+    assert lang == "bash" and [t[:2] for t in lines if t][:2] == [["make", "run"], ["make", "test"]]
+    text = README.read_text()
+    assert text.index("`make") > text.index(code), "a command before the two commands"
+    assert len(text.splitlines()) <= 250, len(text.splitlines())
+
+
+#: ``[text](target)`` links (images too), the target up to a space or the closing parenthesis
+_LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)[^)]*\)")
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a markdown heading: lower case, punctuation but ``-`` and ``_``
+    dropped, spaces as ``-``."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def _anchors(doc: Path) -> set[str]:
+    """The anchors of ``doc``'s headings (outside code blocks), repeats numbered as GitHub
+    numbers them (``name``, ``name-1``, ...)."""
+    prose = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+    seen: dict[str, int] = {}
+    anchors = set()
+    for heading in re.findall(r"^#{1,6} (.+)$", prose, re.M):
+        base = _anchor(heading)
+        n = seen.get(base, 0)
+        seen[base] = n + 1
+        anchors.add(base if n == 0 else f"{base}-{n}")
+    return anchors
+
+
+def test_anchor_matches_githubs():
+    """Reference: anchors GitHub gives to headings of BENCHMARKS.md (copied from its page)."""
+    assert _anchor("Environments (`benchmarks/bench_envs.py`)") == (
+        "environments-benchmarksbench_envspy"
+    )
+    assert _anchor("The global policy in the loop (`mbrl-pendulum --acting policy`)") == (
+        "the-global-policy-in-the-loop-mbrl-pendulum---acting-policy"
+    )
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=[d.name for d in DOCS])
+def test_every_relative_link_points_to_a_file_and_heading_that_exist(doc):
+    """Reference: the repository's files and their headings. Every relative link (outside code
+    blocks) of the README and the guides names a file that exists, inside the repository, and
+    a link to a heading (``file.md#anchor`` or ``#anchor``) names one the file has. Nothing
+    points outside the clone (no absolute paths of this machine)."""
+    prose = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+    assert "/work/" not in doc.read_text(), f"{doc.name} names a path of this machine"
+    bad = []
+    for target in _LINK.findall(prose):
+        if re.match(r"[a-z]+:", target):  # https:, mailto:
+            continue
+        path, _, anchor = target.partition("#")
+        file = (doc.parent / path).resolve() if path else doc
+        if not file.exists() or ROOT not in (file, *file.parents):
+            bad.append(f"{target}: no such file")
+        elif anchor and file.suffix == ".md" and anchor not in _anchors(file):
+            bad.append(f"{target}: no heading #{anchor} in {file.name}")
+    assert not bad, f"{doc.name}: " + "; ".join(bad)
+
+
+@pytest.mark.parametrize("code, doc", SKETCHES, ids=[d.name for _, d in SKETCHES])
+def test_sketch_block_compiles(code, doc):
+    compile(code, str(doc), "exec")
 
 
 @pytest.mark.compiled
-@pytest.mark.parametrize("code", PYTHON, ids=[f"python-{i}" for i in range(len(PYTHON))])
-def test_python_block_runs(code, tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "code, doc", PYTHON, ids=[f"{d.stem}-{i}" for i, (_, d) in enumerate(PYTHON)]
+)
+def test_python_block_runs(code, doc, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # whatever a block writes stays out of the repository
     with warnings.catch_warnings(), jax.disable_jit(False):
         # the agg backend of a headless test cannot show figures; plt.show() says so
         warnings.filterwarnings("ignore", "FigureCanvasAgg is non-interactive", UserWarning)
-        exec(compile(code, str(README), "exec"), {"__name__": "readme"})  # noqa: S102
+        exec(compile(code, str(doc), "exec"), {"__name__": "readme"})  # noqa: S102
 
 
 @pytest.mark.parametrize("command", MAKE_COMMANDS)
