@@ -57,8 +57,8 @@ Consequences:
   result, equals the sequential one to round-off;
 * on the thesis pendulum (10 initial states, Polyak, float32) it swings up to the same
   environment cost (135.5 against the sequential's 137.0 mean) but needs more iterations
-  (61-100 against 38-43), and 8 of its 10 controllers let the pendulum drop in the last
-  10 steps of the horizon (the sequential's: none); with a constant ``alpha = 5`` its
+  (61-100 against 38-43), and 8 of its 10 roll-outs leave ``|theta| < 0.25`` in the last
+  20 steps (one inspected dropped in the last 10; the sequential's: none); with a constant ``alpha = 5`` its
   iterations oscillate (mean cost 199 against 128): the lagged points make a large
   temperature's steps overshoot. Linearising along the previous *posterior* instead (the
   iterated smoothers' choice) stalled like iLQR from zero actions (mean cost about 400);

@@ -145,8 +145,8 @@ def test_pendulum_parallel_reaches_the_sequential_cost():
     initial states, Polyak temperature (float32). Both are numerically sound (ok, actions
     within the bounds); the sequential pass swings all ten up (mean cost <= 138.52, the
     original's) and the parallel one reaches its mean cost within 5 % (135.5 against 137.0
-    measured), though not its last steps (module docstring: 8 of 10 drop in the last 10
-    steps, so no upright check here)."""
+    measured), though not its last steps (module docstring: 8 of 10 leave the upright band
+    in the last 20 steps, so no upright check here)."""
     p, problem = _pendulum_problem()
     keys = jax.random.split(jax.random.key(5), 10)
     x0 = jax.vmap(lambda k: pendulum.sample_initial_state(p, k))(keys)
