@@ -28,7 +28,7 @@ venv_kept = $(and $(wildcard $(STAMP)),$(call if_supported,$(PY)),$(pip_runs),$(
 venv_problem = $(if $(wildcard $(STAMP)),$(if $(call if_supported,$(PY)),$(if $(pip_runs),it has $(call py_version,$(PY)) and PYTHON=$(PYTHON) is $(call py_version,$(PYTHON)),its pip does not run),its python is $(or $(call py_version,$(PY)),one that does not run)),a setup that did not finish left it)
 make_venv = $(if $(call if_supported,$(PYTHON)),,$(error $(no_python)))$(if $(wildcard $(VENV)),echo "make: making $(VENV) again ($(venv_problem))" && rm -rf $(VENV) && )echo "make: $(PYTHON) -m venv $(VENV) ($(call py_version,$(PYTHON)))" && $(PYTHON) -m venv $(VENV)
 
-.PHONY: run test test-jit lab bench multihost-demo lint format setup clean which-python FORCE
+.PHONY: run test test-jit lab notebooks bench multihost-demo lint format setup clean which-python FORCE
 
 # set up again, however new the stamp, when .venv's python is gone (its interpreter removed)
 # or PYTHON=... names another version than .venv's
@@ -68,6 +68,11 @@ test-jit: $(STAMP)
 lab: $(STAMP)
 	@$(PY) -c "import jupyterlab" 2>/dev/null || $(PY) -m pip install --quiet -e ".[dev,notebook]"
 	$(VENV)/bin/jupyter lab examples/
+
+## make notebooks: execute the notebooks in examples/ and save them with their outputs (they
+## are committed so; the fast suite fails when one's code changed since: run this again)
+notebooks: $(STAMP)
+	$(PY) examples/execute_notebooks.py $(ARGS)
 
 ## make bench: benchmarks (results go in BENCHMARKS.md); TORCH_PYTHON=path/to/python (one with
 ## PyTorch) adds the A/B against the thesis's PyTorch SNGP
