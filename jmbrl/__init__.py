@@ -15,8 +15,12 @@ __version__ = "0.1.0"
 
 __all__ = ["GYM_HORIZONS", "register_gym_ids"]
 
-#: jmbrl env id -> the episode length its gymnasium id registers (the env's horizon;
-#: ``tests/envs/test_gym_adapter.py`` checks these against the envs themselves)
+#: The built-in env ids' gymnasium registrations (id -> episode length), made here so that
+#: ``import jmbrl`` alone lets ``gymnasium.make("jmbrl/<id>")`` work without importing the
+#: envs. The registry (:func:`jmbrl.envs.register`) makes the same registration for every
+#: env it registers, and refuses one that differs from what is here (so this copy cannot
+#: drift; ``tests/envs/test_registry.py``); an env registered only there has its gymnasium id
+#: once ``jmbrl.envs`` (or its module) is imported.
 GYM_HORIZONS = {
     "Pendulum-v0": 200,
     "GymPendulum-v1": 200,
@@ -34,7 +38,7 @@ def register_gym_ids() -> None:
         gym_id = f"jmbrl/{env_id}"
         if gym_id in gymnasium.registry:
             continue
-        gymnasium.register(
+        gymnasium.register(  # as jmbrl.envs.registry registers it
             id=gym_id,
             entry_point="jmbrl.envs.gym_adapter:JmbrlGymEnv",
             vector_entry_point="jmbrl.envs.gym_adapter:JmbrlVectorEnv",

@@ -2,18 +2,21 @@
 
 * :mod:`jmbrl.envs.pendulum` — the thesis pendulum and gymnasium's ``Pendulum-v1`` set.
 * :mod:`jmbrl.envs.qube` — the Quanser Qube-Servo 2 (``Qube-100/250/500-v0``).
-* :func:`make` — build one by id; :func:`rollout` — one ``lax.scan`` roll-out.
+* :func:`make` — build one by id; :func:`register` — add one (also to gymnasium and
+  brax; :mod:`jmbrl.envs.registry`); :func:`rollout` — one ``lax.scan`` roll-out.
 * :mod:`jmbrl.envs.gym_adapter` — ``gymnasium.make("jmbrl/Qube-500-v0")``.
-* brax: importing this package registers :data:`BRAX_NAMES` (``brax.envs.get_environment(
-  "jmbrl_pendulum")``, ``"jmbrl_qube"``) and lets ``brax.envs.wrappers.training.wrap`` take
-  ``jax.random.key`` keys (:mod:`jmbrl.envs.brax_compat`).
+* brax: the registry puts :data:`BRAX_NAMES` in brax's (``brax.envs.get_environment(
+  "jmbrl_pendulum")``, ``"jmbrl_qube"``), and importing this package lets
+  ``brax.envs.wrappers.training.wrap`` take ``jax.random.key`` keys
+  (:mod:`jmbrl.envs.brax_compat`).
 """
 
-from jmbrl.envs import pendulum, qube
+from jmbrl.envs import pendulum, qube  # each registers its ids (jmbrl.envs.registry)
 from jmbrl.envs.base import BatchLastEnv, Env, FunctionalEnv, State
+from jmbrl.envs.brax_compat import accept_typed_keys
 from jmbrl.envs.pendulum import PendulumEnv, PendulumParams
 from jmbrl.envs.qube import QubeEnv, QubeParams
-from jmbrl.envs.registry import BRAX_NAMES, ENV_IDS, make, register_brax_envs
+from jmbrl.envs.registry import BRAX_NAMES, ENV_IDS, EnvSpec, make, register, spec, unregister
 from jmbrl.envs.rollout import (
     Trajectory,
     episode_returns,
@@ -28,6 +31,7 @@ __all__ = [
     "ENV_IDS",
     "BatchLastEnv",
     "Env",
+    "EnvSpec",
     "FunctionalEnv",
     "PendulumEnv",
     "PendulumParams",
@@ -38,6 +42,9 @@ __all__ = [
     "make",
     "pendulum",
     "qube",
+    "register",
+    "spec",
+    "unregister",
     "episode_returns",
     "rollout",
     "rollout_dynamics",
@@ -45,4 +52,4 @@ __all__ = [
     "zero_policy",
 ]
 
-register_brax_envs()
+accept_typed_keys()

@@ -250,6 +250,51 @@ class FunctionalEnv(Env):
             ok = ok & (jnp.max(jnp.asarray(dones), axis=-1) == 0)
         return ok
 
+    # -- what the adapters and the loop ask of an env (one place, no type tests) -----------
+    @property
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low [o], high [o])`` float32: the observation's declared box (gymnasium's
+        observation space; declared, not enforced)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} declares no observation_bounds, which gymnasium's "
+            "observation space needs: define the property observation_bounds -> "
+            "(low [o], high [o]) on the env"
+        )
+
+    def render_frame(self, x: np.ndarray) -> np.ndarray:
+        """A picture of the physical state ``x [n]`` (numpy): ``uint8 [H, W, 3]``
+        (gymnasium's ``render_mode="rgb_array"``)."""
+        del x
+        raise NotImplementedError(
+            f"{type(self).__name__} does not render: define render_frame(x [n]) -> "
+            "uint8 [H, W, 3] on the env"
+        )
+
+    @property
+    def can_render(self) -> bool:
+        """Whether the env's class defines :meth:`render_frame`."""
+        return type(self).render_frame is not FunctionalEnv.render_frame
+
+    def spread_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(low [n], high [n])`` of the starts spread over the state space
+        (:func:`jmbrl.loop.spread_states`: "from any start").
+
+        Raises:
+            ValueError: an env with no spread defined.
+        """
+        raise ValueError(
+            f"no spread of initial states is defined for {type(self).__name__} (define its "
+            "spread_bounds() -> (low [n], high [n]))"
+        )
+
+    def planning_problem(self, **options):
+        """The :class:`jmbrl.control.Problem` a planner (I2C) solves on this env: its true
+        dynamics, its planning cost and its action bounds. ``options`` are the env's own
+        (e.g. the Qube's barrier)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} defines no planning_problem(**options) -> jmbrl.control.Problem"
+        )
+
     # -- brax Env interface ---------------------------------------------------------------
     def reset(self, rng: jax.Array) -> State:
         """The start state from one PRNG key (``vmap`` for a batch): ``pipeline_state [n]``
@@ -402,3 +447,6 @@ class BatchLastEnv(Env):
     @property
     def angle_dims(self) -> tuple[int, ...]:
         return self.env.angle_dims
+
+    def spread_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return self.env.spread_bounds()

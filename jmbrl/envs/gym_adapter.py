@@ -5,7 +5,13 @@
 * ``jmbrl/Pendulum-v0`` — the thesis pendulum (200 steps);
 * ``jmbrl/GymPendulum-v1`` — gymnasium's ``Pendulum-v1`` parameter set (200 steps);
 * ``jmbrl/Qube-100-v0``, ``jmbrl/Qube-250-v0``, ``jmbrl/Qube-500-v0`` — pass
-  ``reward="modified"`` for the thesis's reward.
+  ``reward="modified"`` for the thesis's reward;
+
+and :func:`jmbrl.envs.register` registers ``jmbrl/<id>`` for every other env. The spaces and
+frames are the env's own: ``observation_bounds`` (the observation ``Box``), ``action_bound``
+and ``action_size`` (the action ``Box``) and ``render_frame`` (``render()``); an env without
+them gets a ``NotImplementedError`` (``ValueError`` for ``render_mode="rgb_array"``) naming
+what to define.
 
 Each is a standard :class:`gymnasium.Env` over the same jitted step as the brax env, with
 numpy float32 observations, a ``TimeLimit`` at the horizon and ``render_mode="rgb_array"``.
@@ -35,9 +41,7 @@ from gymnasium import spaces
 from jax.flatten_util import ravel_pytree
 
 from jmbrl.envs.base import FunctionalEnv
-from jmbrl.envs.pendulum import PendulumEnv
 from jmbrl.envs.registry import make
-from jmbrl.envs.render import render_pendulum, render_qube
 
 __all__ = ["JmbrlGymEnv", "JmbrlVectorEnv", "register_envs"]
 
@@ -83,6 +87,11 @@ class JmbrlGymEnv(gymnasium.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.env = env if env is not None else make(env_id, **kwargs)
+        if render_mode == "rgb_array" and not getattr(self.env, "can_render", False):
+            raise ValueError(
+                f"{type(self.env).__name__} does not render (render_mode='rgb_array' needs "
+                "its render_frame(x) -> uint8 [H, W, 3]); use render_mode=None"
+            )
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, render_fps=int(round(1.0 / self.env.dt)))
         self.observation_space, self.action_space = _spaces(self.env)
@@ -158,10 +167,7 @@ class JmbrlGymEnv(gymnasium.Env):
             return None
         if self._vec is None:
             raise RuntimeError("call reset() before render()")
-        x = self._host[self._fields["pipeline_state"]].astype(np.float64)
-        if isinstance(self.env, PendulumEnv):
-            return render_pendulum(float(x[0]))
-        return render_qube(float(x[0]), float(x[1]))
+        return self.env.render_frame(self._host[self._fields["pipeline_state"]].astype(np.float64))
 
     def _obs(self) -> np.ndarray:
         return self._host[self._fields["obs"]].astype(np.float32)
@@ -230,15 +236,19 @@ def _packed_env(env: FunctionalEnv):
 
 
 def _spaces(env: FunctionalEnv) -> tuple[spaces.Box, spaces.Box]:
-    """The observation and action spaces of one copy of ``env``."""
-    if isinstance(env, PendulumEnv):
-        high = np.array([1.0, 1.0, _pendulum_speed_bound(env.params)], dtype=np.float32)
-    else:
-        # The original's declared bounds (not enforced, as there).
-        high = np.array([1.0, 1.0, 1.0, 1.0, 30.0, 40.0], dtype=np.float32)
+    """The observation and action spaces of one copy of ``env``: its
+    ``observation_bounds`` and ``+-action_bound`` (``NotImplementedError`` naming what the
+    env lacks)."""
+    low, high = (np.asarray(b, dtype=np.float32) for b in env.observation_bounds)
+    want = (env.observation_size,)
+    if low.shape != want or high.shape != want:
+        raise ValueError(
+            f"{type(env).__name__}.observation_bounds must be two arrays of shape {want} "
+            f"(observation_size), got {low.shape} and {high.shape}"
+        )
     act_max = env.action_bound
     action = spaces.Box(-act_max, act_max, shape=(env.action_size,), dtype=np.float32)
-    return spaces.Box(-high, high, dtype=np.float32), action
+    return spaces.Box(low, high, dtype=np.float32), action
 
 
 class JmbrlVectorEnv(gymnasium.vector.VectorEnv):
@@ -334,17 +344,6 @@ class JmbrlVectorEnv(gymnasium.vector.VectorEnv):
 
     def _info(self) -> dict:
         return {"state": np.asarray(self._states.pipeline_state, dtype=np.float64)}
-
-
-def _pendulum_speed_bound(params) -> float:
-    """A finite bound on |theta_dot|: the speed clip, or where damping beats the largest
-    acceleration ``3g/(2l) + 3 u_max/(m l^2)`` (the velocity can never pass it)."""
-    if np.isfinite(params.max_speed):
-        return float(params.max_speed)
-    max_acc = 1.5 * params.g / params.l + 3.0 * params.max_torque / (params.m * params.l**2)
-    if params.damping > 0:
-        return float(max_acc / params.damping)
-    return float(np.finfo(np.float32).max)
 
 
 def register_envs() -> None:

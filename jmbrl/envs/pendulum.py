@@ -23,6 +23,7 @@ speed at ``max_speed``; for the gym reward also the angle wrap at theta = pi (mo
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -37,6 +38,8 @@ from jmbrl.envs.base import (
     check_state_shape,
     concrete_array,
 )
+from jmbrl.envs.registry import register
+from jmbrl.envs.render import render_pendulum
 from jmbrl.utils.fastmath import sincos
 
 __all__ = [
@@ -45,9 +48,12 @@ __all__ = [
     "cost",
     "dynamics",
     "gym_params",
+    "make_gym",
+    "make_thesis",
     "observe",
     "reward",
     "sample_initial_state",
+    "speed_bound",
     "swing_up_policy",
     "thesis_params",
 ]
@@ -263,6 +269,18 @@ def swing_up_policy(
     return jnp.clip(u, -params.max_torque, params.max_torque)[None]
 
 
+def speed_bound(params: PendulumParams) -> float:
+    """A finite bound on ``|theta_dot|``: the speed clip, or where damping beats the largest
+    acceleration ``3g/(2l) + 3 u_max/(m l^2)`` (the velocity can never pass it); the float32
+    maximum without either."""
+    if np.isfinite(params.max_speed):
+        return float(params.max_speed)
+    max_acc = 1.5 * params.g / params.l + 3.0 * params.max_torque / (params.m * params.l**2)
+    if params.damping > 0:
+        return float(max_acc / params.damping)
+    return float(np.finfo(np.float32).max)
+
+
 class PendulumEnv(FunctionalEnv):
     """The pendulum as a :class:`brax.envs.base.Env` (``reward = -cost``, never done).
 
@@ -342,9 +360,64 @@ class PendulumEnv(FunctionalEnv):
         return 3
 
     @property
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(cos, sin, theta_dot)`` within ``+-(1, 1, speed_bound(params))``
+        (gymnasium's ``Pendulum-v1``: ``+-(1, 1, 8)``)."""
+        high = np.array([1.0, 1.0, speed_bound(self.params)], dtype=np.float32)
+        return -high, high
+
+    def render_frame(self, x) -> np.ndarray:
+        """The rod at ``theta = x[0]`` (0 upright), ``uint8 [256, 256, 3]``."""
+        return render_pendulum(float(x[0]))
+
+    def spread_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``theta ~ U[-pi, pi)``, ``theta_dot ~ U[-2, 2]`` rad/s."""
+        return (-math.pi, -2.0), (math.pi, 2.0)
+
+    def planning_problem(self):
+        """The :class:`jmbrl.control.Problem` of this pendulum: :func:`dynamics` and
+        :func:`cost` with its params, the torque bounds ``+-max_torque``."""
+        from jmbrl.control import Problem
+
+        p = self.params
+        bound = float(p.max_torque)
+        return Problem(
+            functools.partial(dynamics, p),
+            functools.partial(cost, p),
+            state_dim=2,
+            action_dim=1,
+            action_low=-bound,
+            action_high=bound,
+        )
+
+    @property
     def action_size(self) -> int:
         return 1
 
     @property
     def dt(self) -> float:
         return float(self.params.dt)
+
+
+def make_thesis(**overrides) -> PendulumEnv:
+    """``make("Pendulum-v0", **overrides)``: the thesis pendulum (:func:`thesis_params`)."""
+    return PendulumEnv(thesis_params(**overrides))
+
+
+def make_gym(**overrides) -> PendulumEnv:
+    """``make("GymPendulum-v1", **overrides)``: gymnasium's set (:func:`gym_params`)."""
+    return PendulumEnv(gym_params(**overrides))
+
+
+register(
+    "Pendulum-v0",
+    make_thesis,
+    description="thesis pendulum (g 9.80665, damping 0.01, cost (cos th - 1)^2 + ...)",
+    brax_names=("jmbrl_pendulum",),
+)
+register(
+    "GymPendulum-v1",
+    make_gym,
+    description="gymnasium Pendulum-v1 parameter set (g 10, speed clip 8, its reward)",
+    brax_names=("jmbrl_gym_pendulum",),
+)

@@ -34,6 +34,7 @@ the modified reward.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -42,6 +43,8 @@ import numpy as np
 from flax import struct
 
 from jmbrl.envs.base import FunctionalEnv, check_params, check_state_shape, concrete_array
+from jmbrl.envs.registry import register
+from jmbrl.envs.render import render_qube
 
 __all__ = [
     "QubeEnv",
@@ -52,6 +55,7 @@ __all__ = [
     "dynamics_and_command",
     "energy",
     "limiter",
+    "make_qube",
     "modified_reward",
     "observe",
     "ode",
@@ -464,9 +468,79 @@ class QubeEnv(FunctionalEnv):
         return 6
 
     @property
+    def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(cos theta, sin theta, cos alpha, sin alpha, theta_dot, alpha_dot)`` within
+        ``+-(1, 1, 1, 1, 30, 40)``: the original's declared bounds (not enforced, as there)."""
+        high = np.array([1.0, 1.0, 1.0, 1.0, 30.0, 40.0], dtype=np.float32)
+        return -high, high
+
+    def render_frame(self, x) -> np.ndarray:
+        """The arm from above and the pendulum along the arm, ``uint8 [256, 512, 3]``
+        (:func:`jmbrl.envs.render.render_qube`)."""
+        return render_qube(float(x[0]), float(x[1]))
+
+    def spread_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The arm ``theta ~ U[-0.5, 0.5]`` rad, the pendulum anywhere on the circle
+        ``alpha ~ U[-pi, pi)``, the arm at rest and ``alpha_dot ~ U[-2, 2]`` rad/s (well
+        inside the box, so that every start can be caught)."""
+        return (-0.5, -math.pi, 0.0, -2.0), (0.5, math.pi, 0.0, 2.0)
+
+    def planning_problem(self, barrier: float = 0.0, barrier_from: float = 0.5):
+        """The :class:`jmbrl.control.Problem` of this Qube: its :func:`dynamics` (with the
+        limiter), the quadratic :func:`cost` plus ``barrier * relu(|theta| -
+        barrier_from)^2`` on the arm angle (``barrier = 0``: none), voltage bounds
+        ``+-act_max``.
+
+        Args:
+            barrier: the weight of the arm-angle barrier (>= 0).
+            barrier_from: the arm angle (rad) where it starts.
+        """
+        from jmbrl.control import Problem
+
+        p = self.params
+        if barrier == 0:
+            plan_cost = functools.partial(cost, p)
+        else:
+
+            def plan_cost(x, u):
+                return cost(p, x, u) + barrier * jax.nn.relu(jnp.abs(x[0]) - barrier_from) ** 2
+
+        bound = float(self.action_bound)
+        return Problem(functools.partial(dynamics, p), plan_cost, 4, 1, -bound, bound)
+
+    @property
     def action_size(self) -> int:
         return 1
 
     @property
     def dt(self) -> float:
         return self.params.dt_ctrl
+
+
+def make_qube(variant: str = "Qube-500-v0", reward: str = "original", **overrides) -> QubeEnv:
+    """``make(variant, reward=..., **overrides)``: the Qube of a timing variant of
+    :data:`TIMINGS`, its ``reward_kind`` and any :class:`QubeParams` field."""
+    return QubeEnv(params_for(variant, reward_kind=reward, **overrides))
+
+
+register(
+    "Qube-100-v0",
+    functools.partial(make_qube, "Qube-100-v0"),
+    description="Qube-Servo 2, 200 Hz simulation, 100 Hz control, 600 steps",
+    brax_names=("jmbrl_qube_100",),
+    stored_reward="modified",
+)
+register(
+    "Qube-250-v0",
+    functools.partial(make_qube, "Qube-250-v0"),
+    description="Qube-Servo 2, 250 Hz simulation and control, 1500 steps",
+    brax_names=("jmbrl_qube_250",),
+    stored_reward="modified",
+)
+register(
+    "Qube-500-v0",
+    functools.partial(make_qube, "Qube-500-v0"),
+    description="Qube-Servo 2, 500 Hz simulation and control, 3000 steps",
+    brax_names=("jmbrl_qube", "jmbrl_qube_500"),
+    stored_reward="modified",
+)

@@ -9,7 +9,8 @@ started from. Two sets cover that:
 * :func:`spread_states` — starts spread over the state space (below), the "from any start"
   test of thesis Fig. 5.15-5.16.
 
-The spread, per system (``x`` as in each env's docstring):
+The spread is the env's own (``env.spread_bounds()``); for the systems here (``x`` as in
+each env's docstring):
 
 * pendulum ``(theta, theta_dot)``: ``theta ~ U[-pi, pi)``, ``theta_dot ~ U[-2, 2]`` rad/s;
 * Qube ``(theta, alpha, theta_dot, alpha_dot)``: the arm ``theta ~ U[-0.5, 0.5]`` rad, the
@@ -22,8 +23,6 @@ set on every machine.
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 
@@ -31,18 +30,16 @@ __all__ = ["nearest_rows", "spread_bounds", "spread_states"]
 
 
 def spread_bounds(env) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """``(low [n], high [n])`` of :func:`spread_states` for ``env`` (a jmbrl env).
+    """``(low [n], high [n])`` of :func:`spread_states` for ``env``: the env's own
+    ``env.spread_bounds()``.
 
     Raises:
         ValueError: an env with no spread defined.
     """
-    from jmbrl.envs import PendulumEnv, QubeEnv
-
-    if isinstance(env, PendulumEnv):
-        return (-math.pi, -2.0), (math.pi, 2.0)
-    if isinstance(env, QubeEnv):
-        return (-0.5, -math.pi, 0.0, -2.0), (0.5, math.pi, 0.0, 2.0)
-    raise ValueError(f"no spread of initial states is defined for {type(env).__name__}")
+    bounds = getattr(env, "spread_bounds", None)
+    if bounds is None:
+        raise ValueError(f"no spread of initial states is defined for {type(env).__name__}")
+    return bounds()
 
 
 def spread_states(env, key: jax.Array, num: int) -> jax.Array:

@@ -67,13 +67,20 @@ class StoredControllers(NamedTuple):
 
 
 def env_for(env_id: str, reward: str | None):
-    from jmbrl.envs import ENV_IDS, make
+    """The env a stored policy of ``env_id`` runs in: ``make(env_id, reward=reward or the
+    id's registered stored_reward)`` for envs whose factory takes a ``reward`` (the Qube:
+    ``"modified"``), ``make(env_id)`` for the others
+    (:attr:`jmbrl.envs.EnvSpec.stored_reward`).
 
-    if env_id not in ENV_IDS:
-        raise ValueError(f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_IDS)}")
-    if env_id.startswith("Qube"):
-        return make(env_id, reward=reward or "modified")
-    return make(env_id)
+    Raises:
+        ValueError: an unknown id (listing the valid ones).
+    """
+    from jmbrl.envs import make, spec
+
+    default = spec(env_id).stored_reward
+    if default is None:
+        return make(env_id)
+    return make(env_id, reward=reward or default)
 
 
 def _not_controllers(path: Path, reason: str) -> ValueError:
