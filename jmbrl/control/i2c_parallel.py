@@ -58,9 +58,9 @@ Consequences:
 * on the thesis pendulum (10 initial states, Polyak, float32) it swings up to the same
   environment cost (135.5 against the sequential's 137.0 mean) but needs more iterations
   (61-100 against 38-43), and 8 of its 10 roll-outs leave ``|theta| < 0.25`` in the last
-  20 steps (one inspected dropped in the last 10; the sequential's: none); with a constant ``alpha = 5`` its
-  iterations oscillate (mean cost 199 against 128): the lagged points make a large
-  temperature's steps overshoot. Linearising along the previous *posterior* instead (the
+  20 steps (one inspected dropped in the last 10; the sequential's: none); with a constant
+  ``alpha = 5`` its iterations oscillate (mean cost 199 against 128): the lagged points make
+  a large temperature's steps overshoot. Linearising along the previous *posterior* instead (the
   iterated smoothers' choice) stalled like iLQR from zero actions (mean cost about 400);
 * the scans' covariance updates are not square-root forms: in float32 a posterior
   covariance can come out a round-off below PSD, and is clipped to it (eigenvalues >= 0);
@@ -70,6 +70,7 @@ Work per iteration: the linearisation is one batched propagation and nudge over 
 scan), and the two associative scans do about twice the sequential arithmetic on ``(n+m)``-
 dimensional blocks in ``O(log T)`` steps: a win where many lanes wait (a GPU), not on a
 two-core CPU (``benchmarks/bench_i2c_parallel.py``; the figures are in ``BENCHMARKS.md``).
+The evaluation pass (step 4) is still a sequential scan over ``T`` in both strategies.
 """
 
 from __future__ import annotations
