@@ -61,6 +61,11 @@ def mbrl(name: str, seed: int, args: list[str]) -> dict:
         if metrics.get("acting") == "policy":
             spread100 = _spread100(name, out / f"iter_{len(history)}" / "policy")
     stages = {s: sum(h[s] for h in history) / len(history) for s in STAGES if s in history[0]}
+    compiles = {  # XLA programs compiled per stage, summed over the run, and their seconds
+        s[:-2]: [sum(h.get(f"{s[:-2]}_compiles", 0) for h in history),
+                 round(sum(h.get(f"{s[:-2]}_compile_s", 0.0) for h in history), 2)]
+        for s in STAGES if s in history[0]
+    }  # fmt: skip
     last = history[-1]
     row = {
         "seed": seed,
@@ -74,6 +79,7 @@ def mbrl(name: str, seed: int, args: list[str]) -> dict:
         },
         "wall_s": wall,
         "per_iteration_s": stages,
+        "compiles_and_seconds": compiles,
     }
     if spread100 is not None:
         row["spread100_up"] = spread100

@@ -489,9 +489,10 @@ def _log_iteration(ctx: RunContext, task: Task, info) -> None:
             f"{row['dagger_model_return']:.1f}, action RMSE {row['dagger_train_rmse']:.3f})"
         )
     times = " ".join(
-        f"{k[:-2]} {row[k]:.1f} s"
-        for k in ("fit_s", "plan_s", "distil_s", "act_s", "eval_s")
-        if k in row
+        f"{k} {row[f'{k}_s']:.1f} s"
+        + (f" ({n} compiled)" if (n := row.get(f"{k}_compiles")) else "")
+        for k in ("fit", "plan", "distil", "act", "eval")
+        if f"{k}_s" in row
     )
     n_plan = len(row["i2c_iterations"])
     ctx.log(

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from collections.abc import Callable, Mapping
 from typing import Any, Literal, NamedTuple
 
@@ -53,6 +52,7 @@ from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import evaluate
 from jmbrl.loop.mbrl import LoopSpec, iterate, real_transitions, state_error
+from jmbrl.utils.stages import Stages
 
 __all__ = [
     "Distill",
@@ -355,18 +355,20 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
     buffer, it = iterate(spec, jax.random.fold_in(state.key, k), k, state.buffer, x0, state.plan)
     env_steps = state.env_steps + int(it.new.states.shape[0])
     evaluations = {}
-    t0 = time.perf_counter()
-    for name, starts in _eval_sets(spec).items():
-        if starts is spec.plan_starts:
-            evaluations[name] = it.evaluation
-            continue
-        starts = jnp.asarray(starts)
-        rows = nearest_rows(x0, starts, spec.env.angle_dims)
-        policy = PerState.controllers(it.controller).take(rows)
-        evaluations[name] = jax.tree.map(
-            np.asarray, evaluate(spec.env, policy, starts, horizon=spec.episode)
-        )
-    times = {**it.times, "eval_s": it.times["eval_s"] + time.perf_counter() - t0}
+    stages = Stages()
+    stages.times.update(it.times)
+    with stages("eval"):  # the other sets, added to iterate's evaluation
+        for name, starts in _eval_sets(spec).items():
+            if starts is spec.plan_starts:
+                evaluations[name] = it.evaluation
+                continue
+            starts = jnp.asarray(starts)
+            rows = nearest_rows(x0, starts, spec.env.angle_dims)
+            policy = PerState.controllers(it.controller).take(rows)
+            evaluations[name] = jax.tree.map(
+                np.asarray, evaluate(spec.env, policy, starts, horizon=spec.episode)
+            )
+    times = stages.times
     row = _common_row(k, env_steps, it.new, it.info, it.plan, it.model_error, times)
     row.update(_eval_columns(spec, evaluations), acting_rows=it.rows.tolist())
     row["solved"] = _solved(spec, evaluations)
@@ -383,60 +385,61 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     env = spec.env
     k = state.iteration + 1
     key_fit, key_plan, key_distil, key_act = jax.random.split(jax.random.fold_in(state.key, k), 4)
-    times = {}
+    stages = Stages()
 
-    t0 = time.perf_counter()
-    params, model_info = spec.fit(key_fit, *state.buffer.ordered())
-    jax.block_until_ready(params)
-    times["fit_s"] = time.perf_counter() - t0
+    with stages("fit"):
+        params, model_info = spec.fit(key_fit, *state.buffer.ordered())
+        jax.block_until_ready(params)
 
-    t0 = time.perf_counter()
-    x0 = jnp.asarray(spec.plan_starts(key_plan))
-    plan = spec.planner(params, x0, None)
-    jax.block_until_ready(plan)
-    ok = np.asarray(plan.ok)
-    if not ok.any():
-        raise FloatingPointError(
-            f"I2C on the model failed for every planning start in iteration {k}: a covariance "
-            "lost positive definiteness (raise I2CConfig.dynamics_jitter, lower the temperature)"
+    with stages("plan"):
+        x0 = jnp.asarray(spec.plan_starts(key_plan))
+        plan = spec.planner(params, x0, None)
+        jax.block_until_ready(plan)
+        ok = np.asarray(plan.ok)
+        if not ok.any():
+            raise FloatingPointError(
+                f"I2C on the model failed for every planning start in iteration {k}: a "
+                "covariance lost positive definiteness (raise I2CConfig.dynamics_jitter, lower "
+                "the temperature)"
+            )
+
+    with stages("distil"):
+        out = _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
+
+    with stages("act"):
+        policy = spec.distill.learner.policy(out.params)
+        key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
+        _, traj = collect(
+            env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std
         )
-    times["plan_s"] = time.perf_counter() - t0
+        new = real_transitions(traj)
+        guide_steps = 0
+        if spec.guide_episodes:
+            _, guided = collect(
+                env,
+                _expert(spec, plan, ok),
+                key_guide,
+                spec.guide_episodes,
+                spec.episode,
+                dither_std=spec.dither_std,
+            )
+            guided = real_transitions(guided)
+            guide_steps = int(guided.states.shape[0])
+            new = jax.tree.map(lambda a, b: np.concatenate([a, b]), new, guided)
+        if not np.all(np.isfinite(np.asarray(new.next_states))):
+            raise FloatingPointError("the collected transitions contain NaN or inf")
+        pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
+        model_error = np.sqrt(np.mean(state_error(pred, new.next_states, env.angle_dims) ** 2, 0))
+        buffer = state.buffer.add(new)
 
-    t0 = time.perf_counter()
-    out = _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
-    times["distil_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    policy = spec.distill.learner.policy(out.params)
-    key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
-    _, traj = collect(env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std)
-    new = real_transitions(traj)
-    guide_steps = 0
-    if spec.guide_episodes:
-        _, guided = collect(
-            env,
-            _expert(spec, plan, ok),
-            key_guide,
-            spec.guide_episodes,
-            spec.episode,
-            dither_std=spec.dither_std,
-        )
-        guided = real_transitions(guided)
-        guide_steps = int(guided.states.shape[0])
-        new = jax.tree.map(lambda a, b: np.concatenate([a, b]), new, guided)
-    if not np.all(np.isfinite(np.asarray(new.next_states))):
-        raise FloatingPointError("the collected transitions contain NaN or inf")
-    pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
-    model_error = np.sqrt(np.mean(state_error(pred, new.next_states, env.angle_dims) ** 2, 0))
-    buffer = state.buffer.add(new)
-    times["act_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    evaluations = {
-        name: jax.tree.map(np.asarray, evaluate(env, policy, jnp.asarray(s), horizon=spec.episode))
-        for name, s in _eval_sets(spec).items()
-    }
-    times["eval_s"] = time.perf_counter() - t0
+    with stages("eval"):
+        evaluations = {
+            name: jax.tree.map(
+                np.asarray, evaluate(env, policy, jnp.asarray(s), horizon=spec.episode)
+            )
+            for name, s in _eval_sets(spec).items()
+        }
+    times = stages.times
 
     env_steps = state.env_steps + int(new.states.shape[0])
     row = _common_row(k, env_steps, new, model_info, plan, model_error, times)

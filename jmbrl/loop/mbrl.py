@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -53,6 +52,7 @@ from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import Evaluation, evaluate
 from jmbrl.loop.policies import PerState
+from jmbrl.utils.stages import Stages
 
 __all__ = [
     "IterateResult",
@@ -176,7 +176,9 @@ class Iteration(NamedTuple):
         model_error: ``[n]`` the model's one-step RMSE on ``new``, before training on it
             (angles wrapped).
         evaluation: the controllers' :class:`Evaluation` from the ``N`` initial states.
-        times: wall seconds of the stages ``fit_s``, ``plan_s``, ``act_s``, ``eval_s``.
+        times: per stage (``fit``, ``plan``, ``act``, ``eval``) its wall seconds ``<stage>_s``,
+            the XLA programs compiled in it ``<stage>_compiles`` and their seconds
+            ``<stage>_compile_s`` (:class:`jmbrl.utils.stages.Stages`).
     """
 
     params: Any
@@ -265,45 +267,42 @@ def iterate(
     if int(buffer.size) < 1:
         raise ValueError("the buffer is empty: collect some data before the first iteration")
     key_fit, key_act = jax.random.split(key)
-    times = {}
+    stages = Stages()
 
-    t0 = time.perf_counter()
-    params, info = spec.fit(key_fit, *buffer.ordered())
-    jax.block_until_ready(params)
-    times["fit_s"] = time.perf_counter() - t0
+    with stages("fit"):
+        params, info = spec.fit(key_fit, *buffer.ordered())
+        jax.block_until_ready(params)
 
-    t0 = time.perf_counter()
-    start = previous if spec.warm_start else None
-    plan = spec.planner(params, x0, start)
-    jax.block_until_ready(plan)
-    controller = _keep_failed(plan, previous, k)
-    _check_finite("the plan's controllers", controller.k)
-    times["plan_s"] = time.perf_counter() - t0
+    with stages("plan"):
+        start = previous if spec.warm_start else None
+        plan = spec.planner(params, x0, start)
+        jax.block_until_ready(plan)
+        controller = _keep_failed(plan, previous, k)
+        _check_finite("the plan's controllers", controller.k)
 
-    t0 = time.perf_counter()
-    controllers = PerState.controllers(controller)
-    rows = acting_rows(k, spec.episodes, x0.shape[0])
-    _, traj = collect(
-        env,
-        controllers.take(rows),
-        key_act,
-        spec.episodes,
-        spec.episode,
-        x0=x0[rows],
-        dither_std=spec.dither_std,
-    )
-    new = real_transitions(traj)
-    _check_finite("the collected transitions", new.next_states)
-    pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
-    _check_finite("the model's predictions", pred)
-    err = state_error(pred, new.next_states, env.angle_dims)
-    model_error = np.sqrt(np.mean(err**2, axis=0))
-    buffer = buffer.add(new)
-    times["act_s"] = time.perf_counter() - t0
+    with stages("act"):
+        controllers = PerState.controllers(controller)
+        rows = acting_rows(k, spec.episodes, x0.shape[0])
+        _, traj = collect(
+            env,
+            controllers.take(rows),
+            key_act,
+            spec.episodes,
+            spec.episode,
+            x0=x0[rows],
+            dither_std=spec.dither_std,
+        )
+        new = real_transitions(traj)
+        _check_finite("the collected transitions", new.next_states)
+        pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
+        _check_finite("the model's predictions", pred)
+        err = state_error(pred, new.next_states, env.angle_dims)
+        model_error = np.sqrt(np.mean(err**2, axis=0))
+        buffer = buffer.add(new)
 
-    t0 = time.perf_counter()
-    ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
-    times["eval_s"] = time.perf_counter() - t0
+    with stages("eval"):
+        ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
+    times = stages.times
     record = Iteration(params, info, plan, controller, rows, new, traj, model_error, ev, times)
     return IterateResult(buffer, record)
 

@@ -85,7 +85,9 @@ def _exploration(env):
 
 
 def _strip_times(history):
-    return [{k: v for k, v in h.items() if not k.endswith("_s")} for h in history]
+    """The rows without their wall times and compile counts (a resumed process compiles its
+    programs again)."""
+    return [{k: v for k, v in h.items() if not k.endswith(("_s", "_compiles"))} for h in history]
 
 
 @pytest.mark.x64

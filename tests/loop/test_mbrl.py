@@ -115,7 +115,12 @@ def test_loop_on_a_linear_system_approaches_the_lqr_gains_and_counts_its_steps()
         assert it.new.states.shape[0] == spec.episodes * T
         assert sizes[-1] - sizes[-2] == it.new.states.shape[0]
         np.testing.assert_array_equal(it.rows, acting_rows(k, 2, 3))
-        assert set(it.times) == {"fit_s", "plan_s", "act_s", "eval_s"}
+        stages = ("fit", "plan", "act", "eval")
+        assert set(it.times) == {
+            f"{s}{suffix}" for s in stages for suffix in ("_s", "_compiles", "_compile_s")
+        }
+        if k == 1 and not jax.config.jax_disable_jit:  # the spec's planner compiles once
+            assert it.times["plan_compiles"] >= 1
         # the evaluation is of all N states and did not enter the data
         assert it.evaluation.returns.shape == (3,)
     assert sizes == [5 + 2 * T * k for k in range(6)]
