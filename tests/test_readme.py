@@ -103,6 +103,8 @@ def _make_commands() -> list[str]:
 MAKE_COMMANDS = _make_commands()
 #: ``[ENV=value ...] .venv/bin/python -m MODULE ARGS``, the Makefile's ``$(PY) -m`` lines
 _PY_LINE = re.compile(r"^((?:\w+=\S*\s+)*)\.venv/bin/python -m (\S+)(.*)$")
+#: ``[ENV=value ...] .venv/bin/python path/to/script.py ARGS``, a ``$(PY) script`` line
+_PY_SCRIPT = re.compile(r"^(?:\w+=\S*\s+)*\.venv/bin/python (\S+\.py)(?:\s.*)?$")
 
 
 def _recipe(command: str) -> list[str]:
@@ -240,6 +242,11 @@ def test_make_command_is_a_target_with_well_formed_command_lines(command):
     for line in lines:
         syntax = subprocess.run(["bash", "-n", "-c", line], capture_output=True, text=True)
         assert syntax.returncode == 0, f"{command}: {line!r}: {syntax.stderr.strip()}"
+        script = _PY_SCRIPT.match(line)
+        if script is not None:  # $(PY) path/to/script.py: a script of the repository
+            assert (ROOT / script.group(1)).is_file(), f"{command}: no script {script.group(1)}"
+            modules += 1
+            continue
         parsed = _cli_argv(line)
         if parsed is None:
             continue
@@ -249,7 +256,7 @@ def test_make_command_is_a_target_with_well_formed_command_lines(command):
         if module == "experiments.run":
             _check_cli_argv(argv)
     if shlex.split(command)[1] not in ("lab", "setup", "clean"):
-        assert modules, f"{command}: no $(PY) -m line in {lines}"
+        assert modules, f"{command}: no $(PY) -m or $(PY) script line in {lines}"
 
 
 #: the ``make run`` lines the README and docs show, run for real below
