@@ -94,22 +94,9 @@ class MBRLQubeConfig(MBRLConfig):
 
 def qube_problem(env, barrier: float, barrier_from: float):
     """The I2C :class:`jmbrl.control.Problem` of the Qube ``env``: its true dynamics, its
-    quadratic cost plus ``barrier * relu(|theta| - barrier_from)^2``, voltage bounds."""
-    import functools
-
-    import jax
-    import jax.numpy as jnp
-
-    from jmbrl.control import Problem
-    from jmbrl.envs import qube
-
-    p = env.params
-
-    def cost(x, u):
-        return qube.cost(p, x, u) + barrier * jax.nn.relu(jnp.abs(x[0]) - barrier_from) ** 2
-
-    bound = float(env.action_bound)
-    return Problem(functools.partial(qube.dynamics, p), cost, 4, 1, -bound, bound)
+    quadratic cost plus ``barrier * relu(|theta| - barrier_from)^2``, voltage bounds (the
+    env's own :meth:`~jmbrl.envs.QubeEnv.planning_problem`)."""
+    return env.planning_problem(barrier=barrier, barrier_from=barrier_from)
 
 
 def _spread_states(key, num: int):

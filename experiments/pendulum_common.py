@@ -3,27 +3,18 @@ and the steps both distillation experiments (``dagger-pendulum``, ``mm-pendulum`
 
 from __future__ import annotations
 
-import functools
 from typing import Any, NamedTuple
 
 import numpy as np
 
 
 def pendulum_problem():
-    """``(params, Problem)`` of the thesis pendulum with its true dynamics and bounds +-2."""
-    from jmbrl.control import Problem
-    from jmbrl.envs import pendulum
+    """``(params, Problem)`` of the thesis pendulum with its true dynamics and bounds +-2 (the
+    env's own :meth:`~jmbrl.envs.PendulumEnv.planning_problem`)."""
+    from jmbrl.envs import make
 
-    p = pendulum.thesis_params()
-    bound = float(p.max_torque)
-    return p, Problem(
-        functools.partial(pendulum.dynamics, p),
-        functools.partial(pendulum.cost, p),
-        state_dim=2,
-        action_dim=1,
-        action_low=-bound,
-        action_high=bound,
-    )
+    env = make("Pendulum-v0")
+    return env.params, env.planning_problem()
 
 
 def initial_states(p, key, num: int):
