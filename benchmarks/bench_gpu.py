@@ -13,6 +13,9 @@ float32, with the batch axis of every case sharded over the local devices
   constant temperature 5, ``threshold = 0`` so that every state runs ``--iterations``
   iterations) at N = 1 000, 10 000 and 100 000 initial states: compile time, run time and
   time per iteration (the run also holds the initial controller's evaluation pass).
+* **I2C strategies** (issue 28): one I2C iteration (``I2CSolver.update``, Polyak temperature)
+  with the sequential pass and with ``I2CConfig(time_parallel=True)`` (the filter and
+  smoother as associative scans), at T = 200 and 3 000 and N = 1, 10, 1 000 and 100 000.
 * **SNGP epoch** (:func:`jmbrl.utils.distributed.make_sharded_epoch_fn`: one shuffle and a
   ``lax.scan`` of Adam steps on the per-point ELBO) of the thesis's pendulum dynamics model
   (4 inputs, 2 outputs, 5 x 128 residual layers, 256 random Fourier features, minibatch
@@ -38,9 +41,21 @@ from benchmarks.common import compile_and_time, loadavg, machine_info, write_jso
 from jmbrl.models.train import split_variables
 from jmbrl.utils import distributed as dist
 
-FULL = {"i2c": (1_000, 10_000, 100_000), "sngp": (100_000, 1_000_000), "rollouts": (1_000_000,)}
-QUICK = {"i2c": (16, 64), "sngp": (1_000, 4_000), "rollouts": (4_096,)}
+FULL = {
+    "i2c": (1_000, 10_000, 100_000),
+    "i2c_strategies": (1, 10, 1_000, 100_000),
+    "sngp": (100_000, 1_000_000),
+    "rollouts": (1_000_000,),
+}
+QUICK = {
+    "i2c": (16, 64),
+    "i2c_strategies": (1, 4),
+    "sngp": (1_000, 4_000),
+    "rollouts": (4_096,),
+}
 HORIZON = 200
+#: the horizons of the I2C strategies case: the pendulum's and the Qube-500's lengths
+STRATEGY_HORIZONS = {"full": (200, 3_000), "quick": (20,)}
 
 
 def _compile_and_time(fn, args: tuple, reps: int) -> dict:
@@ -76,6 +91,28 @@ def bench_i2c(n: int, iterations: int, reps: int, mesh) -> dict:
 
     t = _compile_and_time(run, (x0,), reps)
     return {"n": n, "iterations": iterations, **t, "per_iteration_s": t["run_s"] / iterations}
+
+
+def bench_i2c_strategy(n: int, horizon: int, parallel: bool, reps: int, mesh) -> dict:
+    """One I2C iteration on ``n`` thesis initial states with the sequential or the
+    time-parallel pass, sharded over ``mesh``."""
+    from experiments.pendulum_common import initial_states, pendulum_problem
+    from jmbrl.control import I2CConfig, make_i2c_solver, temperature
+
+    p, problem = pendulum_problem()
+    config = I2CConfig(
+        horizon=horizon,
+        temperature=temperature.Polyak(),
+        threshold=0.0,
+        max_iterations=2,
+        time_parallel=parallel,
+    )
+    x0 = jax.device_put(initial_states(p, jax.random.key(0), n), dist.batch_sharding(mesh))
+    solver = make_i2c_solver(problem, config)
+    state = jax.block_until_ready(jax.jit(solver.init)(x0))
+    t = _compile_and_time(solver.update, (state,), reps)
+    strategy = "parallel" if parallel else "sequential"
+    return {"horizon": horizon, "strategy": strategy, **t, "per_iteration_s": t["run_s"]}
 
 
 def bench_sngp(samples: int, reps: int, mesh, batch: int = 2000) -> dict:
@@ -135,7 +172,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small sizes (CPU check)")
     parser.add_argument("--iterations", type=int, default=0, help="I2C iterations (0: 10, quick 2)")
     parser.add_argument(
-        "--cases", default="i2c,sngp,rollouts", help="comma list of i2c, sngp, rollouts"
+        "--cases",
+        default="i2c,i2c_strategies,sngp,rollouts",
+        help="comma list of i2c, i2c_strategies, sngp, rollouts",
     )
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
@@ -155,7 +194,7 @@ def main(argv=None) -> int:
     )
     if jax.default_backend() == "cpu" and not args.quick:
         print("  (no accelerator: the full sizes are meant for a GPU and take long here)")
-    results: dict = {"machine": info, "i2c": [], "sngp": [], "rollouts": []}
+    results: dict = {"machine": info, "i2c": [], "i2c_strategies": [], "sngp": [], "rollouts": []}
     if "i2c" in cases:
         for n in sizes["i2c"]:
             r = _guarded(bench_i2c, n, iterations, _reps(n, args.quick), mesh)
@@ -168,6 +207,25 @@ def main(argv=None) -> int:
                 f"{r['run_s']:.3f} s = {r['per_iteration_s'] * 1e3:8.2f} ms/iteration",
                 flush=True,
             )
+    if "i2c_strategies" in cases:
+        for horizon in STRATEGY_HORIZONS["quick" if args.quick else "full"]:
+            for n in sizes["i2c_strategies"]:
+                for parallel in (False, True):
+                    reps = _reps(n * horizon // HORIZON, args.quick)
+                    r = _guarded(bench_i2c_strategy, n, horizon, parallel, reps, mesh)
+                    strategy = "parallel" if parallel else "sequential"
+                    results["i2c_strategies"].append(
+                        {"n": n, "horizon": horizon, "strategy": strategy, **r}
+                    )
+                    head = f"  I2C {strategy:>10s} T = {horizon:5d} N = {n:>7,}"
+                    if "error" in r:
+                        print(f"{head}: {r['error']}", flush=True)
+                        continue
+                    print(
+                        f"{head}: compile {r['compile_s']:6.2f} s, "
+                        f"{r['per_iteration_s'] * 1e3:8.2f} ms/iteration",
+                        flush=True,
+                    )
     if "sngp" in cases:
         for n in sizes["sngp"]:
             r = _guarded(bench_sngp, n, _reps(n, args.quick), mesh)

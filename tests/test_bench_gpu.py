@@ -28,6 +28,11 @@ def test_quick_mode_runs_every_case(tmp_path, capsys):
             assert "error" not in row, row
             assert row["compile_s"] > 0 and 0 < row["best_run_s"] <= row["run_s"]
     assert all(row["iterations"] == 2 for row in r["i2c"])
+    strategies = [(row["n"], row["strategy"]) for row in r["i2c_strategies"]]
+    assert strategies == [
+        (n, s) for n in bench_gpu.QUICK["i2c_strategies"] for s in ("sequential", "parallel")
+    ]
+    assert all("error" not in row and row["per_iteration_s"] > 0 for row in r["i2c_strategies"])
     assert r["rollouts"][0]["steps_per_s"] > 0 and r["sngp"][0]["samples_per_s"] > 0
     assert "ms/iteration" in printed and "samples/s" in printed and "steps/s" in printed
 
