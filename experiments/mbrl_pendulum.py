@@ -79,10 +79,10 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
     import jax
 
     from experiments.pendulum_common import initial_states, pendulum_problem
-    from experiments.sngp_demo import spread_states
     from jmbrl.envs import make
 
     p, problem = pendulum_problem()
+    env = make("Pendulum-v0")
     x0 = initial_states(p, jax.random.key(config.seed), config.initial_states)
 
     def solved(costs: dict, success: dict) -> bool:
@@ -97,10 +97,10 @@ def run(config: MBRLPendulumConfig, ctx: RunContext) -> dict:
         name="mbrl-pendulum",
         env_id="Pendulum-v0",
         reward=None,
-        env=make("Pendulum-v0"),
+        env=env,
         problem=problem,
         x0=x0,
-        spread_states=spread_states,
+        spread_states=env.explore_states,
         solved=solved,
         score=("cost", lambda returns: -np.asarray(returns)),
     )

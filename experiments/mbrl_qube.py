@@ -99,16 +99,6 @@ def qube_problem(env, barrier: float, barrier_from: float):
     return env.planning_problem(barrier=barrier, barrier_from=barrier_from)
 
 
-def _spread_states(key, num: int):
-    """Qube starts spread over the state space: arm U[-1.5, 1.5], pendulum U[-pi, pi), arm
-    and pendulum velocities U[-5, 5] and U[-10, 10]."""
-    import jax
-    import jax.numpy as jnp
-
-    low = jnp.array([-1.5, -jnp.pi, -5.0, -10.0])
-    return jax.random.uniform(key, (num, 4), minval=low, maxval=-low)
-
-
 @register(
     "mbrl-qube",
     MBRLQubeConfig,
@@ -141,7 +131,7 @@ def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
         env=env,
         problem=qube_problem(env, config.barrier, config.barrier_from),
         x0=x0,
-        spread_states=_spread_states,
+        spread_states=env.explore_states,
         solved=solved,
         score=("return", np.asarray),
         command=functools.partial(qube.limiter, env.params) if config.known_limiter else None,

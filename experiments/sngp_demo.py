@@ -211,18 +211,9 @@ class SNGPDynamicsConfig:
             raise ValueError("--starts spread is defined for the pendulum only")
 
 
-def spread_states(key, num: int):
-    """Pendulum starts spread over the state space: theta ~ U[-pi, pi), theta_dot ~ U[-6, 6]."""
-    import jax
-
-    k1, k2 = jax.random.split(key)
-    theta = jax.random.uniform(k1, (num,), minval=-np.pi, maxval=np.pi)
-    return jax.numpy.stack([theta, jax.random.uniform(k2, (num,), minval=-6.0, maxval=6.0)], 1)
-
-
 def _data_policy(config: SNGPDynamicsConfig, env, env_id: str):
     """``(state policy or PerState, fixed x0 or None, dither (std, correlation), label)``."""
-    from jmbrl.envs import PendulumEnv, pendulum, qube, zero_policy
+    from jmbrl.envs import zero_policy
     from jmbrl.loop import from_observation, uniform
 
     if config.data == "noise":
@@ -243,8 +234,7 @@ def _data_policy(config: SNGPDynamicsConfig, env, env_id: str):
                 f"the policy at {config.policy} is for {spec.env_id}, the data env is {env_id}"
             )
         return spec.as_loop_policy(), spec.x0, (config.dither_std, 0.0), f"{spec.label} + dither"
-    module = pendulum if isinstance(env, PendulumEnv) else qube
-    policy = from_observation(env, lambda k, obs, t: module.swing_up_policy(env.params, obs))
+    policy = from_observation(env, lambda k, obs, t: env.demo_policy(obs))
     std = config.dither_std if config.data == "dithered" else 0.0
     return policy, None, (std, 0.0), config.data
 
@@ -262,7 +252,7 @@ def _collect(config, env, env_id: str, key, num: int, horizon: int):
         x0 = fixed_x0[rows]
         policy = policy.take(rows)
     elif config.starts == "spread":
-        x0 = spread_states(k_x0, num)
+        x0 = env.explore_states(k_x0, num)
     if isinstance(policy, PerState) and x0 is None:
         raise ConfigError("a per-state policy needs its initial states")
     _, traj = collect(

@@ -287,6 +287,24 @@ class FunctionalEnv(Env):
             "spread_bounds() -> (low [n], high [n]))"
         )
 
+    def explore_states(self, key: jax.Array, num: int) -> jax.Array:
+        """``[num, n]`` the wide spread of starts the model-based loop explores (and
+        ``sngp-dynamics --starts spread`` collects data) from: wider than
+        :meth:`spread_bounds`, which judges policies."""
+        del key, num
+        raise NotImplementedError(
+            f"{type(self).__name__} defines no explore_states(key, num) -> [num, n]"
+        )
+
+    def demo_policy(self, obs: jax.Array) -> jax.Array:
+        """A hand-made swing-up controller on the observation, ``obs [o] -> u [m]`` (data
+        collection and demos, not an optimal one)."""
+        del obs
+        raise NotImplementedError(
+            f"{type(self).__name__} has no demo_policy(obs [o]) -> u [m] (a hand-made "
+            "swing-up controller)"
+        )
+
     def planning_problem(self, **options):
         """The :class:`jmbrl.control.Problem` a planner (I2C) solves on this env: its true
         dynamics, its planning cost and its action bounds. ``options`` are the env's own

@@ -374,6 +374,16 @@ class PendulumEnv(FunctionalEnv):
         """``theta ~ U[-pi, pi)``, ``theta_dot ~ U[-2, 2]`` rad/s."""
         return (-math.pi, -2.0), (math.pi, 2.0)
 
+    def explore_states(self, key, num: int):
+        """``theta ~ U[-pi, pi)``, ``theta_dot ~ U[-6, 6]`` rad/s (one key per dimension)."""
+        k1, k2 = jax.random.split(key)
+        theta = jax.random.uniform(k1, (num,), minval=-np.pi, maxval=np.pi)
+        return jnp.stack([theta, jax.random.uniform(k2, (num,), minval=-6.0, maxval=6.0)], 1)
+
+    def demo_policy(self, obs):
+        """:func:`swing_up_policy` with its defaults."""
+        return swing_up_policy(self.params, obs)
+
     def planning_problem(self):
         """The :class:`jmbrl.control.Problem` of this pendulum: :func:`dynamics` and
         :func:`cost` with its params, the torque bounds ``+-max_torque``."""

@@ -485,6 +485,16 @@ class QubeEnv(FunctionalEnv):
         inside the box, so that every start can be caught)."""
         return (-0.5, -math.pi, 0.0, -2.0), (0.5, math.pi, 0.0, 2.0)
 
+    def explore_states(self, key, num: int):
+        """The arm ``theta ~ U[-1.5, 1.5]``, the pendulum ``alpha ~ U[-pi, pi)``, the
+        velocities ``U[-5, 5]`` and ``U[-10, 10]`` rad/s (one draw of ``[num, 4]``)."""
+        low = jnp.array([-1.5, -jnp.pi, -5.0, -10.0])
+        return jax.random.uniform(key, (num, 4), minval=low, maxval=-low)
+
+    def demo_policy(self, obs):
+        """:func:`swing_up_policy` (quanser_robots' ``SwingUpCtrl``) with its defaults."""
+        return swing_up_policy(self.params, obs)
+
     def planning_problem(self, barrier: float = 0.0, barrier_from: float = 0.5):
         """The :class:`jmbrl.control.Problem` of this Qube: its :func:`dynamics` (with the
         limiter), the quadratic :func:`cost` plus ``barrier * relu(|theta| -

@@ -362,3 +362,28 @@ def test_env_for_stored_policies():
     assert env_for("Pendulum-v0", "modified").params == pendulum.thesis_params()
     assert spec("Qube-250-v0").stored_reward == "modified"
     assert spec("GymPendulum-v1").stored_reward is None
+
+
+def test_explore_states_and_demo_policies_are_the_envs():
+    """References: the exploration spreads the experiments drew before they moved onto the
+    envs (written out here; bit-equal) and their documented boxes; the modules'
+    ``swing_up_policy`` with its defaults."""
+    key = jax.random.key(3)
+    k1, k2 = jax.random.split(key)
+    theta = jax.random.uniform(k1, (50,), minval=-np.pi, maxval=np.pi)
+    want = jnp.stack([theta, jax.random.uniform(k2, (50,), minval=-6.0, maxval=6.0)], 1)
+    got = make("Pendulum-v0").explore_states(key, 50)
+    np.testing.assert_array_equal(got, want)
+    assert np.all(np.abs(np.asarray(got)) <= [math.pi, 6.0])
+    low = jnp.array([-1.5, -jnp.pi, -5.0, -10.0])
+    want = jax.random.uniform(key, (50, 4), minval=low, maxval=-low)
+    got = make("Qube-500-v0").explore_states(key, 50)
+    np.testing.assert_array_equal(got, want)
+    assert np.all(np.abs(np.asarray(got)) <= [1.5, math.pi, 5.0, 10.0])
+    for env, module in ((make("Pendulum-v0"), pendulum), (make("Qube-100-v0"), qube)):
+        obs = env.reset(jax.random.key(1)).obs
+        np.testing.assert_array_equal(env.demo_policy(obs), module.swing_up_policy(env.params, obs))
+    with pytest.raises(NotImplementedError, match="PointMass defines no explore_states"):
+        PointMass().explore_states(key, 2)
+    with pytest.raises(NotImplementedError, match="PointMass has no demo_policy"):
+        PointMass().demo_policy(jnp.zeros(3))
