@@ -9,8 +9,10 @@ In gymnax's shape (a dict of factories), with the other registries folded in: on
     register("Pendulum-v0", make_thesis, description="thesis pendulum ...",
              brax_names=("jmbrl_pendulum",))
 
-so adding an environment is one module and one ``register`` call; :func:`make` and every
-id list (:data:`ENV_IDS`, :data:`BRAX_NAMES`, the CLI's messages) read this registry.
+so adding an environment is one module and one ``register`` call; :func:`make`,
+:data:`ENV_IDS` and :data:`BRAX_NAMES` read this registry. (The built-in ids' gymnasium
+registrations are also made by ``import jmbrl`` alone, from :data:`jmbrl.GYM_HORIZONS`,
+which the registry checks.)
 
 Registering an id (or a gymnasium id, or a brax name) that is already taken raises
 ``ValueError`` unless ``overwrite=True``; :func:`unregister` removes an id from all three.

@@ -209,6 +209,18 @@ def test_taken_gym_ids_and_brax_names_are_refused():
             register("Taken-v0", make_point)
     finally:
         del gymnasium.registry["jmbrl/Taken-v0"]
+    # the adapter's own entry point with another horizon (a drifted jmbrl.GYM_HORIZONS)
+    gymnasium.register(
+        id="jmbrl/Drift-v0",
+        entry_point="jmbrl.envs.gym_adapter:JmbrlGymEnv",
+        max_episode_steps=99,
+        kwargs={"env_id": "Drift-v0"},
+    )
+    try:
+        with pytest.raises(ValueError, match="max_episode_steps 99"):
+            register("Drift-v0", make_point)  # horizon 7
+    finally:
+        del gymnasium.registry["jmbrl/Drift-v0"]
     with pytest.raises(ValueError, match="brax name 'ant' is one of brax's own"):
         register("Point-v0", make_point, brax_names=("ant",))
     with pytest.raises(ValueError, match="brax name 'jmbrl_qube' already builds jmbrl's"):
