@@ -465,5 +465,18 @@ def _exit(code: int) -> None:
     sys.exit(code)
 
 
+#: where ``python -m experiments.run`` keeps compiled XLA programs between iterations and runs
+#: (``JMBRL_COMPILATION_CACHE=off`` turns it off, a path moves it)
+COMPILATION_CACHE = "~/.cache/jmbrl/jax"
+
+
+def _compilation_cache() -> str | None:
+    where = os.environ.get("JMBRL_COMPILATION_CACHE", COMPILATION_CACHE)
+    return None if where.lower() in ("", "off", "0", "none") else where
+
+
 if __name__ == "__main__":
+    from jmbrl.utils.runtime import enable_compilation_cache
+
+    enable_compilation_cache(_compilation_cache())  # the command line only, not main()
     _exit(main())

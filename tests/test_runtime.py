@@ -6,6 +6,7 @@ call, in a fresh subprocess (glibc's ``malloc`` settings are process-wide).
 
 from __future__ import annotations
 
+import os
 import textwrap
 
 import pytest
@@ -106,3 +107,41 @@ def test_the_warp_notice_is_dropped_and_nothing_else(capsys):
     code = "import jmbrl.envs, jmbrl.agents.sac, jmbrl.agents.sac.train"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout == ""
+
+
+_CACHE_SCRIPT = """
+import json, sys
+import jax, jax.numpy as jnp
+import jax.monitoring
+from jmbrl.utils.runtime import enable_compilation_cache
+events = []
+jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+enable_compilation_cache(sys.argv[1])
+y = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T)(jnp.arange(12.0).reshape(3, 4))
+print(json.dumps({"hits": events.count("/jax/compilation_cache/cache_hits"),
+                  "y": y.tolist()}))
+"""
+
+
+def test_the_compilation_cache_gives_a_new_process_the_same_program_from_disk(tmp_path):
+    """Reference: the first process's result, and jax's own cache-hit event. The first
+    process compiles and writes the program to the cache directory; a second, fresh process
+    finds it there (a hit) and computes the same numbers."""
+    import json
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+
+    def run():
+        env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}
+        out = subprocess.run(
+            [sys.executable, "-c", _CACHE_SCRIPT, str(cache)],
+            env=env, capture_output=True, text=True, timeout=300, check=True,
+        )  # fmt: skip
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["hits"] == 0 and any(cache.iterdir())
+    second = run()
+    assert second["hits"] >= 1 and second["y"] == first["y"]

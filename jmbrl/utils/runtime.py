@@ -21,9 +21,16 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import platform
+from pathlib import Path
 
-__all__ = ["MAX_MMAP_THRESHOLD", "glibc_available", "retain_freed_memory"]
+__all__ = [
+    "MAX_MMAP_THRESHOLD",
+    "enable_compilation_cache",
+    "glibc_available",
+    "retain_freed_memory",
+]
 
 # mallopt parameter numbers from glibc's <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -76,3 +83,24 @@ def retain_freed_memory(threshold: int = MAX_MMAP_THRESHOLD) -> bool:
     ok_mmap = libc.mallopt(_M_MMAP_THRESHOLD, ctypes.c_int(threshold))
     ok_trim = libc.mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(2 * threshold))
     return bool(ok_mmap) and bool(ok_trim)
+
+
+def enable_compilation_cache(directory: str | os.PathLike | None) -> Path | None:
+    """Turn on jax's persistent compilation cache in ``directory`` (made if missing), every
+    program cached however quick its compile; ``None`` leaves it off. Returns the directory.
+
+    The loop builds fresh closures every iteration (a model fit, DAgger's programs), so jax's
+    in-memory cache misses and the same XLA programs compile again each iteration; on disk
+    they are found by their HLO. On the toy policy loop of ``tests/loop`` iterations 3-4 took
+    6.7 s instead of 19-22 s (BENCHMARKS.md, the loop's speed). The cache is keyed by the
+    program, jax's version and its flags, so a hit is the program a compile would give."""
+    if directory is None:
+        return None
+    import jax
+
+    path = Path(directory).expanduser()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
