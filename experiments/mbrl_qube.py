@@ -53,7 +53,7 @@ from experiments.mbrl_common import MBRLConfig, Task, run_loop
 
 __all__ = ["MBRLQubeConfig", "SAC_RETURN", "qube_problem", "run"]
 
-#: the SAC expert's return on Qube-100 with the modified reward (150 000 steps, README).
+#: the SAC expert's return on Qube-100 with the modified reward (150 000 steps, BENCHMARKS.md).
 SAC_RETURN = 520.8
 
 

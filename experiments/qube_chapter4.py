@@ -80,7 +80,7 @@ class QubeChapter4Config:
     episodes_per_round: int = option(5, "roll-outs per DAgger round")
     epochs_per_round: int = option(40, "policy training epochs per round")
     buffer_size: int = option(
-        10_000, "DAgger buffer capacity (thesis: 1e4; Qube-500 needs 1e5, see the README)"
+        10_000, "DAgger buffer capacity (thesis: 1e4; Qube-500 needs 1e5, see BENCHMARKS.md)"
     )
     beta0: float = option(1.0, "probability of executing the expert in round 0")
     beta_decay: float = option(0.5, "beta multiplier per round")
@@ -116,9 +116,17 @@ def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
         target_entropy=config.target_entropy,
     )
     sac_config.validate()
-    sub = RunContext(name=f"{ctx.name}/sac", out_dir=ctx.out_dir / "sac", quiet=ctx.quiet)
+    sub = RunContext(
+        name=f"{ctx.name}/sac",
+        out_dir=ctx.out_dir / "sac",
+        quiet=ctx.quiet,
+        tensorboard=ctx.tensorboard,
+    )
     sub.out_dir.mkdir(parents=True, exist_ok=True)
-    metrics = run_qube(sac_config, sub)
+    try:
+        metrics = run_qube(sac_config, sub)  # sac/sac.jsonl (and sac/tensorboard/) as it runs
+    finally:
+        sub.close()
     sub.write_json("metrics.json", metrics)
     return sub.out_dir / "policy", metrics
 
