@@ -24,27 +24,15 @@ be faster there (the point of the parallel form is a GPU's many lanes).
 from __future__ import annotations
 
 import argparse
-import functools
 import math
 import os
 
 import jax
 
+from benchmarks.bench_i2c import _problem  # the thesis pendulum, as bench_i2c times it
 from benchmarks.common import compile_and_time, cpu_model, loadavg, short_machine_info, write_json
-from jmbrl.control import I2CConfig, Problem, make_i2c_solver, temperature
+from jmbrl.control import I2CConfig, make_i2c_solver, temperature
 from jmbrl.envs import pendulum
-
-
-def _problem():
-    p = pendulum.thesis_params()
-    return p, Problem(
-        functools.partial(pendulum.dynamics, p),
-        functools.partial(pendulum.cost, p),
-        state_dim=2,
-        action_dim=1,
-        action_low=-2.0,
-        action_high=2.0,
-    )
 
 
 def bench(n: int, horizon: int, parallel: bool, reps: int) -> dict:
