@@ -31,8 +31,9 @@ from experiments import REGISTRY
 from experiments.core import VALUE_RULES
 from experiments.run import _parse
 
-#: seconds one refusal may take (the parse runs no JAX)
-LIMIT_S = 1.0
+#: seconds one refusal may take: the parse runs no JAX and takes milliseconds; a hang or a
+#: started run takes far longer. 1.0 s failed once (1.17 s) on two cores shared by four jobs
+LIMIT_S = 2.0
 _BOOL_WORDS = {"1", "true", "yes", "on", "0", "false", "no", "off"}
 
 
