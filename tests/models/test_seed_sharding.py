@@ -84,7 +84,9 @@ def test_seeds_shard_across_two_devices():
     """Four SNGP runs, the seed axis sharded over two CPU devices (two seeds each): the loss
     curves and final parameters equal the runs trained one by one (float32 rounding), and the
     runs differ from each other (the seeds matter)."""
-    r = run_json_script(SCRIPT, host_devices=2)
+    # ~15 s alone; XLA:CPU deadlocks in about two of three runs of this two-device program on
+    # this 2-core EPYC (every thread idle; raw or typed keys alike), so fresh processes retry
+    r = run_json_script(SCRIPT, host_devices=2, timeout=60, attempts=8)
     assert r["devices"] == 2
     assert r["loss_shards"] == 2 and r["loss_shard_seeds"] == [2, 2]
     assert r["param_devices"] == 2
