@@ -465,9 +465,10 @@ def _exit(code: int) -> None:
     sys.exit(code)
 
 
-#: where ``python -m experiments.run`` keeps compiled XLA programs between iterations and runs
-#: (``JMBRL_COMPILATION_CACHE=off`` turns it off, a path moves it)
-COMPILATION_CACHE = "~/.cache/jmbrl/jax"
+#: where ``python -m experiments.run`` keeps compiled XLA programs between iterations and runs:
+#: opt-in (``JMBRL_COMPILATION_CACHE=~/.cache/jmbrl/jax``). Off by default: loading cached
+#: programs made XLA:CPU print a machine-feature mismatch error (risk of SIGILL) per program
+COMPILATION_CACHE = "off"
 
 
 def _compilation_cache() -> str | None:
