@@ -38,7 +38,6 @@ def run_json_script(
     host_devices: int | None = None,
     drop_env: tuple[str, ...] = (),
     timeout: float = 300,
-    attempts: int = 1,
 ) -> dict[str, Any]:
     """Run ``script`` with jit on and return the JSON object printed on its last line.
 
@@ -47,10 +46,7 @@ def run_json_script(
         host_devices: if given, JAX starts with that many CPU devices
             (``--xla_force_host_platform_device_count``).
         drop_env: further environment variables to remove for the child.
-        timeout: seconds per attempt.
-        attempts: fresh processes to try when one times out (for XLA:CPU's rare deadlock of
-            programs across forced host devices on two loaded cores: every thread idle, never
-            reproduced alone); a second timeout fails the test.
+        timeout: seconds before the child is killed and the test fails.
     """
     env = dict(os.environ)
     env.pop("JAX_DISABLE_JIT", None)
@@ -59,16 +55,9 @@ def run_json_script(
     if host_devices is not None:
         flag = f" --xla_force_host_platform_device_count={int(host_devices)}"
         env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + flag
-    for attempt in range(1, attempts + 1):
-        try:
-            out = subprocess.run(
-                [sys.executable, "-c", script],
-                env=env, capture_output=True, text=True, timeout=timeout,
-            )  # fmt: skip
-            break
-        except subprocess.TimeoutExpired:
-            if attempt == attempts:
-                raise
-            print(f"run_json_script: attempt {attempt} timed out after {timeout} s; again")
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        env=env, capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])

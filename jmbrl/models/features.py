@@ -46,8 +46,14 @@ def _l2_normalize(x: jax.Array, eps: float = 1e-12) -> jax.Array:
 
 
 def _top_right_singular(w: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Top right singular vector ``[d_out]`` and largest singular value ``[]`` of ``w``."""
-    _, s, vt = jnp.linalg.svd(w, full_matrices=False)
+    """Top right singular vector ``[d_out]`` and largest singular value ``[]`` of ``w``.
+
+    LAPACK's ``gesvd`` (``SvdAlgorithm.QR``), not the default ``gesdd``: jaxlib 0.9's ``gesdd``
+    call deadlocks XLA:CPU when two devices run it at once (an SNGP's init ``vmap``-ed over
+    seeds sharded on two forced host devices hung 5 of 5 runs; with ``gesvd`` 0 of 5, and
+    the full seed-sharding test 0 of 10). Same decomposition, same result to rounding.
+    """
+    _, s, vt = jax.lax.linalg.svd(w, full_matrices=False, algorithm=jax.lax.linalg.SvdAlgorithm.QR)
     return vt[0], s[0]
 
 

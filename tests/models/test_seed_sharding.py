@@ -34,9 +34,7 @@ SCRIPT = textwrap.dedent(
     epoch = make_epoch_fn(model_loss(model, 160), opt, batch_size=40, num_batches=4)
     seeds, epochs = 4, 3
 
-    # The epoch keys travel between the two sharded programs as raw uint32 key data: passed
-    # as typed key arrays, the second program hung XLA:CPU for good on the 2-core CI machine
-    # (jax 0.9.2, two forced host devices; every thread idle), the raw data never did.
+    # The epoch keys travel between the two sharded programs as raw uint32 key data.
     def init(key):  # one run: its variables, optimiser state and epoch keys (raw data)
         init_key, epoch_key = jax.random.split(key)
         params, stats, consts = split_variables(model.init(init_key, x[:1]))
@@ -84,9 +82,10 @@ def test_seeds_shard_across_two_devices():
     """Four SNGP runs, the seed axis sharded over two CPU devices (two seeds each): the loss
     curves and final parameters equal the runs trained one by one (float32 rounding), and the
     runs differ from each other (the seeds matter)."""
-    # ~15 s alone; XLA:CPU deadlocks in about two of three runs of this two-device program on
-    # this 2-core EPYC (every thread idle; raw or typed keys alike), so fresh processes retry
-    r = run_json_script(SCRIPT, host_devices=2, timeout=60, attempts=8)
+    # ~15 s alone. It once hung in about two of three runs: jaxlib's LAPACK gesdd deadlocked
+    # when both devices ran the SNGP init's SVD at once; the init now uses gesvd
+    # (jmbrl/models/features.py), and a hang here is that bug back, so no retries.
+    r = run_json_script(SCRIPT, host_devices=2, timeout=120)
     assert r["devices"] == 2
     assert r["loss_shards"] == 2 and r["loss_shard_seeds"] == [2, 2]
     assert r["param_devices"] == 2
