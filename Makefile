@@ -75,16 +75,21 @@ notebooks: $(STAMP)
 	$(PY) examples/execute_notebooks.py $(ARGS)
 
 ## make bench: benchmarks (results go in BENCHMARKS.md); TORCH_PYTHON=path/to/python (one with
-## PyTorch) adds the A/B against the thesis's PyTorch SNGP
+## PyTorch) adds the A/B against the thesis's PyTorch SNGP. `make bench QUICK=1` passes --quick
+## to every script (bench_sac's line has it always): tiny settings, the same code paths and JSON
+## keys, a smoke test whose figures mean nothing, written to runs/bench-quick/ so that it never
+## overwrites a real run's runs/bench/ (tests/test_bench_quick.py runs these lines as written)
+bench_quick = $(if $(filter-out 0,$(QUICK)),--quick)
+BENCH_OUT = runs/bench$(if $(bench_quick),-quick)
 bench: $(STAMP)
-	$(PY) -m benchmarks.bench_envs --out runs/bench/envs.json $(ARGS)
-	$(PY) -m benchmarks.bench_envs --cores 1 --no-variants --out runs/bench/envs-1core.json $(ARGS)
-	$(PY) -m benchmarks.bench_models --out runs/bench/models.json $(if $(TORCH_PYTHON),--torch-python $(TORCH_PYTHON),)
-	$(PY) -m benchmarks.bench_i2c --out runs/bench/i2c.json
-	$(PY) -m benchmarks.bench_i2c_model --out runs/bench/i2c_model.json
-	$(PY) -m benchmarks.bench_sac --quick --out runs/bench/sac.json
-	$(PY) -m benchmarks.bench_policies --out runs/bench/policies.json
-	$(PY) -m benchmarks.bench_mbrl --qube --out runs/bench/mbrl.json
+	$(PY) -m benchmarks.bench_envs --out $(BENCH_OUT)/envs.json $(bench_quick) $(ARGS)
+	$(PY) -m benchmarks.bench_envs --cores 1 --no-variants --out $(BENCH_OUT)/envs-1core.json $(bench_quick) $(ARGS)
+	$(PY) -m benchmarks.bench_models --out $(BENCH_OUT)/models.json $(bench_quick) $(if $(TORCH_PYTHON),--torch-python $(TORCH_PYTHON),)
+	$(PY) -m benchmarks.bench_i2c --out $(BENCH_OUT)/i2c.json $(bench_quick)
+	$(PY) -m benchmarks.bench_i2c_model --out $(BENCH_OUT)/i2c_model.json $(bench_quick)
+	$(PY) -m benchmarks.bench_sac --quick --out $(BENCH_OUT)/sac.json
+	$(PY) -m benchmarks.bench_policies --out $(BENCH_OUT)/policies.json $(bench_quick)
+	$(PY) -m benchmarks.bench_mbrl --qube --out $(BENCH_OUT)/mbrl.json $(bench_quick)
 
 ## make multihost-demo: I2C, roll-outs and SNGP training as one program over 2 processes on this
 ## machine (jax.distributed), checked against one process; writes runs/multihost/<ts>/

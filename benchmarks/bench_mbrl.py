@@ -5,7 +5,7 @@ measured in the same run.
 Run from the repository root::
 
     .venv/bin/python -m benchmarks.bench_mbrl [--seeds 0,1,2,3,4] [--acting controllers,policy] \\
-        [--qube] [--no-sac] [--out FILE.json]
+        [--qube] [--no-sac] [--quick] [--out FILE.json]
 
 * **mbrl-pendulum** with its defaults for each seed and each ``--acting``:
   ``solved_at_env_steps`` (the real steps, exploration included, when the loop's bar is met)
@@ -25,6 +25,11 @@ Run from the repository root::
 
 The JSON holds per system and acting ``loop_steps`` and ``loop_wall_s`` (lists over seeds)
 beside the per-seed rows, and ``sac_steps``/``sac_wall_s``.
+
+``--quick`` (``make bench QUICK=1``) is a smoke test of the same runs and JSON on tiny
+settings (:data:`QUICK_LOOP`: one iteration of a tiny model, plan and policy; seed 0 unless
+``--seeds``; SAC for :data:`QUICK_SAC_STEPS` steps, evaluated every 500): nothing is solved
+and the figures mean nothing; it checks that every path runs and writes its keys.
 """
 
 from __future__ import annotations
@@ -38,6 +43,16 @@ import time
 from pathlib import Path
 
 STAGES = ("fit_s", "plan_s", "distil_s", "act_s", "eval_s")
+#: ``--quick``: the closed loops' options (both systems, both actings): one iteration of a
+#: tiny exploration, model, plan and policy (the sizes of tests/test_experiments_mbrl.py)
+QUICK_LOOP = ["--iterations", "1", "--explore_episodes", "2", "--explore_horizon", "50"]
+QUICK_LOOP += ["--episodes", "1", "--initial_states", "2", "--epochs", "2", "--layers", "1"]
+QUICK_LOOP += ["--hidden", "16", "--num_features", "16", "--max_iterations", "2"]
+QUICK_LOOP += ["--reference", "false", "--plan_states", "2", "--eval_states", "2"]
+QUICK_LOOP += ["--dagger_rounds", "1", "--dagger_epochs", "2", "--dagger_buffer", "1000"]
+QUICK_LOOP += ["--policy_hidden", "16", "--policy_layers", "1", "--policy_features", "16"]
+#: ``--quick``: SAC's env steps (and replay pre-fill) on each system
+QUICK_SAC_STEPS, QUICK_SAC_PREFILL = 1000, 500
 
 
 class _SolvedError(Exception):
@@ -101,8 +116,9 @@ def _spread100(name: str, policy_dir: Path) -> int:
     return int(ev.success.sum())
 
 
-def sac(kind: str, seed: int, eval_every: int) -> dict:
-    """SAC's env steps to the bar (``kind``: ``pendulum`` or ``qube``)."""
+def sac(kind: str, seed: int, eval_every: int, quick: bool = False) -> dict:
+    """SAC's env steps to the bar (``kind``: ``pendulum`` or ``qube``); ``quick``: only
+    :data:`QUICK_SAC_STEPS` steps."""
     from experiments.mbrl_qube import SAC_RETURN
     from experiments.sac_experiments import PendulumSACConfig, QubeSACConfig
     from jmbrl.agents.sac import train_sac
@@ -123,6 +139,10 @@ def sac(kind: str, seed: int, eval_every: int) -> dict:
         env, bar = make("Qube-100-v0", reward="modified"), 0.9 * SAC_RETURN
     import dataclasses
 
+    if quick:
+        settings = dataclasses.replace(
+            settings, steps=QUICK_SAC_STEPS, min_replay_size=QUICK_SAC_PREFILL
+        )
     config = dataclasses.replace(settings.sac_config(), num_evals=settings.steps // eval_every + 1)
     curve = []
     t0 = time.perf_counter()
@@ -171,33 +191,45 @@ def main(argv=None) -> int:
     from benchmarks.common import short_machine_info, write_json
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", default="0,1,2,3,4", help="pendulum seeds")
+    parser.add_argument("--seeds", help="pendulum seeds (default 0,1,2,3,4; --quick: 0)")
     parser.add_argument("--acting", default="controllers,policy", help="what acts, each")
     parser.add_argument("--qube", action="store_true", help="also mbrl-qube (seed 0)")
     parser.add_argument("--qube_args", default="", help="extra mbrl-qube options")
     parser.add_argument("--no-sac", dest="sac", action="store_false", help="skip SAC")
-    parser.add_argument("--sac_eval_every", type=int, default=1000)
+    parser.add_argument("--sac_eval_every", type=int, help="default 1000 (--quick: 500)")
+    parser.add_argument("--quick", action="store_true", help="tiny settings: a smoke test")
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
+    if args.seeds is None:
+        args.seeds = "0" if args.quick else "0,1,2,3,4"
     seeds = [int(s) for s in args.seeds.split(",") if s]
     actings = [a for a in args.acting.split(",") if a]
-    print(f"bench_mbrl: {os.cpu_count()} cores, seeds {seeds}, acting {actings}", flush=True)
+    eval_every = args.sac_eval_every
+    if eval_every is None:
+        eval_every = 500 if args.quick else 1000
+    loop = QUICK_LOOP if args.quick else []
+    print(
+        f"bench_mbrl: {os.cpu_count()} cores, seeds {seeds}, acting {actings}"
+        + (" (--quick: tiny settings)" if args.quick else ""),
+        flush=True,
+    )
     results = {"machine": short_machine_info("models"), "pendulum": {}, "qube": {}, "sac": []}
     for acting in actings:
         rows = results["pendulum"].setdefault(acting, [])
         for seed in seeds:
-            rows.append(mbrl("mbrl-pendulum", seed, ["--acting", acting]))
+            rows.append(mbrl("mbrl-pendulum", seed, [*loop, "--acting", acting]))
             _table(f"mbrl-pendulum --acting {acting}", rows[-1:])
     if args.qube:
         for acting in actings:
-            row = mbrl("mbrl-qube", 0, ["--acting", acting, *args.qube_args.split()])
+            row = mbrl("mbrl-qube", 0, [*loop, "--acting", acting, *args.qube_args.split()])
             results["qube"][acting] = [row]
             _table(f"mbrl-qube --acting {acting}", [row])
     if args.sac:
-        results["sac"].append({"env": "Pendulum-v0", **sac("pendulum", 0, args.sac_eval_every)})
+        pendulum = sac("pendulum", 0, eval_every, args.quick)
+        results["sac"].append({"env": "Pendulum-v0", **pendulum})
         if args.qube:
-            every = 10 * args.sac_eval_every
-            results["sac"].append({"env": "Qube-100-v0", **sac("qube", 0, every)})
+            every = eval_every if args.quick else 10 * eval_every
+            results["sac"].append({"env": "Qube-100-v0", **sac("qube", 0, every, args.quick)})
         _table("SAC (first evaluation meeting the bar)", results["sac"])
     _summaries(results)
     if args.out:

@@ -2,7 +2,7 @@
 
 Run from the repository root (pin it to one core on a shared machine)::
 
-    taskset -c 0 .venv/bin/python -m benchmarks.bench_policies [--out FILE.json]
+    taskset -c 0 .venv/bin/python -m benchmarks.bench_policies [--quick] [--out FILE.json]
 
 * **SAC**: :func:`jmbrl.agents.sac.train_sac` on ``Qube-100-v0`` (modified reward) with the
   thesis's networks ([64, 64], batch 256) for ``--sac_steps`` steps, at 1 env x 1 update and 4
@@ -15,6 +15,12 @@ Run from the repository root (pin it to one core on a shared machine)::
   expert (no SAC training needed; the round's cost does not depend on the expert). Reported:
   the time of each round (the first includes compilation) and the mean of the rounds with a
   full buffer, which is the steady-state round time.
+
+``--quick`` (``make bench QUICK=1``) is a smoke test of the same code and JSON on tiny
+settings (:data:`QUICK_SAC`, :data:`QUICK_DAGGER`): SAC for 1000 steps after a 500-step
+pre-fill, 2 DAgger rounds of 2 roll-outs and 2 epochs of a 1 x 32 policy with a buffer of two
+rounds (full in the second, so that the full-buffer mean is computed); its figures mean
+nothing.
 """
 
 from __future__ import annotations
@@ -23,8 +29,21 @@ import argparse
 import sys
 import time
 
+#: ``--quick``: SAC's steps per setting and replay pre-fill
+QUICK_SAC = {"steps": 1000, "min_replay_size": 500}
+#: ``--quick``: the DAgger round's settings (fields of QubeChapter4Config) and rounds; the
+#: buffer holds two rounds (``2 x episodes_per_round`` x the horizon): full from the second
+QUICK_DAGGER = {
+    "episodes_per_round": 2,
+    "epochs_per_round": 2,
+    "pol_layers": 1,
+    "pol_hidden": 32,
+    "pol_num_features": 32,
+}
+QUICK_ROUNDS = 2
 
-def bench_sac(steps: int) -> list[dict]:
+
+def bench_sac(steps: int, min_replay_size: int = 3000) -> list[dict]:
     from jmbrl.agents.sac import SACConfig, train_sac
     from jmbrl.envs import make
 
@@ -35,7 +54,7 @@ def bench_sac(steps: int) -> list[dict]:
             num_timesteps=steps,
             num_envs=envs,
             grad_updates_per_step=updates,
-            min_replay_size=3000,
+            min_replay_size=min_replay_size,
             num_evals=3,
             num_eval_envs=2,
         )
@@ -61,7 +80,9 @@ def bench_sac(steps: int) -> list[dict]:
     return rows
 
 
-def bench_dagger(rounds: int) -> dict:
+def bench_dagger(rounds: int, quick: bool = False) -> dict:
+    import dataclasses
+
     import jax
 
     from experiments.qube_chapter4 import QubeChapter4Config
@@ -73,6 +94,9 @@ def bench_dagger(rounds: int) -> dict:
 
     c = QubeChapter4Config()
     env = make("Qube-100-v0", reward="modified")
+    if quick:
+        buffer = 2 * QUICK_DAGGER["episodes_per_round"] * int(env.horizon)
+        c = dataclasses.replace(c, **QUICK_DAGGER, buffer_size=buffer)
     p = env.params
     model = SNGP(out_dim=1, hidden=(c.pol_hidden,) * c.pol_layers, num_features=c.pol_num_features)
     train = TrainConfig(
@@ -132,15 +156,23 @@ def bench_dagger(rounds: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sac_steps", type=int, default=20_000, help="SAC steps per setting")
-    parser.add_argument("--rounds", type=int, default=6, help="DAgger rounds")
+    parser.add_argument(
+        "--sac_steps", type=int, help="SAC steps per setting (default 20000; --quick: 1000)"
+    )
+    parser.add_argument("--rounds", type=int, help="DAgger rounds (default 6; --quick: 2)")
+    parser.add_argument("--quick", action="store_true", help="tiny settings: a smoke test")
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args(argv)
     from benchmarks.common import machine_info, write_json
 
     info = machine_info()
-    sac = bench_sac(args.sac_steps)
-    dag = bench_dagger(args.rounds)
+    if args.sac_steps is None:
+        args.sac_steps = QUICK_SAC["steps"] if args.quick else 20_000
+    if args.rounds is None:
+        args.rounds = QUICK_ROUNDS if args.quick else 6
+    prefill = QUICK_SAC["min_replay_size"] if args.quick else 3000
+    sac = bench_sac(args.sac_steps, prefill)
+    dag = bench_dagger(args.rounds, args.quick)
     if args.out:
         write_json(args.out, {"machine": info, "sac_qube": sac, "dagger": dag})
     return 0
