@@ -234,6 +234,16 @@ def main(argv=None) -> int:
     _summaries(results)
     if args.out:
         write_json(args.out, results)
+    failed = [
+        f"{system} --acting {acting} seed {r['seed']}"
+        for system in ("pendulum", "qube")
+        for acting, rows in results[system].items()
+        for r in rows
+        if "failed" in r
+    ]
+    if failed:  # recorded in the JSON above; the exit code says so too
+        print(f"bench_mbrl: {len(failed)} loop run(s) failed: {', '.join(failed)}")
+        return 1
     return 0
 
 

@@ -183,3 +183,22 @@ def test_make_bench_quick_line_runs_as_written_and_writes_its_keys(name, tmp_pat
             assert isinstance(obj, dict) and keys <= set(obj), (
                 f"{module} {path or '(top)'}: missing {sorted(keys - set(obj))}"
             )
+
+
+def test_bench_mbrl_exits_nonzero_when_a_loop_run_failed(monkeypatch, tmp_path):
+    """A failed loop run is recorded in the JSON and the exit code is 1, not 0 (so ``make
+    bench`` stops on it); all runs fine: 0."""
+    import json
+
+    from benchmarks import bench_mbrl
+
+    outcome = {"seed": 0, "failed": 2}
+    monkeypatch.setattr(bench_mbrl, "mbrl", lambda name, seed, args: dict(outcome, seed=seed))
+    monkeypatch.setattr(bench_mbrl, "_table", lambda *a, **k: None)
+    monkeypatch.setattr(bench_mbrl, "_summaries", lambda results: None)
+    out = tmp_path / "mbrl.json"
+    argv = ["--seeds", "0,1", "--acting", "policy", "--no-sac", "--out", str(out)]
+    assert bench_mbrl.main(argv) == 1
+    assert [r["failed"] for r in json.loads(out.read_text())["pendulum"]["policy"]] == [2, 2]
+    outcome = {"seed": 0, "env_steps": 900}
+    assert bench_mbrl.main(argv) == 0
