@@ -52,9 +52,12 @@ __all__ = [
     "make_epoch_fn",
     "make_optimizer",
     "model_loss",
+    "padded_rows",
     "run_epochs",
+    "split_draws",
     "split_variables",
     "train_loop",
+    "train_model",
 ]
 
 
@@ -443,26 +446,166 @@ def fit(
     key = jax.random.key(0) if key is None else key
     key_init, key_split, key_epochs = jax.random.split(key, 3)
     dtype = jnp.result_type(float)
-    x, y = jnp.asarray(x, dtype), jnp.asarray(y, dtype)
+    x, y = np.asarray(x, dtype), np.asarray(y, dtype)
     n = x.shape[0]
     n_eval = int(round(config.eval_fraction * n)) if n > 1 else 0
-    perm = jax.random.permutation(key_split, n)
-    x_eval, y_eval = x[perm[:n_eval]], y[perm[:n_eval]]
-    x_train, y_train = x[perm[n_eval:]], y[perm[n_eval:]]
-    n_train = x_train.shape[0]
+    n_train = n - n_eval
     if n_train == 0:
         raise ValueError(
             f"no training data left: {n} samples with eval_fraction={config.eval_fraction} "
             f"put {n_eval} in the evaluation split; lower eval_fraction or add data"
         )
+    # The split: the order of n uniforms drawn at the padded size (one compiled draw per
+    # size bucket, not per n), sorted on the host.
+    order = np.argsort(np.asarray(split_draws(key_split, n)), kind="stable")
+    eval_rows, train_rows = order[:n_eval], order[n_eval:]
     if variables is None:
-        variables = model.init(key_init, x_train[:1])
-    return train_loop(
-        model_loss(model, n_train),
-        variables,
-        (x_train, y_train),
-        (x_eval, y_eval),
-        config,
-        key_epochs,
+        variables = model.init(key_init, jnp.asarray(x[train_rows[:1]]))
+    return train_model(
+        model, variables, (x[train_rows], y[train_rows]), (x[eval_rows], y[eval_rows]),
+        config, key_epochs, log,
+    )  # fmt: skip
+
+
+def split_draws(key: jax.Array, n: int) -> jax.Array:
+    """``[n]`` uniforms whose stable argsort orders :func:`fit`'s rows (the first
+    ``n_eval`` evaluate), drawn at :func:`padded_rows` ``(n, 1)`` so their program compiles
+    once per doubling of ``n``."""
+    return jax.random.uniform(key, (padded_rows(n, 1),))[:n]
+
+
+def padded_rows(n: int, batch_size: int) -> int:
+    """Rows :func:`fit` pads ``n`` training rows to: the smallest power-of-two number of
+    minibatches of ``batch_size`` that holds them, so a data set that grows (the loop's
+    buffer, DAgger's aggregate) compiles its epoch once per doubling, not once per size."""
+    batches = max(1, -(-int(n) // int(batch_size)))
+    return int(batch_size) * (1 << (batches - 1).bit_length())
+
+
+@functools.lru_cache(maxsize=32)
+def _fit_programs(model, batch_size, max_batches, optimizer_settings, shardings=None):
+    """The jitted ``(init, epoch, eval)`` of :func:`fit` for one model and padded size,
+    built once and reused by every later fit of the same shapes (the loop fits the model
+    and DAgger's policy afresh every iteration and round; fresh closures would compile
+    anew each time). The number of rows and of minibatches are arguments, not constants.
+    ``shardings``: ``(minibatch, replicated)`` as :func:`train_loop`'s."""
+    optimizer = make_optimizer(*optimizer_settings)
+    minibatch, replicated = (None, None) if shardings is None else shardings
+
+    def batches(a, perm):
+        a = a[perm].reshape(max_batches, batch_size, *a.shape[1:])
+        return a if minibatch is None else jax.lax.with_sharding_constraint(a, minibatch)
+
+    grad_fn = jax.value_and_grad(_model_batch_loss, argnums=1, has_aux=True)
+
+    def epoch(params, stats, opt_state, consts, x, y, n_valid, key):
+        # a shuffle of the n_valid real rows (the padding sorts last), then the first
+        # n_valid // batch_size minibatches step; the rest of the scan passes (lax.cond)
+        pad = x.shape[0]
+        draws = jnp.where(jnp.arange(pad) < n_valid, jax.random.uniform(key, (pad,)), 2.0)
+        perm = jnp.argsort(draws)[: max_batches * batch_size]
+        steps = n_valid // batch_size
+
+        def _step(carry, inputs):
+            i, xb, yb = inputs
+
+            def run(carry):
+                params, stats, opt_state = carry
+                (loss, stats), grads = grad_fn(model, params, stats, consts, xb, yb, n_valid)
+                updates, opt_state = optimizer.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), stats, opt_state), loss
+
+            return jax.lax.cond(i < steps, run, lambda c: (c, jnp.zeros((), x.dtype)), carry)
+
+        (params, stats, opt_state), losses = jax.lax.scan(
+            _step,
+            (params, stats, opt_state),
+            (jnp.arange(max_batches), batches(x, perm), batches(y, perm)),
+        )
+        return params, stats, opt_state, losses.sum() / steps
+
+    def evaluate(params, stats, consts, x, y, num_data):
+        variables = {"params": params, **stats, **consts}
+        return model.apply(variables, x, y, num_data, method="loss", train=False)
+
+    jit = functools.partial(jax.jit, out_shardings=replicated)
+    return jit(optimizer.init), jit(epoch), jit(evaluate)
+
+
+def _model_batch_loss(model, params, stats, consts, x, y, num_data):
+    variables = {"params": params, **stats, **consts}
+    if stats:
+        loss, updates = model.apply(
+            variables, x, y, num_data, method="loss", train=True, mutable=list(stats)
+        )
+        return loss, dict(updates)
+    return model.apply(variables, x, y, num_data, method="loss", train=True), stats
+
+
+def train_model(
+    model: nn.Module,
+    variables: Any,
+    train_data: Sequence[jax.Array],
+    eval_data: Sequence[jax.Array],
+    config: Any,
+    key: jax.Array,
+    log: Callable[[str], None] | None = print,
+    shardings: tuple[jax.sharding.Sharding, jax.sharding.Sharding] | None = None,
+) -> FitResult:
+    """:func:`train_loop` of ``model``'s own loss (:func:`model_loss`) on ``(x, y)``: the
+    training rows padded to :func:`padded_rows` and run by programs cached across calls, so
+    refitting on data that grow compiles once per doubling. What :func:`fit` and
+    :func:`jmbrl.utils.distributed.fit_sharded` run; the arguments are :func:`train_loop`'s
+    (``shardings``: the training arrays are then global arrays sharded by rows)."""
+    (x, y), (x_eval, y_eval) = train_data, eval_data
+    n_train, n_eval = x.shape[0], x_eval.shape[0]
+    batch_size = max(1, min(config.batch_size, n_train))
+    pad = padded_rows(n_train, batch_size)
+    schedule = getattr(config, "lr_schedule", "constant")
+    # the cosine schedule's length is a constant of its program (it depends on n_train)
+    total = config.max_epochs * (n_train // batch_size) if schedule == "cosine" else 0
+    settings = (float(config.learning_rate), float(config.grad_clip), schedule, total)
+    programs = _fit_programs(model, batch_size, pad // batch_size, settings, shardings)
+    init_fn, epoch_fn, eval_fn = programs
+
+    if shardings is None:
+
+        def padded(a):
+            out = np.zeros((pad, *a.shape[1:]), a.dtype)
+            out[: a.shape[0]] = a
+            return jnp.asarray(out)
+
+    else:
+        rows = jax.sharding.NamedSharding(
+            shardings[0].mesh, jax.sharding.PartitionSpec(shardings[0].spec[1])
+        )
+        padded = jax.jit(
+            lambda a: jnp.pad(a, [(0, pad - a.shape[0])] + [(0, 0)] * (a.ndim - 1)),
+            out_shardings=rows,
+        )
+    xp, yp = padded(x), padded(y)
+    x_eval, y_eval = jnp.asarray(x_eval), jnp.asarray(y_eval)
+    n_valid = jnp.asarray(n_train, jnp.int32)
+    params, stats, consts = split_variables(variables)
+    state = {"params": params, "stats": stats, "opt": init_fn(params)}
+
+    def epoch_step(key):
+        state["params"], state["stats"], state["opt"], loss = epoch_fn(
+            state["params"], state["stats"], state["opt"], consts, xp, yp, n_valid, key
+        )
+        return loss
+
+    def eval_step():
+        return eval_fn(state["params"], state["stats"], consts, x_eval, y_eval, n_valid)
+
+    train_hist, eval_hist, epochs, seconds = run_epochs(
+        epoch_step,
+        eval_step if n_eval else None,
+        config.max_epochs,
+        config.stop_loss,
+        key,
+        config.log_every,
         log,
     )
+    variables = {"params": state["params"], **state["stats"], **consts}
+    return FitResult(variables, train_hist, eval_hist, epochs, seconds)

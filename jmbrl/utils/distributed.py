@@ -295,7 +295,7 @@ def fit_sharded(
     Returns:
         :class:`jmbrl.models.train.FitResult`; its variables are replicated global arrays.
     """
-    from jmbrl.models.train import TrainConfig, check_target_width, model_loss, train_loop
+    from jmbrl.models.train import TrainConfig, check_target_width, split_draws, train_model
 
     config = TrainConfig() if config is None else config  # checked at construction
     mesh = global_mesh(axis) if mesh is None else mesh
@@ -322,8 +322,8 @@ def fit_sharded(
     batch_size = max(1, min(config.batch_size, n_train))  # train_loop's
 
     @jax.jit
-    def split(key, x, y):  # fit's split (one permutation of all rows), where the data are
-        perm = jax.random.permutation(key, n)
+    def split(key, x, y):  # fit's split (the same order of the same draws), where the data are
+        perm = jnp.argsort(split_draws(key, n), stable=True)
         parts = (x[perm[:n_eval]], y[perm[:n_eval]], x[perm[n_eval:]], y[perm[n_eval:]])
         return tuple(jax.lax.with_sharding_constraint(p, rows) for p in parts)
 
@@ -331,8 +331,8 @@ def fit_sharded(
     variables = jax.jit(model.init, out_shardings=rep)(key_init, x_train[:1])
     # fit's own loop; only the minibatches carry a sharding, the state stays replicated
     _check_divisible(batch_size, mesh, axis)
-    return train_loop(
-        model_loss(model, n_train),
+    return train_model(
+        model,
         variables,
         (x_train, y_train),
         (x_eval, y_eval),
