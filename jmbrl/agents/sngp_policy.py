@@ -24,6 +24,7 @@ Usage::
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -88,11 +89,21 @@ def predict_action(pm: PolicyModel, x: jax.Array) -> Gaussian:
 
 
 def as_policy(pm: PolicyModel):
-    """``act(key, x [n], t) -> u [m]``: the clipped predictive mean (deterministic)."""
+    """``act(key, x [n], t) -> u [m]``: the clipped predictive mean (deterministic).
 
-    def act(key, x, t):
+    A :class:`jax.tree_util.Partial` whose only leaves are ``pm.params``: its function is
+    the same object for every policy of one model and bounds, so a compiled roll-out that
+    takes the policy as an argument (:func:`jmbrl.loop.collect`) runs each new iteration's
+    policy without compiling again."""
+    act = _act_function(pm.model, tuple(pm.angle_dims), float(pm.low), float(pm.high))
+    return jax.tree_util.Partial(act, pm.params)
+
+
+@functools.lru_cache(maxsize=64)
+def _act_function(model, angle_dims: tuple[int, ...], low: float, high: float):
+    def act(params, key, x, t):
         del key, t
-        return predict_action(pm, x)[0]
+        return predict_action(PolicyModel(model, params, angle_dims, low, high), x)[0]
 
     return act
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -128,13 +129,18 @@ def collect(
     Raises:
         ValueError: ``x0`` of the wrong shape or, when concrete, with NaN or inf.
 
-    Each call compiles its roll-out afresh (the policy is a new closure each time; about a
-    second for the pendulum): collect many episodes per call rather than few per call.
+    A policy that is a closure is a constant of its roll-out, so each call compiles afresh
+    (about a second for the pendulum): collect many episodes per call rather than few. A
+    policy that is a :class:`jax.tree_util.Partial` (e.g.
+    :func:`jmbrl.agents.sngp_policy.as_policy`) in the true system is an argument of a
+    program cached per env, horizon and dither: a new policy of the same function (the
+    loop's next iteration) runs without compiling again.
     """
     episodes = int(episodes)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     horizon = int(env.horizon if horizon is None else horizon)
+    default_step = step is None
     step = env_step(env) if step is None else step
     if isinstance(policy, PerState):
         if x0 is None:
@@ -158,6 +164,21 @@ def collect(
         raise ValueError(f"the PerState policy has {policy.size} rows for {episodes} episodes")
     _check_noise(dither_std, dither_correlation)
 
+    keys = jax.random.split(key, episodes)
+    settings = (int(horizon), float(dither_std), float(dither_correlation))
+    if rows is None and default_step and isinstance(policy, jax.tree_util.Partial):
+        # the policy is an argument of a program cached per env and settings: a new
+        # iteration's policy of the same function runs without compiling again
+        traj = _cached_program(env, *settings)(keys, x0, policy)
+    else:  # a closure: its values are constants of a program compiled for this call
+        one = _episode(env, make, step, *settings)
+        traj = jax.jit(jax.vmap(one))(keys, x0, rows)
+    return Collected(Transitions.from_trajectory(traj), traj)
+
+
+def _episode(env, make, step, horizon: int, dither_std: float, dither_correlation: float):
+    """``one(key, start | None, row) -> Trajectory``: one episode of :func:`collect`."""
+
     def one(k, start, row):
         key_noise, key_roll = jax.random.split(k)
         if start is None:
@@ -179,6 +200,18 @@ def collect(
             observe=lambda x: env.observe(env.params, x),
         )
 
-    keys = jax.random.split(key, episodes)
-    traj = jax.jit(jax.vmap(one))(keys, x0, rows)
-    return Collected(Transitions.from_trajectory(traj), traj)
+    return one
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_program(env, horizon: int, dither_std: float, dither_correlation: float):
+    """``program(keys [E], x0 [E, n] | None, policy) -> Trajectory``: :func:`collect`'s
+    episodes in the true system with ``policy`` (a :class:`jax.tree_util.Partial`) an
+    argument, compiled once per env, settings and policy function (jit's own cache)."""
+    step = env_step(env)
+
+    def program(keys, x0, policy):
+        one = _episode(env, lambda _: policy, step, horizon, dither_std, dither_correlation)
+        return jax.vmap(one)(keys, x0, None)
+
+    return jax.jit(program)
