@@ -477,7 +477,8 @@ def _receding(plan: _Plan, problem, label: str, config: I2CPendulumConfig, ctx: 
     ctx.log(
         f"  receding horizon on {label}, re-planned every {config.replan_every} steps: "
         f"{time.perf_counter() - t0:.1f} s, plans converged {int(out.converged.sum())}/"
-        f"{out.converged.size}, env cost {-out.returns.mean():.2f}, upright "
+        f"{out.converged.size}, failed {int((~out.ok).sum())} (those segments acted with the "
+        f"previous plan), env cost {-out.returns.mean():.2f}, upright "
         f"{int(out.success.sum())}/{out.success.size}"
     )
     return Evaluation(out.returns, out.success, out.trajectory), out
@@ -629,5 +630,6 @@ def run(config: I2CPendulumConfig, ctx: RunContext) -> dict:
     if mpc is not None:
         metrics["replan_converged"] = mpc.converged
         metrics["replan_iterations"] = mpc.iterations
+        metrics["replan_failed"] = int((~np.asarray(mpc.ok)).sum())
     _save_outputs(plan, result, hist, ev, ctx)
     return metrics

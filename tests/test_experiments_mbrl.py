@@ -281,3 +281,66 @@ def test_receding_horizon_equals_a_python_loop_of_plans_and_rollouts():
     np.testing.assert_array_equal(
         got.iterations, np.stack([first.iterations, second.iterations], 1)
     )
+
+
+@pytest.mark.compiled
+@pytest.mark.x64
+def test_receding_horizon_acts_with_the_previous_plan_where_a_plan_failed(monkeypatch):
+    """Reference: the Python chain above, where the warm plan of state 1 is made to fail
+    (``ok = False``, its controller NaN, as I2C leaves a plan whose covariance lost PD):
+    state 1's second segment is the shifted first controller's, state 0's the new plan's;
+    ``ok`` says which; no NaN reaches the env."""
+    import jmbrl.control as control
+
+    p, problem = pendulum_problem()
+    env = make("Pendulum-v0")
+    config = I2CConfig(
+        horizon=10, temperature=temperature.Constant(value=5.0), max_iterations=3, threshold=0.0
+    )
+    x0 = initial_states(p, jax.random.key(0), 2)
+    real = control.make_i2c
+
+    def failing_make_i2c(problem, config):
+        solve = real(problem, config)
+
+        def broken(x, key=None, init=None):
+            res = solve(x, key, init)
+            if init is None:
+                return res
+            bad = jnp.asarray([False, True])
+            nan = jax.tree.map(
+                lambda a: jnp.where(bad.reshape((2,) + (1,) * (a.ndim - 1)), jnp.nan, a),
+                res.controller,
+            )
+            return res._replace(controller=nan, ok=res.ok & ~bad)
+
+        return broken
+
+    monkeypatch.setattr(control, "make_i2c", failing_make_i2c)
+    got = make_receding_horizon(problem, config, env, 8, 4)(x0)
+    solve = real(problem, config)
+
+    def act(ctrl, x):
+        return jax.vmap(
+            lambda c, xi: rollout_model(
+                lambda k, s, u: env.dynamics(env.params, s, u),
+                c.as_policy(),
+                xi,
+                jax.random.key(0),
+                4,
+                reward=partial(env.reward, env.params),
+            )
+        )(ctrl, x)
+
+    first = solve(x0)
+    a = act(first.controller, x0)
+    shifted = shift_controller(first.controller, 4)
+    second = solve(a.states[:, -1], None, shifted)
+    chosen = jax.tree.map(lambda new, old: jnp.stack([new[0], old[1]]), second.controller, shifted)
+    b = act(chosen, a.states[:, -1])
+    want = jnp.concatenate([a.states, b.states[:, 1:]], axis=1)
+    assert np.all(np.isfinite(got.trajectory.states))
+    np.testing.assert_allclose(got.trajectory.states, want, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(
+        got.ok, np.stack([first.ok, second.ok & ~np.array([0, 1], bool)], 1)
+    )

@@ -30,13 +30,17 @@ class RecedingHorizonResult(NamedTuple):
     trajectory: the acted :class:`Trajectory` ``[N, ...]`` (``states [N, T+1, n]``).
     returns: ``[N]`` gym-style returns; success: ``[N]`` the env's success.
     converged, iterations: ``[N, S]`` of each of the ``S`` plans (the first cold, the
-    others warm-started)."""
+    others warm-started).
+    ok: ``[N, S]`` False where a plan lost positive definiteness (I2C's ``ok``): that
+    segment acted with the previous plan's controller, shifted (the first plan: the zero
+    controller), not with the failed plan's NaN."""
 
     trajectory: Trajectory
     returns: jax.Array
     success: jax.Array
     converged: jax.Array
     iterations: jax.Array
+    ok: jax.Array
 
 
 def shift_controller(ctrl, steps: int):
@@ -88,18 +92,27 @@ def make_receding_horizon(
 
         return jax.vmap(one)(ctrl, x)
 
+    def kept(res, fallback):  # the plan's controller where it is ok, else the fallback's
+        def pick(new, old):
+            ok = res.ok.reshape(res.ok.shape + (1,) * (new.ndim - 1))
+            return jnp.where(ok, new, old)
+
+        return jax.tree.map(pick, res.controller, fallback)
+
     def first(x0):  # the cold plan and its segment: (carry, segment)
         res = solve(x0)
-        traj = act(res.controller, x0)
-        carry = (traj.states[:, -1], shift_controller(res.controller, every))
-        return carry, (traj, res.converged, res.iterations)
+        ctrl = kept(res, jax.tree.map(jnp.zeros_like, res.controller))
+        traj = act(ctrl, x0)
+        carry = (traj.states[:, -1], shift_controller(ctrl, every))
+        return carry, (traj, res.converged, res.iterations, res.ok)
 
     def segment(carry):  # a warm plan from the reached state and its segment
-        x, ctrl = carry
-        res = solve(x, None, ctrl)
-        traj = act(res.controller, x)
-        nxt = (traj.states[:, -1], shift_controller(res.controller, every))
-        return nxt, (traj, res.converged, res.iterations)
+        x, previous = carry
+        res = solve(x, None, previous)
+        ctrl = kept(res, previous)
+        traj = act(ctrl, x)
+        nxt = (traj.states[:, -1], shift_controller(ctrl, every))
+        return nxt, (traj, res.converged, res.iterations, res.ok)
 
     first, segment = jax.jit(first), jax.jit(segment)
 
@@ -118,6 +131,7 @@ def make_receding_horizon(
         acted = jax.tree.map(lambda *a: jnp.concatenate(a, axis=1), *(o[0] for o in outs))
         converged = jnp.stack([o[1] for o in outs], axis=1)
         iterations = jnp.stack([o[2] for o in outs], axis=1)
+        ok = jnp.stack([o[3] for o in outs], axis=1)
         obs0 = jax.vmap(lambda s: env.observe(env.params, s))(x0)
         traj = acted._replace(
             states=jnp.concatenate([x0[:, None], acted.states], axis=1),
@@ -125,7 +139,7 @@ def make_receding_horizon(
         )
         returns = episode_returns(traj.rewards, traj.dones)
         return RecedingHorizonResult(
-            traj, returns, env.success(traj.states, traj.dones), converged, iterations
+            traj, returns, env.success(traj.states, traj.dones), converged, iterations, ok
         )
 
     return run
