@@ -37,6 +37,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from jmbrl import GYM_HORIZONS
 from jmbrl.utils.io import atomic_write_json, config_differences, save_figure
 
 __all__ = [
@@ -337,10 +338,9 @@ TIME_KEYS = frozenset(
     "epochs epochs_per_round dyn_epochs iterations rounds steps num_evals grad_updates_per_step"
     " replan_every".split()
 )
-HORIZONS = {  # the environments' episode lengths (jmbrl.envs)
-    "Pendulum-v0": 200, "GymPendulum-v1": 200, "Qube-100-v0": 600, "Qube-250-v0": 1500,
-    "Qube-500-v0": 3000,
-}  # fmt: skip
+#: the environments' episode lengths: jmbrl's own table (:data:`jmbrl.GYM_HORIZONS`, which the
+#: env registry checks against every registration), read without importing jax
+HORIZONS = GYM_HORIZONS
 
 
 class MemoryTerm(NamedTuple):
