@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         f"each run a fresh process (affinity {sorted(os.sched_getaffinity(0))})",
         flush=True,
     )
-    results = []
+    results, failed = [], []
     trainers = ("jmbrl", "brax") if args.trainer == "both" else (args.trainer,)
     for name, seed, trainer in itertools.product(names, seeds, trainers):
         # one fresh process per (setting, seed, trainer)
@@ -171,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             print(f"{name} seed {seed} {trainer}: FAILED\n{proc.stderr[-2000:]}", flush=True)
+            failed.append({"setting": name, "seed": seed, "trainer": trainer,
+                           "exit_code": proc.returncode})  # fmt: skip
             continue
         result = json.loads(proc.stdout.strip().splitlines()[-1])
         result["setting"] = name
@@ -194,7 +196,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         from benchmarks.common import write_json
 
-        write_json(args.out, {"threshold": THRESHOLD, "results": results})
+        write_json(args.out, {"threshold": THRESHOLD, "results": results, "failed": failed})
+    if failed:  # recorded above; the exit code says so too (make bench stops on it)
+        print(f"bench_sac: {len(failed)} run(s) failed", flush=True)
+        return 1
     return 0
 
 

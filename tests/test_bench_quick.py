@@ -202,3 +202,28 @@ def test_bench_mbrl_exits_nonzero_when_a_loop_run_failed(monkeypatch, tmp_path):
     assert [r["failed"] for r in json.loads(out.read_text())["pendulum"]["policy"]] == [2, 2]
     outcome = {"seed": 0, "env_steps": 900}
     assert bench_mbrl.main(argv) == 0
+
+
+def test_bench_sac_exits_nonzero_when_a_run_failed(monkeypatch, tmp_path):
+    """A child run that exits non-zero is recorded under ``failed`` and the exit code is 1;
+    a child that succeeds: its result, exit code 0."""
+    import json
+    import subprocess
+    import types
+
+    from benchmarks import bench_sac
+
+    child = {"returncode": 3, "stdout": ""}
+
+    def run(cmd, **kwargs):
+        return types.SimpleNamespace(stderr="boom", **child)
+
+    monkeypatch.setattr(subprocess, "run", run)
+    out = tmp_path / "sac.json"
+    assert bench_sac.main(["--quick", "--out", str(out)]) == 1
+    written = json.loads(out.read_text())
+    assert written["results"] == [] and [f["exit_code"] for f in written["failed"]] == [3]
+    done = {"solved": False, "env_steps": 10, "final_return": -900.0}
+    child.update(returncode=0, stdout=json.dumps(done))
+    assert bench_sac.main(["--quick", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["failed"] == []
