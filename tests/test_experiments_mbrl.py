@@ -245,6 +245,20 @@ def test_shift_controller_against_numpy_indexing():
         np.testing.assert_array_equal(a, np.asarray(b)[:, idx])
 
 
+def _act4(env, ctrl, x):
+    """``[N]`` controllers acting 4 steps in the true pendulum from ``x [N, n]``."""
+    return jax.vmap(
+        lambda c, xi: rollout_model(
+            lambda k, s, u: env.dynamics(env.params, s, u),
+            c.as_policy(),
+            xi,
+            jax.random.key(0),
+            4,
+            reward=partial(env.reward, env.params),
+        )
+    )(ctrl, x)
+
+
 @pytest.mark.compiled
 @pytest.mark.x64
 def test_receding_horizon_equals_a_python_loop_of_plans_and_rollouts():
@@ -259,18 +273,7 @@ def test_receding_horizon_equals_a_python_loop_of_plans_and_rollouts():
     got = make_receding_horizon(problem, config, env, 8, 4)(x0)
     solve = make_i2c(problem, config)
 
-    def act(ctrl, x):
-        return jax.vmap(
-            lambda c, xi: rollout_model(
-                lambda k, s, u: env.dynamics(env.params, s, u),
-                c.as_policy(),
-                xi,
-                jax.random.key(0),
-                4,
-                reward=partial(env.reward, env.params),
-            )
-        )(ctrl, x)
-
+    act = partial(_act4, env)
     first = solve(x0)
     a = act(first.controller, x0)
     second = solve(a.states[:, -1], None, shift_controller(first.controller, 4))
@@ -320,18 +323,7 @@ def test_receding_horizon_acts_with_the_previous_plan_where_a_plan_failed(monkey
     got = make_receding_horizon(problem, config, env, 8, 4)(x0)
     solve = real(problem, config)
 
-    def act(ctrl, x):
-        return jax.vmap(
-            lambda c, xi: rollout_model(
-                lambda k, s, u: env.dynamics(env.params, s, u),
-                c.as_policy(),
-                xi,
-                jax.random.key(0),
-                4,
-                reward=partial(env.reward, env.params),
-            )
-        )(ctrl, x)
-
+    act = partial(_act4, env)
     first = solve(x0)
     a = act(first.controller, x0)
     shifted = shift_controller(first.controller, 4)

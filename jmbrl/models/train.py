@@ -294,6 +294,9 @@ class EpochHistory(NamedTuple):
     train_s: float
 
 
+_DIVERGED_HINT = "lower the learning rate or whiten the data"
+
+
 def run_epochs(
     epoch_step: Callable[[jax.Array], float],
     eval_step: Callable[[], float] | None,
@@ -303,7 +306,7 @@ def run_epochs(
     log_every: int = 0,
     log: Callable[[str], None] | None = print,
     name: str = "epoch",
-    hint: str = "lower the learning rate or whiten the data",
+    hint: str = _DIVERGED_HINT,
 ) -> EpochHistory:
     """The epoch loop shared by the fits: the thesis's stopping rule and progress lines.
 
@@ -354,7 +357,7 @@ def train_loop(
     key: jax.Array,
     log: Callable[[str], None] | None = print,
     name: str = "epoch",
-    hint: str = "lower the learning rate or whiten the data",
+    hint: str = _DIVERGED_HINT,
     shardings: tuple[jax.sharding.Sharding, jax.sharding.Sharding] | None = None,
 ) -> FitResult:
     """Train ``variables`` on ``loss_fn`` (module docstring): the loop of every fit.
@@ -381,7 +384,6 @@ def train_loop(
     n_train, n_eval = train_data[0].shape[0], eval_data[0].shape[0]
     batch_size = max(1, min(config.batch_size, n_train))
     num_batches = n_train // batch_size
-    params, stats, consts = split_variables(variables)
     optimizer = make_optimizer(
         config.learning_rate,
         config.grad_clip,
@@ -390,25 +392,38 @@ def train_loop(
     )
     minibatch, replicated = (None, None) if shardings is None else shardings
     jit = functools.partial(jax.jit, out_shardings=replicated)
-    state = {"params": params, "stats": stats, "opt": jit(optimizer.init)(params)}
     epoch_fn = jit(make_epoch_fn(loss_fn, optimizer, batch_size, num_batches, minibatch))
 
     @jit
     def eval_fn(params, stats, consts, *arrays):  # arrays as arguments, not baked-in constants
         return loss_fn({"params": params, **stats, **consts}, *arrays, train=False)
 
+    programs = (jit(optimizer.init), epoch_fn, eval_fn)
+    data = (tuple(train_data), tuple(eval_data) if n_eval else None)
+    return _run_programs(programs, variables, data, config, key, log, name, hint)
+
+
+def _run_programs(programs, variables, data, config, key, log, name="epoch", hint=_DIVERGED_HINT):
+    """:func:`run_epochs` of the compiled ``(init, epoch, eval)``: ``epoch(params, stats,
+    opt_state, consts, *train_args, key)`` and ``eval(params, stats, consts, *eval_args)``,
+    ``data = (train_args, eval_args or None)``; the :class:`FitResult`."""
+    init_fn, epoch_fn, eval_fn = programs
+    train_args, eval_args = data
+    params, stats, consts = split_variables(variables)
+    state = {"params": params, "stats": stats, "opt": init_fn(params)}
+
     def epoch_step(key):
         state["params"], state["stats"], state["opt"], loss = epoch_fn(
-            state["params"], state["stats"], state["opt"], consts, *train_data, key
+            state["params"], state["stats"], state["opt"], consts, *train_args, key
         )
         return loss
 
     def eval_step():
-        return eval_fn(state["params"], state["stats"], consts, *eval_data)
+        return eval_fn(state["params"], state["stats"], consts, *eval_args)
 
     train_hist, eval_hist, epochs, seconds = run_epochs(
         epoch_step,
-        eval_step if n_eval else None,
+        eval_step if eval_args is not None else None,
         config.max_epochs,
         config.stop_loss,
         key,
@@ -566,7 +581,6 @@ def train_model(
     total = config.max_epochs * (n_train // batch_size) if schedule == "cosine" else 0
     settings = (float(config.learning_rate), float(config.grad_clip), schedule, total)
     programs = _fit_programs(model, batch_size, pad // batch_size, settings, shardings)
-    init_fn, epoch_fn, eval_fn = programs
 
     if shardings is None:
 
@@ -584,28 +598,6 @@ def train_model(
             out_shardings=rows,
         )
     xp, yp = padded(x), padded(y)
-    x_eval, y_eval = jnp.asarray(x_eval), jnp.asarray(y_eval)
     n_valid = jnp.asarray(n_train, jnp.int32)
-    params, stats, consts = split_variables(variables)
-    state = {"params": params, "stats": stats, "opt": init_fn(params)}
-
-    def epoch_step(key):
-        state["params"], state["stats"], state["opt"], loss = epoch_fn(
-            state["params"], state["stats"], state["opt"], consts, xp, yp, n_valid, key
-        )
-        return loss
-
-    def eval_step():
-        return eval_fn(state["params"], state["stats"], consts, x_eval, y_eval, n_valid)
-
-    train_hist, eval_hist, epochs, seconds = run_epochs(
-        epoch_step,
-        eval_step if n_eval else None,
-        config.max_epochs,
-        config.stop_loss,
-        key,
-        config.log_every,
-        log,
-    )
-    variables = {"params": state["params"], **state["stats"], **consts}
-    return FitResult(variables, train_hist, eval_hist, epochs, seconds)
+    eval_args = (jnp.asarray(x_eval), jnp.asarray(y_eval), n_valid) if n_eval else None
+    return _run_programs(programs, variables, ((xp, yp, n_valid), eval_args), config, key, log)
