@@ -189,10 +189,11 @@ def check_target_width(model: nn.Module, width: int, what: str = "the targets y"
         )
 
 
-def model_loss(model: nn.Module, num_data: int) -> Callable:
+def model_loss(model: nn.Module, num_data: int | jax.Array) -> Callable:
     """The loss function (module docstring) of ``model.loss`` on a batch ``(x [b, d_in],
     y [b, d_y])`` drawn from ``num_data`` training rows (the per-point ELBO divides its KL by
-    ``num_data``)."""
+    ``num_data``, which may be traced: :func:`train_model`'s programs take it as an
+    argument)."""
 
     def loss_fn(variables, x, y, train: bool = True, mutable: Sequence[str] = ()):
         if mutable:
@@ -541,20 +542,20 @@ def _fit_programs(model, batch_size, max_batches, optimizer_settings, shardings=
 
     def evaluate(params, stats, consts, x, y, num_data):
         variables = {"params": params, **stats, **consts}
-        return model.apply(variables, x, y, num_data, method="loss", train=False)
+        return model_loss(model, num_data)(variables, x, y, train=False)
 
     jit = functools.partial(jax.jit, out_shardings=replicated)
     return jit(optimizer.init), jit(epoch), jit(evaluate)
 
 
 def _model_batch_loss(model, params, stats, consts, x, y, num_data):
+    """:func:`model_loss` in train mode with ``num_data`` traced: ``(loss, stats)``."""
+    loss_fn = model_loss(model, num_data)
     variables = {"params": params, **stats, **consts}
     if stats:
-        loss, updates = model.apply(
-            variables, x, y, num_data, method="loss", train=True, mutable=list(stats)
-        )
+        loss, updates = loss_fn(variables, x, y, train=True, mutable=list(stats))
         return loss, dict(updates)
-    return model.apply(variables, x, y, num_data, method="loss", train=True), stats
+    return loss_fn(variables, x, y, train=True), stats
 
 
 def train_model(
