@@ -194,7 +194,8 @@ class IterationInfo(NamedTuple):
         new: the real :class:`~jmbrl.loop.Transitions` of the iteration.
         trajectory: the real acting episodes (whole).
         evaluations: ``{name: Evaluation}`` per evaluation start set.
-        dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; else ``None``).
+        dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; ``None`` with
+            the controllers, and when every plan failed and the previous policy acted again).
     """
 
     row: dict
@@ -396,25 +397,31 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
         plan = spec.planner(params, x0, None)
         jax.block_until_ready(plan)
         ok = np.asarray(plan.ok)
-        if not ok.any():
+        if not ok.any() and state.policy_params is None:
             raise FloatingPointError(
-                f"I2C on the model failed for every planning start in iteration {k}: a "
-                "covariance lost positive definiteness (raise I2CConfig.dynamics_jitter, lower "
-                "the temperature)"
+                f"I2C on the model failed for every planning start in iteration {k}, with no "
+                "previous policy to fall back on: a covariance lost positive definiteness "
+                "(raise I2CConfig.dynamics_jitter, lower the temperature)"
             )
 
     with stages("distil"):
-        out = _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
+        # every plan failed on this model: no expert to distil, the previous policy acts again
+        out = (
+            _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
+            if ok.any()
+            else None
+        )
+    policy_params = state.policy_params if out is None else out.params
 
     with stages("act"):
-        policy = spec.distill.learner.policy(out.params)
+        policy = spec.distill.learner.policy(policy_params)
         key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
         _, traj = collect(
             env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std
         )
         new = real_transitions(traj)
         guide_steps = 0
-        if spec.guide_episodes:
+        if spec.guide_episodes and ok.any():
             _, guided = collect(
                 env,
                 _expert(spec, plan, ok),
@@ -446,8 +453,9 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     row.update(**_eval_columns(spec, evaluations), **_dagger_columns(out))
     row["guide_steps"] = guide_steps
     row["solved"] = _solved(spec, evaluations)
+    controllers = plan.controller if ok.any() else state.plan
     new_state = LoopState(
-        k, buffer, env_steps, params, plan.controller, out.params, (*state.history, row), state.key
+        k, buffer, env_steps, params, controllers, policy_params, (*state.history, row), state.key
     )
     return new_state, IterationInfo(row, model_info, plan, x0, new, traj, evaluations, out)
 
@@ -513,6 +521,13 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
 
 
 def _dagger_columns(out) -> dict:
+    if out is None:  # every plan failed: nothing distilled, the previous policy acted
+        return {
+            "dagger_best_round": -1,
+            "dagger_model_return": float("nan"),
+            "dagger_train_rmse": float("nan"),
+            "dagger_dropped_episodes": 0,
+        }
     last = out.history[out.best_round]
     return {
         "dagger_best_round": int(out.best_round),

@@ -169,7 +169,8 @@ class Iteration(NamedTuple):
         controller: the controllers that acted and were evaluated: the plan's, except that a
             state whose plan failed (``plan.ok`` false: a covariance lost positive
             definiteness) keeps its previous controller, or, in the first iteration, takes
-            the first successful state's.
+            the first successful state's; when every plan failed, the previous controllers
+            act again (in the first iteration that is an error).
         rows: ``[E]`` the initial states the real episodes started from.
         new: the real :class:`Transitions` of this iteration (up to each episode's ``done``).
         trajectory: the real episodes ``[E, ...]`` (whole, also past a ``done``).
@@ -312,13 +313,20 @@ def _keep_failed(plan, previous, k: int):
     ok = np.asarray(plan.ok)
     if ok.all():
         return plan.controller
-    if not ok.any():
-        raise FloatingPointError(
-            f"I2C on the model failed for every initial state in iteration {k}: a covariance "
-            "lost positive definiteness (raise I2CConfig.dynamics_jitter, lower the temperature)"
-        )
     ctrl = plan.controller
-    if previous is None or previous.K.shape != ctrl.K.shape:
+    usable = previous is not None and previous.K.shape == ctrl.K.shape
+    if not ok.any():
+        if usable:
+            # every plan lost positive definiteness on this model: the previous controllers
+            # act again (the run goes on and gathers data; a refit may plan again), instead
+            # of the run stopping (mbrl-qube seed 1, iteration 2, did so)
+            return previous
+        raise FloatingPointError(
+            f"I2C on the model failed for every initial state in iteration {k}, with no "
+            "previous controllers to fall back on: a covariance lost positive definiteness "
+            "(raise I2CConfig.dynamics_jitter, lower the temperature)"
+        )
+    if not usable:
         first = int(np.argmax(ok))
         previous = ctrl._replace(
             K=jnp.broadcast_to(ctrl.K[first], ctrl.K.shape),

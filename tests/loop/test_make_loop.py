@@ -178,6 +178,46 @@ def test_guide_episodes_add_the_mixtures_own_episodes_to_the_policys():
         dataclasses.replace(spec, guide_episodes=-1)
 
 
+def _failing_planner(spec):
+    """``spec.planner`` with every plan flagged as lost positive definiteness."""
+    plan = spec.planner
+
+    def failing(params, x0, start):
+        result = plan(params, x0, start)
+        return result._replace(ok=jnp.zeros_like(result.ok))
+
+    return failing
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_when_every_plan_fails_the_previous_policy_acts_again():
+    """Reference: the previous iteration's policy rolled out by ``collect`` with the
+    iteration's acting key (``split(fold_in(root, k), 4)[3]``). When every plan of an
+    iteration loses positive definiteness there is no expert to distil: the previous policy
+    acts, its episode counted and added; in the first iteration there is no previous policy
+    and the error says so."""
+    root = jax.random.key(0)
+    spec = _policy_spec()
+    data = _exploration(spec.env)
+    state, _ = make_loop(spec).update(make_loop(spec).init(root, data))
+    failing = dataclasses.replace(spec)
+    failing.__dict__["planner"] = _failing_planner(spec)  # the cached_property's slot
+    loop = make_loop(failing)
+    after, info = loop.update(state)
+    assert info.dagger is None and info.row["dagger_best_round"] == -1
+    assert info.row["i2c_failed"] == 4
+    np.testing.assert_array_equal(after.policy_params, state.policy_params)
+    np.testing.assert_array_equal(after.plan.K, state.plan.K)  # the last plan that acted
+    key_act = jax.random.split(jax.random.fold_in(root, 2), 4)[3]
+    policy = spec.distill.learner.policy(state.policy_params)
+    want, _ = collect(spec.env, policy, key_act, 1, T, dither_std=spec.dither_std)
+    np.testing.assert_allclose(info.new.states, want.states, rtol=1e-12)
+    assert after.env_steps == state.env_steps + T
+    with pytest.raises(FloatingPointError, match="no previous policy"):
+        loop.update(loop.init(root, data))
+
+
 @pytest.mark.x64
 @pytest.mark.compiled
 def test_a_saved_and_resumed_loop_ends_as_the_uninterrupted_one(tmp_path):

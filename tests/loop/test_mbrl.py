@@ -178,7 +178,8 @@ def test_iterate_rejects_an_empty_buffer_and_wrong_initial_states():
 
 def test_a_failed_state_keeps_its_previous_controller_or_borrows_a_successful_one():
     """Reference: NumPy row selection (failed rows from ``previous``, else from the first
-    successful row); no successful row is an error."""
+    successful row); no successful row keeps every previous row, and with no previous
+    controllers either is an error."""
     from jmbrl.control import TVLGC
     from jmbrl.loop.mbrl import _keep_failed
 
@@ -198,5 +199,8 @@ def test_a_failed_state_keeps_its_previous_controller_or_borrows_a_successful_on
     for g, a in zip(got[:3], new[:3], strict=True):
         np.testing.assert_array_equal(g, np.broadcast_to(np.asarray(a)[1], a.shape))
     plan = SimpleNamespace(controller=new, ok=jnp.zeros(3, bool))
-    with pytest.raises(FloatingPointError, match="every initial state"):
-        _keep_failed(plan, old, 2)
+    got = _keep_failed(plan, old, 2)  # every plan failed: the previous controllers act again
+    for g, b in zip(got[:3], old[:3], strict=True):
+        np.testing.assert_array_equal(g, b)
+    with pytest.raises(FloatingPointError, match="no previous controllers"):
+        _keep_failed(plan, None, 1)
