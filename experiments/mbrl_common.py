@@ -76,6 +76,11 @@ class MBRLConfig:
     max_iterations: int = option(100, "I2C iteration limit per plan")
     dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
     warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
+    keep_better: bool = option(
+        False,
+        "controllers acting: per start, the previous controller acts again where the refit "
+        "model predicts it a higher return than the new plan's",
+    )
     plan_margin: int = option(40, "steps I2C plans past the episode")
     dagger_rounds: int = option(4, "policy acting: DAgger rounds in the model per iteration")
     dagger_epochs: int = option(60, "policy acting: training epochs per DAgger round")
@@ -267,6 +272,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         episodes=config.episodes,
         dither_std=config.dither_std,
         warm_start=config.warm_start,
+        keep_better=config.keep_better,
         acting=config.acting,
         explore=explore,
         capacity=config.budget,
@@ -495,6 +501,11 @@ def _log_iteration(ctx: RunContext, task: Task, info) -> None:
         if f"{k}_s" in row
     )
     n_plan = len(row["i2c_iterations"])
+    if "kept_previous" in row:
+        dagger += (
+            f", kept {row['kept_previous']} previous (model returns "
+            f"{np.round(row['model_returns'], 0).tolist()})"
+        )
     ctx.log(
         f"iteration {row['iteration']}: {row['env_steps']} real steps, eval {label} {sets}"
         f"{per_state}; model error on the new data "

@@ -372,6 +372,9 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
     times = stages.times
     row = _common_row(k, env_steps, it.new, it.info, it.plan, it.model_error, times)
     row.update(_eval_columns(spec, evaluations), acting_rows=it.rows.tolist())
+    if it.model_returns is not None:  # spec.keep_better
+        row["kept_previous"] = int(np.sum(it.kept))
+        row["model_returns"] = np.asarray(it.model_returns).tolist()
     row["solved"] = _solved(spec, evaluations)
     new_state = LoopState(
         k, buffer, env_steps, it.params, it.controller, None, (*state.history, row), state.key

@@ -80,6 +80,10 @@ class LoopSpec:
         horizon: steps per real and evaluation episode (default: the env's).
         dither_std: white dither on the acting controllers' actions (0: none).
         warm_start: start each plan from the previous iteration's controllers.
+        keep_better: per initial state, the previous controller acts again where the new
+            model predicts it a higher return than the new plan's (both rolled out on the
+            model's mean with the env's reward and ``done``): a refit model's new plan must
+            beat, in that model, what acted before.
 
     The fields below are :func:`jmbrl.loop.make_loop`'s (:func:`iterate` ignores them):
 
@@ -111,6 +115,7 @@ class LoopSpec:
     horizon: int | None = None
     dither_std: float = 0.0
     warm_start: bool = False
+    keep_better: bool = False
     acting: str = "controllers"
     plan_starts: Any = None
     eval_starts: Any = None
@@ -180,6 +185,10 @@ class Iteration(NamedTuple):
         times: per stage (``fit``, ``plan``, ``act``, ``eval``) its wall seconds ``<stage>_s``,
             the XLA programs compiled in it ``<stage>_compiles`` and their seconds
             ``<stage>_compile_s`` (:class:`jmbrl.utils.stages.Stages`).
+        kept: ``[N]`` bool, the states whose previous controller acted again because the
+            model predicted it better (``spec.keep_better``; all False without it).
+        model_returns: ``[N]`` the acting controllers' returns predicted by the model (NaN
+            where it diverged; ``None`` without ``spec.keep_better``).
     """
 
     params: Any
@@ -192,6 +201,8 @@ class Iteration(NamedTuple):
     model_error: np.ndarray
     evaluation: Evaluation
     times: dict
+    kept: np.ndarray | None = None
+    model_returns: np.ndarray | None = None
 
 
 class IterateResult(NamedTuple):
@@ -280,6 +291,9 @@ def iterate(
         jax.block_until_ready(plan)
         controller = _keep_failed(plan, previous, k)
         _check_finite("the plan's controllers", controller.k)
+        kept, model_returns = np.zeros(x0.shape[0], bool), None
+        if spec.keep_better and previous is not None and previous.K.shape == controller.K.shape:
+            controller, kept, model_returns = _keep_better(spec, params, controller, previous, x0)
 
     with stages("act"):
         controllers = PerState.controllers(controller)
@@ -304,7 +318,9 @@ def iterate(
     with stages("eval"):
         ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
     times = stages.times
-    record = Iteration(params, info, plan, controller, rows, new, traj, model_error, ev, times)
+    record = Iteration(
+        params, info, plan, controller, rows, new, traj, model_error, ev, times, kept, model_returns
+    )
     return IterateResult(buffer, record)
 
 
@@ -341,3 +357,38 @@ def _keep_failed(plan, previous, k: int):
     return ctrl._replace(
         K=pick(ctrl.K, previous.K), k=pick(ctrl.k, previous.k), cov=pick(ctrl.cov, previous.cov)
     )
+
+
+def _model_returns(spec: LoopSpec, params, controller, x0) -> np.ndarray:
+    """``[N]`` the returns of ``controller`` (one per row of ``x0``) on the model's mean step,
+    with the env's reward and ``done`` (-inf where the model diverged)."""
+    env = spec.env
+
+    def step(key, x, u):
+        # frozen at a done, as a real episode ends there (the model diverges past the box)
+        del key
+        return jnp.where(env.terminated(env.params, x), x, spec.dynamics(params, x, u))
+
+    ev = evaluate(env, PerState.controllers(controller), x0, horizon=spec.episode, step=step)
+    returns = np.asarray(ev.returns, dtype=np.float64)
+    return np.where(np.asarray(ev.finite) & np.isfinite(returns), returns, -np.inf)
+
+
+def _keep_better(spec: LoopSpec, params, controller, previous, x0):
+    """Per state, the previous controller where the model predicts it a strictly higher
+    return than the new one: ``(controllers, kept [N], model returns [N] of them)``."""
+    new = _model_returns(spec, params, controller, x0)
+    old = _model_returns(spec, params, previous, x0)
+    kept = old > new
+
+    def pick(a, b):
+        mask = jnp.asarray(kept).reshape((-1,) + (1,) * (a.ndim - 1))
+        return jnp.where(mask, b, a)
+
+    chosen = controller._replace(
+        K=pick(controller.K, previous.K),
+        k=pick(controller.k, previous.k),
+        cov=pick(controller.cov, previous.cov),
+    )
+    returns = np.where(kept, old, new)
+    return chosen, kept, np.where(np.isfinite(returns), returns, np.nan)

@@ -204,3 +204,35 @@ def test_a_failed_state_keeps_its_previous_controller_or_borrows_a_successful_on
         np.testing.assert_array_equal(g, b)
     with pytest.raises(FloatingPointError, match="no previous controllers"):
         _keep_failed(plan, None, 1)
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_keep_better_keeps_the_previous_controller_where_the_model_predicts_it_better():
+    """Reference: the NumPy roll-outs of ``np_cost`` (return = -cost on the true linear
+    system, here the model). Rows 0 and 2 of the new plan are the LQR gains and row 1 the
+    zero controller; the previous set is the other way round: the LQR rows are kept from
+    whichever set has them, and the predicted returns are the chosen rows'."""
+    from jmbrl.control import TVLGC
+    from jmbrl.loop.mbrl import _keep_better
+    from tests.control.test_i2c import np_cost
+
+    spec = _spec()
+    theta = jnp.asarray(np.concatenate([A, B], axis=1))
+    lqr, _ = np_lqr(T)
+    x0 = np.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8]])
+    zero = np.zeros_like(lqr)
+
+    def tvlgc(rows):
+        K = jnp.asarray(np.stack(rows))
+        return TVLGC(K, jnp.zeros((3, T, 1)), jnp.ones((3, T, 1, 1)))
+
+    new, old = tvlgc([lqr, zero, lqr]), tvlgc([zero, lqr, zero])
+    chosen, kept, returns = _keep_better(spec, theta, new, old, jnp.asarray(x0))
+    want_new = np.array([-np_cost(K, np.zeros((T, 1)), x) for K, x in zip(new.K, x0)])
+    want_old = np.array([-np_cost(K, np.zeros((T, 1)), x) for K, x in zip(old.K, x0)])
+    np.testing.assert_array_equal(kept, want_old > want_new)
+    assert kept.tolist() == [False, True, False]
+    for i in range(3):
+        np.testing.assert_array_equal(chosen.K[i], lqr)
+    np.testing.assert_allclose(returns, np.maximum(want_new, want_old), rtol=1e-9)
