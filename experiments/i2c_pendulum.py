@@ -195,10 +195,18 @@ def _plot_rollouts(states: np.ndarray, actions: np.ndarray, dt: float, bound: fl
 
 
 def save_controllers(
-    path, result, x0, env_cost, env_id: str = "Pendulum-v0", reward: str | None = None
+    path,
+    result,
+    x0,
+    env_cost,
+    env_id: str = "Pendulum-v0",
+    reward: str | None = None,
+    catch=None,
 ) -> None:
     """Write the closed-loop TVLGCs of an I2C ``result``, their ``x0``, the smoothed state
-    marginals (for the mixture), ``env_cost`` and the env (id and reward kind) atomically as
+    marginals (for the mixture), ``env_cost``, the env (id and reward kind) and the
+    :class:`jmbrl.control.Catch` that balanced with them (``catch_K``, ``catch_goal``,
+    ``catch_zone``, ``catch_converged``; none when ``catch`` is None) atomically as
     ``evaluate`` reads them."""
     import jax
 
@@ -220,7 +228,9 @@ def save_controllers(
         env_cost=np.asarray(env_cost),
         env_id=np.asarray(env_id),
         **({} if reward is None else {"reward": np.asarray(reward)}),
-    )
+        **({} if catch is None else {f"catch_{k}": np.asarray(v) for k, v in
+                                     zip(catch._fields, catch, strict=True)}),
+    )  # fmt: skip
     atomic_write_bytes(path, buf.getvalue())
 
 

@@ -76,6 +76,11 @@ class MBRLConfig:
     max_iterations: int = option(100, "I2C iteration limit per plan")
     dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
     warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
+    catch_zone: float = option(
+        0.0,
+        "within this many rad of upright the acting controllers (or policy) hand over to the "
+        "LQR of the fitted model at upright (0: no catch)",
+    )
     keep_better: bool = option(
         False,
         "controllers acting: per start, the previous controller acts again where the refit "
@@ -273,6 +278,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         dither_std=config.dither_std,
         warm_start=config.warm_start,
         keep_better=config.keep_better,
+        catch_zone=config.catch_zone,
         acting=config.acting,
         explore=explore,
         capacity=config.budget,
@@ -450,6 +456,7 @@ def _record_iteration(ctx: RunContext, task: Task, spec, saving, state, info, re
             task.score[1](info.evaluations["plan"].returns),
             task.env_id,
             task.reward,
+            catch=info.catch,
         )
     save_loop_state(ctx.out_dir / STATE_DIR, state, record)
     ctx.progress(int(info.row["env_steps"]), info.row, "loop")  # loop.jsonl, by real steps

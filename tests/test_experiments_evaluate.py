@@ -352,3 +352,44 @@ def test_evaluate_sngp_draws_fresh_starts_per_seed_and_from_the_spread(tmp_path,
     config = EvaluateConfig(policy="sngp", policy_path=str(sngp_policy_dir), episodes=4)
     other, _ = _starts(config, env, spec, evaluation_keys(3).x0)
     assert other.shape == (4, 2) and not np.allclose(other, runs["env"]["initial_states"])
+
+
+@pytest.mark.x64
+def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
+    """Reference: the switch in NumPy. ``save_controllers`` with a :class:`Catch` writes it
+    beside the controllers; ``load_stored_policy("tvlgc")`` balances with it within its zone
+    of upright (the pendulum's angle 0) and follows the controller outside; a file with part
+    of a catch is refused, naming the file."""
+    from types import SimpleNamespace
+
+    from experiments.i2c_pendulum import save_controllers
+    from jmbrl.control import TVLGC, Catch
+    from jmbrl.loop.stored import load_stored_policy
+
+    T, rng = 5, np.random.default_rng(0)
+    ctrl = TVLGC(
+        jnp.asarray(rng.normal(size=(2, T, 1, 2))),
+        jnp.asarray(rng.normal(size=(2, T, 1))),
+        jnp.ones((2, T, 1, 1)),
+    )
+    posterior = SimpleNamespace(mean=jnp.zeros((2, T, 3)), cov=jnp.zeros((2, T, 3, 3)))
+    result = SimpleNamespace(controller=ctrl, posterior=posterior)
+    catch = Catch(jnp.array([[3.0, 0.5]]), jnp.zeros(2), jnp.asarray(0.3), jnp.asarray(True))
+    path = tmp_path / "controllers.npz"
+    save_controllers(path, result, np.zeros((2, 2)), np.zeros(2), catch=catch)
+    stored = load_stored_policy("tvlgc", str(path))
+    assert "catch" in stored.label
+    for x in ([0.1, -0.4], [2 * np.pi - 0.2, 0.3], [1.0, 0.0]):
+        x = np.array(x)
+        angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
+        dx = np.array([angle, x[1]])
+        for row in (0, 1):
+            c = jax.tree.map(lambda a: a[row], ctrl)
+            want = -np.array([[3.0, 0.5]]) @ dx if abs(angle) < 0.3 else c.mean(2, x)
+            got = stored.policy(None, jnp.asarray(x), 2, c)
+            np.testing.assert_allclose(got, want, rtol=1e-10)
+    with np.load(path) as npz:
+        partial = {k: npz[k] for k in npz.files if k != "catch_zone"}
+    np.savez(tmp_path / "part.npz", **partial)
+    with pytest.raises(ValueError, match="part.npz holds"):
+        load_stored_policy("tvlgc", str(tmp_path / "part.npz"))

@@ -10,9 +10,12 @@ strategies, and the LQR / iLQR baselines.
   ``KLConstrained``, ``QuadraticModel``, ``Annealing``.
 * :mod:`jmbrl.control.lqr` — :func:`lqr` (finite-horizon Riccati), :func:`ilqr`,
   :class:`LinearController`.
+* :mod:`jmbrl.control.catch` — :func:`balance_lqr` (the LQR of a model's linearisation at
+  upright) and :func:`with_catch` (a policy switched to it near upright).
 """
 
 from jmbrl.control import temperature
+from jmbrl.control.catch import Catch, balance_lqr, with_catch
 from jmbrl.control.controllers import TVLGC, constant_controller
 from jmbrl.control.i2c import (
     I2CConfig,
@@ -38,6 +41,7 @@ from jmbrl.control.lqr import (
 )
 
 __all__ = [
+    "Catch",
     "ILQRResult",
     "LQRSolution",
     "LinearController",
@@ -49,6 +53,7 @@ __all__ = [
     "I2CSolver",
     "I2CState",
     "Problem",
+    "balance_lqr",
     "constant_controller",
     "ilqr",
     "initial_controller",
@@ -58,5 +63,6 @@ __all__ = [
     "make_i2c",
     "make_i2c_solver",
     "make_passes",
+    "with_catch",
     "temperature",
 ]

@@ -225,6 +225,15 @@ class FunctionalEnv(Env):
         """The state dimensions that are angles (models encode them as sin/cos)."""
         raise NotImplementedError
 
+    @property
+    def upright_state(self) -> np.ndarray:
+        """``[n]`` the upright equilibrium (at rest, zero action) the swing-up tasks aim at
+        (:func:`jmbrl.control.balance_lqr` linearises there)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} declares no upright_state: define the property "
+            "upright_state -> [n] (the goal equilibrium) on the env"
+        )
+
     #: Success: within ``upright_tolerance`` rad of upright over the last ``upright_fraction``
     #: of the episode and never ``done`` (:meth:`success`).
     upright_tolerance: float = 0.25

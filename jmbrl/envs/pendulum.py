@@ -352,6 +352,11 @@ class PendulumEnv(FunctionalEnv):
         return float(self.params.max_torque)
 
     @property
+    def upright_state(self) -> np.ndarray:
+        """``[n]`` upright and at rest."""
+        return np.zeros(2, np.float32)
+
+    @property
     def angle_dims(self) -> tuple[int, ...]:
         return (0,)
 

@@ -460,6 +460,11 @@ class QubeEnv(FunctionalEnv):
         return float(self.params.act_max)
 
     @property
+    def upright_state(self) -> np.ndarray:
+        """``[n]`` upright and at rest."""
+        return np.array([0.0, np.pi, 0.0, 0.0], np.float32)
+
+    @property
     def angle_dims(self) -> tuple[int, ...]:
         return (0, 1)
 

@@ -196,6 +196,8 @@ class IterationInfo(NamedTuple):
         evaluations: ``{name: Evaluation}`` per evaluation start set.
         dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; ``None`` with
             the controllers, and when every plan failed and the previous policy acted again).
+        catch: the :class:`~jmbrl.control.Catch` that balanced near upright
+            (``spec.catch_zone > 0``; else ``None``).
     """
 
     row: dict
@@ -206,6 +208,7 @@ class IterationInfo(NamedTuple):
     trajectory: Any
     evaluations: dict
     dagger: Any = None
+    catch: Any = None
 
 
 class Loop(NamedTuple):
@@ -348,7 +351,6 @@ def _common_row(k, env_steps, new, model_info, plan, model_error, times) -> dict
 def _controllers_iteration(spec: LoopSpec, state: LoopState):
     """:func:`jmbrl.loop.iterate` (bit for bit), plus the other evaluation sets, each start
     run by the controller planned from its nearest planning start."""
-    from jmbrl.loop.policies import PerState
     from jmbrl.loop.starts import nearest_rows
 
     k = state.iteration + 1
@@ -365,13 +367,14 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
                 continue
             starts = jnp.asarray(starts)
             rows = nearest_rows(x0, starts, spec.env.angle_dims)
-            policy = PerState.controllers(it.controller).take(rows)
+            policy = spec.acting_policies(it.controller, it.catch).take(rows)
             evaluations[name] = jax.tree.map(
                 np.asarray, evaluate(spec.env, policy, starts, horizon=spec.episode)
             )
     times = stages.times
     row = _common_row(k, env_steps, it.new, it.info, it.plan, it.model_error, times)
     row.update(_eval_columns(spec, evaluations), acting_rows=it.rows.tolist())
+    row.update(_catch_columns(it.catch))
     if it.model_returns is not None:  # spec.keep_better
         row["kept_previous"] = int(np.sum(it.kept))
         row["model_returns"] = np.asarray(it.model_returns).tolist()
@@ -379,7 +382,9 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
     new_state = LoopState(
         k, buffer, env_steps, it.params, it.controller, None, (*state.history, row), state.key
     )
-    info = IterationInfo(row, it.info, it.plan, x0, it.new, it.trajectory, evaluations)
+    info = IterationInfo(
+        row, it.info, it.plan, x0, it.new, it.trajectory, evaluations, catch=it.catch
+    )
     return new_state, info
 
 
@@ -416,8 +421,16 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
         )
     policy_params = state.policy_params if out is None else out.params
 
+    catch = spec.balancer(params) if spec.catch_zone > 0 else None
     with stages("act"):
         policy = spec.distill.learner.policy(policy_params)
+        if catch is not None:
+            from jmbrl.control import with_catch
+
+            def upright(x):
+                return env.angle_from_upright(env.params, x)
+
+            policy = with_catch(policy, catch, upright, env.angle_dims)
         key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
         _, traj = collect(
             env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std
@@ -454,13 +467,15 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     env_steps = state.env_steps + int(new.states.shape[0])
     row = _common_row(k, env_steps, new, model_info, plan, model_error, times)
     row.update(**_eval_columns(spec, evaluations), **_dagger_columns(out))
+    row.update(_catch_columns(catch))
     row["guide_steps"] = guide_steps
     row["solved"] = _solved(spec, evaluations)
     controllers = plan.controller if ok.any() else state.plan
     new_state = LoopState(
         k, buffer, env_steps, params, controllers, policy_params, (*state.history, row), state.key
     )
-    return new_state, IterationInfo(row, model_info, plan, x0, new, traj, evaluations, out)
+    info = IterationInfo(row, model_info, plan, x0, new, traj, evaluations, out, catch)
+    return new_state, info
 
 
 def _expert(spec: LoopSpec, plan, ok):
@@ -521,6 +536,16 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
         terminated=terminated,
         nonfinite="drop",  # the model may diverge far from its data: drop such roll-outs
     )
+
+
+def _catch_columns(catch) -> dict:
+    """``catch_converged`` and ``catch_gain`` (the LQR gain ``[m, n]``) when a catch acted."""
+    if catch is None:
+        return {}
+    return {
+        "catch_converged": bool(catch.converged),
+        "catch_gain": np.asarray(catch.K, np.float64).tolist(),
+    }
 
 
 def _dagger_columns(out) -> dict:

@@ -84,6 +84,10 @@ class LoopSpec:
             model predicts it a higher return than the new plan's (both rolled out on the
             model's mean with the env's reward and ``done``): a refit model's new plan must
             beat, in that model, what acted before.
+        catch_zone: > 0: within this many rad of upright the acting controllers hand over to
+            the LQR of the fitted model's linearisation at ``env.upright_state``
+            (:func:`jmbrl.control.balance_lqr`, weighted by the planning cost's Hessians
+            there); 0: the plan's controllers alone.
 
     The fields below are :func:`jmbrl.loop.make_loop`'s (:func:`iterate` ignores them):
 
@@ -116,6 +120,7 @@ class LoopSpec:
     dither_std: float = 0.0
     warm_start: bool = False
     keep_better: bool = False
+    catch_zone: float = 0.0
     acting: str = "controllers"
     plan_starts: Any = None
     eval_starts: Any = None
@@ -132,10 +137,50 @@ class LoopSpec:
             raise ValueError(f"guide_episodes must be >= 0, got {self.guide_episodes}")
         if not self.dither_std >= 0:
             raise ValueError(f"dither_std must be >= 0, got {self.dither_std}")
+        if not 0 <= self.catch_zone < np.pi:
+            raise ValueError(f"catch_zone must be in [0, pi) rad, got {self.catch_zone}")
 
     @property
     def episode(self) -> int:
         return int(self.env.horizon if self.horizon is None else self.horizon)
+
+    @functools.cached_property
+    def balancer(self):
+        """``balance(params) -> Catch``: :func:`jmbrl.control.balance_lqr` of the model with
+        ``params`` at the env's upright state, compiled once per spec (traced, so a model
+        whose linearisation has no stabilising gain gives ``converged`` False, not an
+        error)."""
+        from jmbrl.control import balance_lqr
+
+        env = self.env
+        goal = jnp.asarray(env.upright_state)
+
+        def balance(params):
+            return balance_lqr(
+                functools.partial(self.dynamics, params),
+                self.problem.cost,
+                goal.astype(jax.tree.leaves(params)[0].dtype),
+                self.catch_zone,
+                env.action_size,
+            )
+
+        return jax.jit(balance)
+
+    def acting_policies(self, controller, catch=None) -> PerState:
+        """The controllers as the :class:`PerState` policies that act (each its plan's
+        controller, switched to ``catch`` near upright when given)."""
+        if catch is None:
+            return PerState.controllers(controller)
+        from jmbrl.control import with_catch
+
+        env = self.env
+
+        def upright(x):
+            return env.angle_from_upright(env.params, x)
+
+        return PerState(
+            lambda c: with_catch(c.as_policy(), catch, upright, env.angle_dims), controller
+        )
 
     @functools.cached_property
     def planner(self):
@@ -185,6 +230,8 @@ class Iteration(NamedTuple):
         times: per stage (``fit``, ``plan``, ``act``, ``eval``) its wall seconds ``<stage>_s``,
             the XLA programs compiled in it ``<stage>_compiles`` and their seconds
             ``<stage>_compile_s`` (:class:`jmbrl.utils.stages.Stages`).
+        catch: the :class:`jmbrl.control.Catch` that balanced near upright
+            (``spec.catch_zone > 0``; else ``None``).
         kept: ``[N]`` bool, the states whose previous controller acted again because the
             model predicted it better (``spec.keep_better``; all False without it).
         model_returns: ``[N]`` the acting controllers' returns predicted by the model (NaN
@@ -201,6 +248,7 @@ class Iteration(NamedTuple):
     model_error: np.ndarray
     evaluation: Evaluation
     times: dict
+    catch: Any = None
     kept: np.ndarray | None = None
     model_returns: np.ndarray | None = None
 
@@ -291,12 +339,15 @@ def iterate(
         jax.block_until_ready(plan)
         controller = _keep_failed(plan, previous, k)
         _check_finite("the plan's controllers", controller.k)
+        catch = spec.balancer(params) if spec.catch_zone > 0 else None
         kept, model_returns = np.zeros(x0.shape[0], bool), None
         if spec.keep_better and previous is not None and previous.K.shape == controller.K.shape:
-            controller, kept, model_returns = _keep_better(spec, params, controller, previous, x0)
+            controller, kept, model_returns = _keep_better(
+                spec, params, controller, previous, x0, catch
+            )
 
     with stages("act"):
-        controllers = PerState.controllers(controller)
+        controllers = spec.acting_policies(controller, catch)
         rows = acting_rows(k, spec.episodes, x0.shape[0])
         _, traj = collect(
             env,
@@ -319,8 +370,9 @@ def iterate(
         ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))
     times = stages.times
     record = Iteration(
-        params, info, plan, controller, rows, new, traj, model_error, ev, times, kept, model_returns
-    )
+        params, info, plan, controller, rows, new, traj, model_error, ev, times, catch, kept,
+        model_returns,
+    )  # fmt: skip
     return IterateResult(buffer, record)
 
 
@@ -359,7 +411,7 @@ def _keep_failed(plan, previous, k: int):
     )
 
 
-def _model_returns(spec: LoopSpec, params, controller, x0) -> np.ndarray:
+def _model_returns(spec: LoopSpec, params, controller, x0, catch=None) -> np.ndarray:
     """``[N]`` the returns of ``controller`` (one per row of ``x0``) on the model's mean step,
     with the env's reward and ``done`` (-inf where the model diverged)."""
     env = spec.env
@@ -369,16 +421,18 @@ def _model_returns(spec: LoopSpec, params, controller, x0) -> np.ndarray:
         del key
         return jnp.where(env.terminated(env.params, x), x, spec.dynamics(params, x, u))
 
-    ev = evaluate(env, PerState.controllers(controller), x0, horizon=spec.episode, step=step)
+    policies = spec.acting_policies(controller, catch)
+    ev = evaluate(env, policies, x0, horizon=spec.episode, step=step)
     returns = np.asarray(ev.returns, dtype=np.float64)
     return np.where(np.asarray(ev.finite) & np.isfinite(returns), returns, -np.inf)
 
 
-def _keep_better(spec: LoopSpec, params, controller, previous, x0):
+def _keep_better(spec: LoopSpec, params, controller, previous, x0, catch=None):
     """Per state, the previous controller where the model predicts it a strictly higher
-    return than the new one: ``(controllers, kept [N], model returns [N] of them)``."""
-    new = _model_returns(spec, params, controller, x0)
-    old = _model_returns(spec, params, previous, x0)
+    return than the new one (both with ``catch``): ``(controllers, kept [N], model returns
+    [N] of them)``."""
+    new = _model_returns(spec, params, controller, x0, catch)
+    old = _model_returns(spec, params, previous, x0, catch)
     kept = old > new
 
     def pick(a, b):

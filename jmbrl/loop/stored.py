@@ -173,6 +173,21 @@ def _check_sac_fits_env(path: Path, spec: dict, env, env_id: str) -> None:
         )
 
 
+def _stored_catch(path: Path, data: dict):
+    """The :class:`jmbrl.control.Catch` a ``controllers.npz`` holds (``catch_*``), or None."""
+    import jax.numpy as jnp
+
+    from jmbrl.control import Catch
+
+    names = [f"catch_{k}" for k in Catch._fields]
+    present = [k for k in names if k in data]
+    if not present:
+        return None
+    if len(present) != len(names):
+        raise ValueError(f"{path} holds {present} but not all of {names} (a damaged file)")
+    return Catch(*(jnp.asarray(data[k]) for k in names))
+
+
 def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
     """Load a stored policy of ``kind`` (sac, sngp, tvlgc, mixture) as a state policy.
 
@@ -219,7 +234,21 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
             return c.as_policy()(key, x, t)
 
         reward = str(data["reward"]) if "reward" in data else None
-        return StoredPolicy(policy, env_id, reward, x0, "I2C TVLGC", per_row=ctrl)
+        catch = _stored_catch(path, data)
+        label = "I2C TVLGC"
+        if catch is not None:  # balanced near upright by the LQR the loop acted with
+            from jmbrl.control import with_catch
+
+            env = env_for(env_id, reward)
+
+            def upright(x):
+                return env.angle_from_upright(env.params, x)
+
+            def policy(key, x, t, c):
+                return with_catch(c.as_policy(), catch, upright, env.angle_dims)(key, x, t)
+
+            label = f"I2C TVLGC with the LQR catch within {float(catch.zone):.2f} rad"
+        return StoredPolicy(policy, env_id, reward, x0, label, per_row=ctrl)
     from jmbrl.agents.dagger import Mixture, mixture_policy
 
     for name in ("state_mean", "state_cov"):

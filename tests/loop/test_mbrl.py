@@ -8,6 +8,7 @@ written out by hand.
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import jax
@@ -45,6 +46,8 @@ class LinearEnv(FunctionalEnv):
 
     def angle_from_upright(self, params, x):
         return x[0]
+
+    upright_state = np.zeros(2)
 
     state_size = 2
     action_size = 1
@@ -236,3 +239,33 @@ def test_keep_better_keeps_the_previous_controller_where_the_model_predicts_it_b
     for i in range(3):
         np.testing.assert_array_equal(chosen.K[i], lqr)
     np.testing.assert_allclose(returns, np.maximum(want_new, want_old), rtol=1e-9)
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_catch_zone_acts_with_the_dare_gain_of_the_fitted_model():
+    """Reference: scipy's DARE on the iteration's ridge model ``[A B]`` (the same fit, in
+    NumPy) with the cost's ``Q``, ``R``. With a zone wider than any state visited, every
+    acting and evaluation action is the catch's ``-K x``; the row records the gain."""
+    import scipy.linalg
+
+    from tests.control.test_i2c import Q as Q_cost
+    from tests.control.test_i2c import R as R_cost
+
+    spec = dataclasses.replace(_spec(dither_std=0.0), catch_zone=3.0)
+    x0 = jnp.array([[0.3, 0.0], [-0.2, 0.1], [0.1, -0.2]])
+    buffer = TransitionBuffer.create(1000, 2, 1, dtype=jnp.float64)
+    explore, _ = collect(spec.env, lambda k, x, t: jnp.zeros(1), jax.random.key(1), 1, 5)
+    buffer = buffer.add(explore._replace(actions=explore.actions + 1.0))
+    states, actions, next_states = (np.asarray(a) for a in buffer.ordered())
+    z = np.concatenate([states, actions], axis=1)
+    theta = np.linalg.solve(z.T @ z + np.eye(3), z.T @ next_states).T
+    A_hat, B_hat = theta[:, :2], theta[:, 2:]
+    P = scipy.linalg.solve_discrete_are(A_hat, B_hat, Q_cost, R_cost)
+    K = np.linalg.solve(R_cost + B_hat.T @ P @ B_hat, B_hat.T @ P @ A_hat)
+    _, it = iterate(spec, jax.random.key(0), 1, buffer, x0)
+    np.testing.assert_allclose(it.catch.K, K, rtol=1e-6)
+    assert np.max(np.abs(np.asarray(it.new.states)[:, 0])) < 3.0
+    np.testing.assert_allclose(it.new.actions, -np.asarray(it.new.states) @ K.T, rtol=1e-9)
+    ev = it.evaluation.trajectory
+    np.testing.assert_allclose(ev.actions, -np.asarray(ev.states[:, :-1]) @ K.T, rtol=1e-9)
