@@ -384,7 +384,7 @@ def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
         angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
         dx = np.array([angle, x[1]])
         for row in (0, 1):
-            c = jax.tree.map(lambda a: a[row], ctrl)
+            c = jax.tree.map(lambda a, r=row: a[r], ctrl)
             want = -np.array([[3.0, 0.5]]) @ dx if abs(angle) < 0.3 else c.mean(2, x)
             got = stored.policy(None, jnp.asarray(x), 2, c)
             np.testing.assert_allclose(got, want, rtol=1e-10)

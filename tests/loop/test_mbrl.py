@@ -249,8 +249,7 @@ def test_catch_zone_acts_with_the_dare_gain_of_the_fitted_model():
     acting and evaluation action is the catch's ``-K x``; the row records the gain."""
     import scipy.linalg
 
-    from tests.control.test_i2c import Q as Q_cost
-    from tests.control.test_i2c import R as R_cost
+    from tests.control import test_i2c
 
     spec = dataclasses.replace(_spec(dither_std=0.0), catch_zone=3.0)
     x0 = jnp.array([[0.3, 0.0], [-0.2, 0.1], [0.1, -0.2]])
@@ -261,8 +260,8 @@ def test_catch_zone_acts_with_the_dare_gain_of_the_fitted_model():
     z = np.concatenate([states, actions], axis=1)
     theta = np.linalg.solve(z.T @ z + np.eye(3), z.T @ next_states).T
     A_hat, B_hat = theta[:, :2], theta[:, 2:]
-    P = scipy.linalg.solve_discrete_are(A_hat, B_hat, Q_cost, R_cost)
-    K = np.linalg.solve(R_cost + B_hat.T @ P @ B_hat, B_hat.T @ P @ A_hat)
+    P = scipy.linalg.solve_discrete_are(A_hat, B_hat, test_i2c.Q, test_i2c.R)
+    K = np.linalg.solve(test_i2c.R + B_hat.T @ P @ B_hat, B_hat.T @ P @ A_hat)
     _, it = iterate(spec, jax.random.key(0), 1, buffer, x0)
     np.testing.assert_allclose(it.catch.K, K, rtol=1e-6)
     assert np.max(np.abs(np.asarray(it.new.states)[:, 0])) < 3.0
