@@ -212,8 +212,9 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     **dict.fromkeys(SIZE_KEYS, _AT_LEAST_ONE),
     **dict.fromkeys(
         (
-            "action_penalty barrier barrier_from bandwidth dither_std dynamics_jitter"
-            " guide_episodes noise_std min_replay_size plan_margin threshold"
+            "action_penalty barrier barrier_from bandwidth catch_zone dither_std dynamics_jitter"
+            " after_solved guide_episodes noise_std min_replay_size plan_margin plan_horizon"
+            " threshold"
         ).split(),
         _NON_NEGATIVE,
     ),

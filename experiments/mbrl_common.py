@@ -55,6 +55,9 @@ class MBRLConfig:
         "alone, as thesis Fig. 5.1)",
     )
     iterations: int = option(20, "iteration limit")
+    after_solved: int = option(
+        0, "iterations to go on after the first solved one (0: stop there), to see it stays"
+    )
     budget: int = option(4_000, "real env steps, exploration included")
     initial_states: int = option(
         10, "controllers acting: the planning and evaluation initial states N (thesis: 10)"
@@ -87,6 +90,11 @@ class MBRLConfig:
         "model predicts it a higher return than the new plan's",
     )
     plan_margin: int = option(40, "steps I2C plans past the episode")
+    plan_horizon: int = option(
+        0,
+        "I2C's horizon in steps (0: the episode plus --plan_margin); past a shorter plan its "
+        "controllers hold their last gain, and the catch (--catch_zone) balances",
+    )
     dagger_rounds: int = option(4, "policy acting: DAgger rounds in the model per iteration")
     dagger_epochs: int = option(60, "policy acting: training epochs per DAgger round")
     dagger_buffer: int = option(20_000, "policy acting: DAgger's aggregated data set capacity")
@@ -101,7 +109,7 @@ class MBRLConfig:
     resume: str = option("", "continue the killed run in this directory")
 
     #: options a resumed run may change (the others must match the killed run's)
-    RESUME_FREE = ("resume", "iterations", "budget", "reference")
+    RESUME_FREE = ("resume", "iterations", "budget", "reference", "after_solved")
     #: keys that must be > 0 beyond the shared value table of experiments/core.py (which
     #: already checks sizes, rates, alpha, dither_std, plan_margin and noise_correlation)
     POSITIVE_FLOATS = ("noise_std", "dynamics_jitter")
@@ -259,7 +267,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
 
     env = task.env
     i2c = I2CConfig(
-        horizon=int(env.horizon) + config.plan_margin,
+        horizon=config.plan_horizon or int(env.horizon) + config.plan_margin,
         temperature=temperature.Constant(value=config.alpha),
         max_iterations=config.max_iterations,
         threshold=1.0,
@@ -345,7 +353,8 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     def on_iteration(state, info):
         _record_iteration(ctx, task, spec, (as_model, record), state, info, ref_score)
 
-    result = run(loop, state, Until(config.budget, config.iterations), on_iteration)
+    until = Until(config.budget, config.iterations, after_solved=config.after_solved)
+    result = run(loop, state, until, on_iteration)
     if result.reason == "budget":
         ctx.log(f"stop: another iteration would pass the budget of {config.budget} steps")
     _final_figures(ctx, task, spec, result.state)
@@ -609,6 +618,10 @@ def _run_metrics(task: Task, history: list, solved_at, ref_score, spec) -> dict:
         f"eval_{label}": [h[f"eval_{label}"] for h in history],
         "solved": solved_at is not None,
         "solved_at_env_steps": solved_at,
+        # every iteration after the first solved one solved too (None: not solved)
+        "stayed_solved": None
+        if solved_at is None
+        else all(h["solved"] for h in history if h["env_steps"] >= solved_at),
         f"true_dynamics_{label}": ref_score,
         "initial_states": np.asarray(jnp.asarray(task.x0)),
         "history": history,

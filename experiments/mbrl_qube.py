@@ -29,7 +29,8 @@ own, known software) rather than the raw voltage it replaces discontinuously nea
 definiteness on the first models, 1e-5 already ruins the plan on the true dynamics.
 
 **Solved**: every evaluation episode swings up and stays up (the env's ``success``) with a
-mean return of at least ``solved_return`` (default 90 % of SAC's 520.8). With ``--acting
+mean return of at least ``solved_return`` (default 90 % of SAC's: 520.8 on Qube-100, 2 633.3
+on Qube-500). With ``--acting
 policy`` (one SNGP policy distilled by DAgger in the model, as ``mbrl-pendulum``'s) the judged
 episodes are the 20 from the env's reset; the far starts (``jmbrl.loop.spread_states``: arm
 in [-0.5, 0.5] rad, the pendulum anywhere) are reported beside them. ``--plan_spread 0``
@@ -51,10 +52,12 @@ import numpy as np
 from experiments.core import RunContext, option, register
 from experiments.mbrl_common import MBRLConfig, Task, run_loop
 
-__all__ = ["MBRLQubeConfig", "SAC_RETURN", "qube_problem", "run"]
+__all__ = ["MBRLQubeConfig", "SAC_RETURN", "SAC_RETURNS", "qube_problem", "run"]
 
 #: the SAC expert's return on Qube-100 with the modified reward (150 000 steps, BENCHMARKS.md).
 SAC_RETURN = 520.8
+#: SAC's return per env (Qube-500: ``qube-sac --seed 1``, the thesis's agent, 480 000 steps)
+SAC_RETURNS = {"Qube-100-v0": SAC_RETURN, "Qube-500-v0": 2633.3}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,12 +85,16 @@ class MBRLQubeConfig(MBRLConfig):
     plan_margin: int = option(0, "steps I2C plans past the episode")
     barrier: float = option(100.0, "weight of the arm-angle barrier relu(|theta| - from)^2")
     barrier_from: float = option(0.5, "arm angle (rad) where the barrier starts")
-    solved_return: float = option(0.9 * SAC_RETURN, "solved: all N up and mean return >= this")
-
-    POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "solved_return")
+    solved_return: float = option(
+        0.0,
+        "solved: all N up and mean return >= this (0: 90 % of SAC's return on the env, "
+        "520.8 on Qube-100, 2 633.3 on Qube-500)",
+    )
 
     def validate(self) -> None:
         super().validate()  # --barrier >= 0 is in the shared value table
+        if not self.solved_return >= 0:
+            raise ValueError(f"--solved_return must be >= 0, got {self.solved_return}")
         if not 0 <= self.barrier_from < 2:
             raise ValueError(f"--barrier_from must be in [0, 2) rad, got {self.barrier_from}")
 
@@ -114,15 +121,14 @@ def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
 
     env = make(config.env, reward="modified")
     x0 = initial_states(env, jax.random.key(config.seed), config.initial_states)
+    bar = config.solved_return or 0.9 * SAC_RETURNS[config.env]
 
     def solved(returns: dict, success: dict) -> bool:
         """Every start of the controllers' set (controllers) or of the env's reset set
         (policy) up, with a mean return of at least ``--solved_return`` there; the far
         (``spread``) starts are reported, not required."""
         judged = "plan" if "plan" in returns else "env"
-        return bool(np.all(success[judged])) and float(np.mean(returns[judged])) >= (
-            config.solved_return
-        )
+        return bool(np.all(success[judged])) and float(np.mean(returns[judged])) >= bar
 
     task = Task(
         name="mbrl-qube",
@@ -137,5 +143,6 @@ def run(config: MBRLQubeConfig, ctx: RunContext) -> dict:
         command=functools.partial(qube.limiter, env.params) if config.known_limiter else None,
     )
     metrics = run_loop(config, ctx, task)
-    metrics["sac_return"] = SAC_RETURN
+    metrics["sac_return"] = SAC_RETURNS[config.env]
+    metrics["solved_return"] = bar
     return metrics

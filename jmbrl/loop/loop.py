@@ -222,12 +222,14 @@ class Loop(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Until:
-    """When :func:`run` stops: solved (``solved=True``), ``iterations`` reached, or the next
-    iteration would pass ``budget`` real steps."""
+    """When :func:`run` stops: ``after_solved`` iterations after the first solved one
+    (``solved=True``; 0: at it), ``iterations`` reached, or the next iteration would pass
+    ``budget`` real steps. Going on after the solve shows whether the loop stays solved."""
 
     budget: int
     iterations: int = 1_000
     solved: bool = True
+    after_solved: int = 0
 
 
 class RunResult(NamedTuple):
@@ -285,11 +287,17 @@ def run(
 ) -> RunResult:
     """Iterate ``loop`` from ``state`` until ``until`` says stop; ``on_iteration(state,
     info)`` after each iteration (to log, plot or save; an exception in it stops the run)."""
-    solved_at = next((h["env_steps"] for h in state.history if h["solved"]), None)
+    first = next((h for h in state.history if h["solved"]), None)
+    solved_at = None if first is None else first["env_steps"]
+    solved_k = None if first is None else first["iteration"]
     info, reason = None, "iterations"
     per_iteration = loop.spec.episodes * loop.spec.episode
     while True:
-        if until.solved and solved_at is not None:
+        if (
+            until.solved
+            and solved_k is not None
+            and state.iteration - solved_k >= int(until.after_solved)
+        ):
             reason = "solved"
             break
         if state.iteration >= until.iterations:
@@ -302,7 +310,7 @@ def run(
         if on_iteration is not None:
             on_iteration(state, info)
         if info.row["solved"] and solved_at is None:
-            solved_at = info.row["env_steps"]
+            solved_at, solved_k = info.row["env_steps"], info.row["iteration"]
     return RunResult(state, info, reason, solved_at)
 
 

@@ -304,3 +304,18 @@ def test_explore_spread_starts_are_the_given_spread():
     data = explore(env, Exploration(episodes=3, horizon=4, starts="spread"), key)
     want = spread_states(env, jax.random.split(key)[0], 3)
     np.testing.assert_allclose(np.asarray(data.states)[::4], want, rtol=1e-6)
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_run_goes_on_after_the_solve_when_asked():
+    """Reference: the iteration count written out: with every iteration judged solved, the
+    run stops at iteration 1 (``after_solved=0``) or goes on to iteration 1 + 2."""
+    spec = dataclasses.replace(_spec(), plan_starts=X0, solved=lambda evaluations: True)
+    loop = make_loop(spec)
+    start = loop.init(jax.random.key(0), _exploration(spec.env))
+    at_once = run(loop, start, Until(budget=10_000))
+    assert (at_once.reason, at_once.state.iteration, at_once.solved_at) == ("solved", 1, 5 + T)
+    on = run(loop, start, Until(budget=10_000, after_solved=2))
+    assert (on.reason, on.state.iteration, on.solved_at) == ("solved", 3, 5 + T)
+    assert all(h["solved"] for h in on.state.history)
