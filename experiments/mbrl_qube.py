@@ -17,9 +17,18 @@ modified reward's too (upright, arm centred, at rest).
 
 **Horizon and rate.** I2C plans over the whole episode (600 control steps of 10 ms on
 ``Qube-100``) plus ``plan_margin``: the swing-up takes about a quarter of a second and the rest
-is balancing, which time-varying gains handle as well as an LQR would, so there is no need for
-receding horizons. On the true dynamics this swings up 10/10 with a return of about 554 of
-600 (SAC: 520.8 after 150 000 steps).
+is balancing. On the true dynamics the plan's time-varying gains balance as well as an LQR
+would (10/10 up, a return of about 554 of 600; SAC: 520.8 after 150 000 steps); on a learned
+model they do not, hence the catch below.
+
+**The catch.** With ``--catch_zone Z`` (rad) the acting controllers hand over, within ``Z``
+of upright, to the LQR of the fitted model's linearisation at upright
+(:func:`jmbrl.control.balance_lqr`, weighted by the planning cost's Hessians there). The
+plans' time-indexed gains expect the model's predicted timing and equilibrium; on the real
+Qube they swing up and hold for 300-550 of 600 steps, then fall (mean return about 500,
+0 of 10 up). The time-invariant LQR holds what they swing up (the energy swing-up with an LQR
+catch is the classical Furuta controller). ``--plan_horizon H`` plans only the first ``H``
+steps (the swing-up); past it the controllers hold their last gain and the catch balances.
 
 **Data.** Exploration is 10 episodes of smooth random voltages (std 1.5 V, AR(1) 0.5): more
 noise ends most episodes at the state box (a real episode ends at its ``done``, and only the
@@ -71,6 +80,12 @@ class MBRLQubeConfig(MBRLConfig):
     noise_correlation: float = option(0.5, "iteration 0: AR(1) correlation of the voltages")
     episodes: int = option(2, "real episodes of the acting policy per iteration")
     budget: int = option(30_000, "real env steps, exploration included")
+    iterations: int = option(40, "iteration limit (the budget binds first)")
+    catch_zone: float = option(
+        0.35,
+        "within this many rad of upright the acting controllers (or policy) hand over to the "
+        "LQR of the fitted model at upright (0: no catch)",
+    )
     hidden: int = option(128, "SNGP width")
     num_features: int = option(256, "random Fourier features")
     epochs: int = option(100, "training epochs per iteration")
