@@ -5,7 +5,7 @@ measured in the same run.
 Run from the repository root::
 
     .venv/bin/python -m benchmarks.bench_mbrl [--seeds 0,1,2,3,4] [--acting controllers,policy] \\
-        [--qube] [--no-sac] [--quick] [--out FILE.json]
+        [--qube] [--qube_seeds 0,1,2,3,4] [--no-sac] [--quick] [--out FILE.json]
 
 * **mbrl-pendulum** with its defaults for each seed and each ``--acting``:
   ``solved_at_env_steps`` (the real steps, exploration included, when the loop's bar is met)
@@ -16,7 +16,11 @@ Run from the repository root::
   cost at most 150; its last policy is then run from 100 fresh spread starts (``evaluate
   --policy sngp ... --episodes 100 --starts spread --seed 7``): ``spread100_up``.
 * **mbrl-qube** (``--qube``) likewise on Qube-100 (solved: 10/10 up from the env's reset and a
-  mean return of at least 90 % of SAC's 520.8).
+  mean return of at least 90 % of SAC's 520.8), the controllers acting for each of
+  ``--qube_seeds`` (default 0-4: the seed table), the policy acting for the first of them
+  only (not solved yet on the Qube; each run goes to the budget). Every row records its
+  ``best_score`` (the best mean evaluation return, or cost), so an unsolved seed still says
+  how far it got.
 * **SAC** (unless ``--no-sac``): ``pendulum-sac``'s and ``qube-sac``'s settings (Qube-100:
   brax's entropy settings), evaluated every ``--sac_eval_every`` env steps on 10 episodes of
   the deterministic policy; the env steps of the first evaluation whose mean meets the same
@@ -82,12 +86,15 @@ def mbrl(name: str, seed: int, args: list[str]) -> dict:
         for s in STAGES if s in history[0]
     }  # fmt: skip
     last = history[-1]
+    scores = metrics.get("eval_return") or metrics.get("eval_cost") or []
+    best = (max if "eval_return" in metrics else min)(scores) if scores else None
     row = {
         "seed": seed,
         "acting": metrics.get("acting", "controllers"),
         "solved": metrics["solved"],
         "solved_at_env_steps": metrics["solved_at_env_steps"],
         "iterations": len(history),
+        "best_score": best,
         "final_n_success": last["n_success"],
         "final_eval_success": {
             k[len("eval_success_") :]: v for k, v in last.items() if k.startswith("eval_success_")
@@ -193,7 +200,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", help="pendulum seeds (default 0,1,2,3,4; --quick: 0)")
     parser.add_argument("--acting", default="controllers,policy", help="what acts, each")
-    parser.add_argument("--qube", action="store_true", help="also mbrl-qube (seed 0)")
+    parser.add_argument("--qube", action="store_true", help="also mbrl-qube")
+    parser.add_argument(
+        "--qube_seeds", help="mbrl-qube seeds, controllers acting (default 0,1,2,3,4; --quick: 0)"
+    )
     parser.add_argument("--qube_args", default="", help="extra mbrl-qube options")
     parser.add_argument("--no-sac", dest="sac", action="store_false", help="skip SAC")
     parser.add_argument("--sac_eval_every", type=int, help="default 1000 (--quick: 500)")
@@ -203,6 +213,9 @@ def main(argv=None) -> int:
     if args.seeds is None:
         args.seeds = "0" if args.quick else "0,1,2,3,4"
     seeds = [int(s) for s in args.seeds.split(",") if s]
+    if args.qube_seeds is None:
+        args.qube_seeds = "0" if args.quick else "0,1,2,3,4"
+    qube_seeds = [int(s) for s in args.qube_seeds.split(",") if s]
     actings = [a for a in args.acting.split(",") if a]
     eval_every = args.sac_eval_every
     if eval_every is None:
@@ -221,9 +234,11 @@ def main(argv=None) -> int:
             _table(f"mbrl-pendulum --acting {acting}", rows[-1:])
     if args.qube:
         for acting in actings:
-            row = mbrl("mbrl-qube", 0, [*loop, "--acting", acting, *args.qube_args.split()])
-            results["qube"][acting] = [row]
-            _table(f"mbrl-qube --acting {acting}", [row])
+            rows = results["qube"].setdefault(acting, [])
+            for seed in qube_seeds if acting == "controllers" else qube_seeds[:1]:
+                extra = [*loop, "--acting", acting, *args.qube_args.split()]
+                rows.append(mbrl("mbrl-qube", seed, extra))
+                _table(f"mbrl-qube --acting {acting}", rows[-1:])
     if args.sac:
         pendulum = sac("pendulum", 0, eval_every, args.quick)
         results["sac"].append({"env": "Pendulum-v0", **pendulum})

@@ -43,6 +43,7 @@ _ENVS = {
     "targets.qube_steps_per_s": {"steps_per_s", "target", "pass"},
 }
 _LOOP_ROW = {"seed", "acting", "solved", "solved_at_env_steps", "iterations", "final_n_success"}
+_LOOP_ROW |= {"best_score"}
 _LOOP_ROW |= {"final_eval_success", "wall_s", "per_iteration_s", "compiles_and_seconds"}
 _SAC_ROW = {"env", "seed", "bar", "solved", "solved_at_env_steps", "wall_s", "curve"}
 #: output file -> {path: keys} of the full run's JSON (module docstring)
@@ -202,6 +203,34 @@ def test_bench_mbrl_exits_nonzero_when_a_loop_run_failed(monkeypatch, tmp_path):
     assert [r["failed"] for r in json.loads(out.read_text())["pendulum"]["policy"]] == [2, 2]
     outcome = {"seed": 0, "env_steps": 900}
     assert bench_mbrl.main(argv) == 0
+
+
+def test_bench_mbrl_runs_the_qube_seed_table_with_the_controllers(monkeypatch, tmp_path):
+    """Reference: the runs written out: ``--qube_seeds 0,2`` runs mbrl-qube with the
+    controllers acting for seeds 0 and 2, with the policy acting for seed 0 only."""
+    import json
+
+    from benchmarks import bench_mbrl
+
+    calls = []
+
+    def fake(name, seed, args):
+        calls.append((name, seed, args[args.index("--acting") + 1]))
+        return {"seed": seed, "solved_at_env_steps": 1, "wall_s": 1.0}
+
+    monkeypatch.setattr(bench_mbrl, "mbrl", fake)
+    monkeypatch.setattr(bench_mbrl, "_table", lambda *a, **k: None)
+    out = tmp_path / "mbrl.json"
+    argv = ["--seeds", "0", "--qube", "--qube_seeds", "0,2", "--no-sac", "--out", str(out)]
+    assert bench_mbrl.main(argv) == 0
+    assert [c for c in calls if c[0] == "mbrl-qube"] == [
+        ("mbrl-qube", 0, "controllers"),
+        ("mbrl-qube", 2, "controllers"),
+        ("mbrl-qube", 0, "policy"),
+    ]
+    got = json.loads(out.read_text())
+    assert [r["seed"] for r in got["qube"]["controllers"]] == [0, 2]
+    assert got["summary"]["qube_controllers"]["loop_steps"] == [1, 1]
 
 
 def test_bench_sac_exits_nonzero_when_a_run_failed(monkeypatch, tmp_path):
