@@ -24,7 +24,9 @@ from act, per start, as the controller planned from the nearest stored ``x0`` (t
 angle-wrapped distance; the log and ``start_controller``, ``start_distance`` in the metrics
 say which); the ``mixture`` weighs all its controllers at every state. The controllers are
 time-indexed: a ``--horizon`` past the steps they cover is refused (exit code 2), and 0 runs
-the environment's horizon or, if shorter, theirs (the log says so).
+the environment's horizon or, if shorter, theirs (the log says so); controllers stored with
+their LQR catch (``mbrl-qube``'s) run any horizon, as the loop ran them: past their plan the
+last gain holds and the catch balances.
 
 Rewards and ``done`` are the environment's, on the roll-out's own states (also under the
 model), and returns follow gym's semantics (rewards after the first ``done`` do not count).
@@ -191,7 +193,15 @@ def _horizon(config: EvaluateConfig, env, spec, ctx: RunContext) -> int:
         return horizon
     from jmbrl.loop.stored import load_controllers
 
-    covered = int(load_controllers(config.policy_path).controller.K.shape[1])
+    stored = load_controllers(config.policy_path)
+    covered = int(stored.controller.K.shape[1])
+    if config.policy == "tvlgc" and "catch_K" in stored.arrays:
+        # the loop acted them past their plan: the last gain holds, the catch balances
+        ctx.log(
+            f"  the controllers cover {covered} steps and balance with their catch past them: "
+            f"the roll-outs run {horizon}"
+        )
+        return horizon
     if config.horizon > covered:
         raise ConfigError(
             f"--horizon {config.horizon}: the controllers at {config.policy_path} cover "

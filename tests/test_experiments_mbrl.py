@@ -231,6 +231,35 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     np.testing.assert_allclose(again["returns"], hist[1]["eval_returns"], rtol=1e-5)
 
 
+@pytest.mark.compiled
+def test_mbrl_qube_500_with_a_short_plan_counts_its_steps_and_catches(tmp_path):
+    """References: the loop's own accounting, as above, with 3 000-step episodes of 2 ms
+    (at most 3 000 new steps an episode); the plan is ``--plan_horizon`` steps long while
+    the episodes run the env's 3 000; the stored controllers carry the catch and
+    ``evaluate`` on them reproduces the iteration's evaluation."""
+    out = tmp_path / "q500"
+    tiny = ["--env", "Qube-500-v0", "--explore_episodes", "2", "--explore_horizon", "50"]
+    tiny += ["--episodes", "1", "--initial_states", "2", "--epochs", "2", "--layers", "1"]
+    tiny += ["--hidden", "16", "--num_features", "16", "--max_iterations", "2"]
+    tiny += ["--plan_horizon", "20", "--budget", "6100", "--iterations", "2", *NO_REF]
+    assert main(["mbrl-qube", *tiny, "--quiet", "--out", str(out)]) == 0
+    got = _metrics(out)
+    hist = got["history"]
+    assert got["solved_return"] == pytest.approx(0.9 * 2633.3)
+    steps = [100] + got["env_steps"]
+    for h, before, after in zip(hist, steps[:-1], steps[1:], strict=True):
+        assert 1 <= h["new_steps"] == after - before <= 3000
+        assert len(h["eval_returns_plan"]) == 2 and "catch_gain" in h
+    with np.load(out / "iter_2" / "controllers.npz") as npz:
+        assert npz["K"].shape[1] == 20 and float(npz["catch_zone"]) == pytest.approx(0.35)
+    ev = tmp_path / "ev"
+    args = ["evaluate", "--policy", "tvlgc", str(out / "iter_2" / "controllers.npz")]
+    assert main([*args, "--quiet", "--out", str(ev)]) == 0
+    again = _metrics(ev)
+    assert again["env_id"] == "Qube-500-v0" and again["horizon"] == 3000
+    np.testing.assert_allclose(again["returns"], hist[1]["eval_returns_plan"], rtol=1e-5)
+
+
 def test_shift_controller_against_numpy_indexing():
     """Reference: NumPy indexing ``a[:, min(t + s, T - 1)]``."""
     from jmbrl.control import TVLGC
