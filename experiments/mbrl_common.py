@@ -414,16 +414,25 @@ def _reference_score(config: MBRLConfig, ctx: RunContext, task: Task, i2c) -> fl
     import jax.numpy as jnp
 
     from jmbrl.control import make_i2c
-    from jmbrl.loop import PerState, evaluate
+    from jmbrl.loop import evaluate
+    from jmbrl.loop.mbrl import caught_controllers
 
     if not config.reference:
         return None
     label, score = task.score
     x0 = jnp.asarray(task.x0)
     reference = jax.jit(make_i2c(task.problem, i2c))(x0)
-    ref_eval = evaluate(
-        task.env, PerState.controllers(reference.controller), x0, horizon=int(task.env.horizon)
-    )
+    catch = None
+    if config.catch_zone > 0:  # as the loop acts: caught by the LQR of the true dynamics
+        from jmbrl.control import balance_lqr
+
+        env = task.env
+        goal = jnp.asarray(env.upright_state, x0.dtype)
+        catch = balance_lqr(
+            task.problem.dynamics, task.problem.cost, goal, config.catch_zone, env.action_size
+        )
+    policies = caught_controllers(task.env, reference.controller, catch)
+    ref_eval = evaluate(task.env, policies, x0, horizon=int(task.env.horizon))
     ref_score = float(np.mean(score(np.asarray(ref_eval.returns))))
     ctx.log(f"{task.name}: reference (I2C on the true dynamics) {label} {ref_score:.2f}")
     return ref_score
@@ -579,18 +588,21 @@ def _final_figures(ctx: RunContext, task: Task, spec, state) -> None:
     import jax.numpy as jnp
 
     from experiments.i2c_pendulum import plot_model_vs_env
-    from jmbrl.loop import PerState, evaluate
+    from jmbrl.loop import evaluate
 
     if state.history:
         ctx.save_figure(_learning_curve(list(state.history), task), "learning_curve.png")
     if state.model_params is None:
         return
     env, episode = task.env, int(task.env.horizon)
+    catch = spec.balancer(state.model_params) if spec.catch_zone > 0 else None  # as it acted
     if spec.acting == "policy":
-        policy = spec.distill.learner.policy(state.policy_params)
+        from jmbrl.loop.policies import caught
+
+        policy = caught(env, spec.distill.learner.policy(state.policy_params), catch)
         x0 = jnp.asarray(spec.eval_starts["env"])[:10]
     else:
-        policy, x0 = PerState.controllers(state.plan), jnp.asarray(spec.plan_starts)
+        policy, x0 = spec.acting_policies(state.plan, catch), jnp.asarray(spec.plan_starts)
     in_env = evaluate(env, policy, x0, horizon=episode)
 
     def model_step(key, x, u, params=state.model_params):

@@ -74,7 +74,7 @@ from jmbrl.loop.mbrl import (
     real_transitions,
     state_error,
 )
-from jmbrl.loop.policies import PerState, dithered, from_observation, uniform
+from jmbrl.loop.policies import PerState, caught, dithered, from_observation, uniform
 from jmbrl.loop.runs import StoredRun, load_run
 from jmbrl.loop.starts import nearest_rows, spread_bounds, spread_states
 from jmbrl.loop.steps import check_model_fits_env, env_step, mean_dynamics, model_step
@@ -100,6 +100,7 @@ __all__ = [
     "Transitions",
     "Until",
     "check_model_fits_env",
+    "caught",
     "collect",
     "dithered",
     "env_step",

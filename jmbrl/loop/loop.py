@@ -52,6 +52,7 @@ from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import evaluate
 from jmbrl.loop.mbrl import LoopSpec, iterate, real_transitions, state_error
+from jmbrl.loop.policies import caught
 from jmbrl.utils.stages import Stages
 
 __all__ = [
@@ -431,14 +432,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
 
     catch = spec.balancer(params) if spec.catch_zone > 0 else None
     with stages("act"):
-        policy = spec.distill.learner.policy(policy_params)
-        if catch is not None:
-            from jmbrl.control import with_catch
-
-            def upright(x):
-                return env.angle_from_upright(env.params, x)
-
-            policy = with_catch(policy, catch, upright, env.angle_dims)
+        policy = caught(env, spec.distill.learner.policy(policy_params), catch)
         key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
         _, traj = collect(
             env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std

@@ -56,6 +56,7 @@ from jmbrl.utils.stages import Stages
 
 __all__ = [
     "IterateResult",
+    "caught_controllers",
     "Iteration",
     "LoopSpec",
     "acting_rows",
@@ -167,20 +168,8 @@ class LoopSpec:
         return jax.jit(balance)
 
     def acting_policies(self, controller, catch=None) -> PerState:
-        """The controllers as the :class:`PerState` policies that act (each its plan's
-        controller, switched to ``catch`` near upright when given)."""
-        if catch is None:
-            return PerState.controllers(controller)
-        from jmbrl.control import with_catch
-
-        env = self.env
-
-        def upright(x):
-            return env.angle_from_upright(env.params, x)
-
-        return PerState(
-            lambda c: with_catch(c.as_policy(), catch, upright, env.angle_dims), controller
-        )
+        """:func:`caught_controllers` of this spec's env."""
+        return caught_controllers(self.env, controller, catch)
 
     @functools.cached_property
     def planner(self):
@@ -208,6 +197,17 @@ class LoopSpec:
             return result(params, state)
 
         return plan
+
+
+def caught_controllers(env, controller, catch=None) -> PerState:
+    """The stacked controllers as the :class:`PerState` policies that act: each its plan's
+    controller, switched to ``catch`` (a :class:`jmbrl.control.Catch`) within its zone of
+    upright when given (:func:`jmbrl.loop.policies.caught`)."""
+    if catch is None:
+        return PerState.controllers(controller)
+    from jmbrl.loop.policies import caught
+
+    return PerState(lambda c: caught(env, c.as_policy(), catch), controller)
 
 
 class Iteration(NamedTuple):

@@ -8,7 +8,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["PerState", "dithered", "from_observation", "uniform"]
+__all__ = ["PerState", "caught", "dithered", "from_observation", "uniform"]
 
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -35,6 +35,20 @@ class PerState(NamedTuple):
     @property
     def size(self) -> int:
         return int(jax.tree.leaves(self.rows)[0].shape[0])
+
+
+def caught(env, policy: Policy, catch=None) -> Policy:
+    """``policy`` switched to ``catch`` (a :class:`jmbrl.control.Catch`, e.g. the loop's LQR
+    at upright) within its zone of upright (``env.angle_from_upright``); ``policy`` itself
+    when ``catch`` is None."""
+    if catch is None:
+        return policy
+    from jmbrl.control import with_catch
+
+    def upright(x):
+        return env.angle_from_upright(env.params, x)
+
+    return with_catch(policy, catch, upright, env.angle_dims)
 
 
 def from_observation(env, obs_policy: Policy) -> Policy:

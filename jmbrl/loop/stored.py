@@ -237,15 +237,12 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
         catch = _stored_catch(path, data)
         label = "I2C TVLGC"
         if catch is not None:  # balanced near upright by the LQR the loop acted with
-            from jmbrl.control import with_catch
+            from jmbrl.loop.policies import caught
 
             env = env_for(env_id, reward)
 
-            def upright(x):
-                return env.angle_from_upright(env.params, x)
-
             def policy(key, x, t, c):
-                return with_catch(c.as_policy(), catch, upright, env.angle_dims)(key, x, t)
+                return caught(env, c.as_policy(), catch)(key, x, t)
 
             label = f"I2C TVLGC with the LQR catch within {float(catch.zone):.2f} rad"
         return StoredPolicy(policy, env_id, reward, x0, label, per_row=ctrl)
