@@ -112,14 +112,14 @@ def _spread100(name: str, policy_dir: Path) -> int:
     """Episodes of 100 swung up and held by the stored policy from 100 spread starts: the
     starts of ``evaluate --starts spread --seed 7`` (:func:`jmbrl.loop.spread_states` from
     the evaluation's start key)."""
-    from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
     from jmbrl.envs import make
     from jmbrl.loop import evaluate, evaluation_keys, spread_states
+    from jmbrl.loop.stored import load_stored_policy
 
-    pm, info = load_sngp_policy(policy_dir)
-    env = make(info["env_id"], **({"reward": "modified"} if name == "mbrl-qube" else {}))
+    stored = load_stored_policy("sngp", str(policy_dir))  # with its catch, if it acted so
+    env = make(stored.env_id, **({"reward": "modified"} if name == "mbrl-qube" else {}))
     keys = evaluation_keys(7)
-    ev = evaluate(env, as_policy(pm), spread_states(env, keys.x0, 100), keys.rollouts)
+    ev = evaluate(env, stored.policy, spread_states(env, keys.x0, 100), keys.rollouts)
     return int(ev.success.sum())
 
 

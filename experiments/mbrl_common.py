@@ -463,7 +463,8 @@ def _record_iteration(ctx: RunContext, task: Task, spec, saving, state, info, re
         from jmbrl.agents.sngp_policy import policy_model, save_sngp_policy
 
         pm = policy_model(spec.distill.learner, state.policy_params)
-        save_sngp_policy(it_dir / "policy", pm, env_id=task.env_id, trained_by=task.name)
+        extra = {} if info.catch is None else {"catch": info.catch.as_dict()}  # as it acted
+        save_sngp_policy(it_dir / "policy", pm, env_id=task.env_id, trained_by=task.name, **extra)
     else:
         from experiments.i2c_pendulum import save_controllers
 

@@ -393,3 +393,37 @@ def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
     np.savez(tmp_path / "part.npz", **partial)
     with pytest.raises(ValueError, match="part.npz holds"):
         load_stored_policy("tvlgc", str(tmp_path / "part.npz"))
+
+
+@pytest.mark.x64
+def test_a_stored_sngp_policy_with_a_catch_acts_as_the_loop_did(tmp_path):
+    """Reference: the switch in NumPy. ``save_sngp_policy`` with ``catch=Catch.as_dict()``
+    (what an mbrl run stores): ``load_stored_policy("sngp")`` balances with it within its
+    zone of upright and follows the SNGP policy outside; a damaged catch is named."""
+    from jmbrl.agents.distill import distilled_policy
+    from jmbrl.agents.sngp_policy import as_policy, save_sngp_policy
+    from jmbrl.control import Catch
+    from jmbrl.loop.stored import load_stored_policy
+
+    model = SNGP(out_dim=1, hidden=(4,), num_features=8)
+    variables = model.init(jax.random.key(1), jnp.zeros((1, 3)))
+    pm = distilled_policy(model, variables, 2, (0,), low=-2.0, high=2.0)
+    catch = Catch(jnp.array([[3.0, 0.5]]), jnp.zeros(2), jnp.asarray(0.3), jnp.asarray(True))
+    save_sngp_policy(tmp_path / "p", pm, env_id="Pendulum-v0", catch=catch.as_dict())
+    stored = load_stored_policy("sngp", str(tmp_path / "p"))
+    assert "catch" in stored.label
+    plain = as_policy(pm)
+    for x in ([0.1, -0.4], [2 * np.pi - 0.2, 0.3], [1.0, 0.0]):
+        x = np.array(x)
+        angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
+        want = (
+            -np.array([[3.0, 0.5]]) @ np.array([angle, x[1]])
+            if abs(angle) < 0.3
+            else np.asarray(plain(jax.random.key(0), jnp.asarray(x), 0))
+        )
+        got = stored.policy(jax.random.key(0), jnp.asarray(x), 0)
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+    bad = {k: v for k, v in catch.as_dict().items() if k != "zone"}
+    save_sngp_policy(tmp_path / "bad", pm, env_id="Pendulum-v0", catch=bad)
+    with pytest.raises(ValueError, match=r"bad: a stored catch lacks \['zone'\]"):
+        load_stored_policy("sngp", str(tmp_path / "bad"))

@@ -48,6 +48,30 @@ class Catch(NamedTuple):
     zone: jax.Array
     converged: jax.Array
 
+    def as_dict(self) -> dict:
+        """JSON values (lists, floats, a bool), e.g. to store beside a policy."""
+        import numpy as np
+
+        return {
+            "K": np.asarray(self.K, np.float64).tolist(),
+            "goal": np.asarray(self.goal, np.float64).tolist(),
+            "zone": float(self.zone),
+            "converged": bool(self.converged),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Catch:
+        """The inverse of :meth:`as_dict` (float32 arrays); a missing key is a ValueError."""
+        missing = [k for k in cls._fields if k not in d]
+        if missing:
+            raise ValueError(f"a stored catch lacks {missing}")
+        return cls(
+            jnp.asarray(d["K"], jnp.float32),
+            jnp.asarray(d["goal"], jnp.float32),
+            jnp.asarray(d["zone"], jnp.float32),
+            jnp.asarray(bool(d["converged"])),
+        )
+
     def action(self, x: jax.Array, angle_dims: tuple[int, ...] = ()) -> jax.Array:
         """``-K (x - goal)`` for ``x [n]`` -> ``[m]``, the angle differences wrapped."""
         return -(self.K @ _difference(x, self.goal, angle_dims))

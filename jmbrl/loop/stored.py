@@ -223,7 +223,19 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
 
         pm, info = load_sngp_policy(path)
         _check_env_id(path, info.get("env_id"), env_id)
-        return StoredPolicy(as_policy(pm), info.get("env_id"), info.get("reward"), None, "SNGP")
+        policy, label = as_policy(pm), "SNGP"
+        if "catch" in info:  # an mbrl run's policy, balanced near upright as it acted
+            from jmbrl.control import Catch
+            from jmbrl.loop.policies import caught
+
+            try:
+                catch = Catch.from_dict(info["catch"])
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"the policy at {path}: {err}") from None
+            env = env_for(info["env_id"], info.get("reward"))
+            policy = caught(env, policy, catch)
+            label = f"SNGP with the LQR catch within {float(catch.zone):.2f} rad"
+        return StoredPolicy(policy, info.get("env_id"), info.get("reward"), None, label)
     ctrl, data, recorded = load_controllers(path)
     _check_env_id(path, recorded, env_id)
     env_id = recorded
