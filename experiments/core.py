@@ -315,6 +315,14 @@ def config_from_args(config_cls: type, args: list[str], defaults: dict | None = 
         if companion and i < len(args) and not args[i].startswith("--"):
             overrides[companion] = _parse_value(companion, args[i], hints[companion])
             i += 1
+    # a config may change some defaults with its env (``ENV_DEFAULTS = {env_id: {key:
+    # value}}``, e.g. mbrl-qube's Qube-500 settings): they apply to keys neither typed nor
+    # recorded
+    env_defaults = getattr(config_cls, "ENV_DEFAULTS", {})
+    if env_defaults:
+        env_field = next(f for f in dataclasses.fields(config_cls) if f.name == "env")
+        for k, v in env_defaults.get(overrides.get("env", env_field.default), {}).items():
+            overrides.setdefault(k, v)
     config = config_cls(**overrides)
     check_values(config)
     check_resume_path(config)

@@ -73,7 +73,12 @@ SAC_RETURNS = {"Qube-100-v0": SAC_RETURN, "Qube-500-v0": 2633.3}
 class MBRLQubeConfig(MBRLConfig):
     """Settings of ``mbrl-qube`` (the shared ones: :class:`MBRLConfig`)."""
 
-    env: Literal["Qube-100-v0", "Qube-500-v0"] = option("Qube-100-v0", "environment id")
+    env: Literal["Qube-100-v0", "Qube-500-v0"] = option(
+        "Qube-100-v0",
+        "environment id (Qube-500-v0 changes the defaults of --alpha 1, --plan_horizon 600, "
+        "--explore_episodes 5, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
+        "--budget 60000)",
+    )
     explore_episodes: int = option(10, "iteration 0: exploration episodes")
     explore_horizon: int = option(600, "iteration 0: steps per exploration episode")
     noise_std: float = option(1.5, "iteration 0: std of the smooth random voltages (clipped)")
@@ -105,6 +110,23 @@ class MBRLQubeConfig(MBRLConfig):
         "solved: all N up and mean return >= this (0: 90 % of SAC's return on the env, "
         "520.8 on Qube-100, 2 633.3 on Qube-500)",
     )
+
+    #: the defaults that change with ``--env`` (keys neither typed nor recorded). Qube-500
+    #: steps are 2 ms, 5x shorter: the temperature scales with the step (1, not 5), the plan
+    #: covers the first 1.2 s (the swing-up; the catch balances the rest), the exploration
+    #: noise keeps its correlation time (0.87 a 2 ms step is 0.5 a 10 ms one) over 5
+    #: episodes of 6 s, and the model trains 30 epochs on the 5x denser data
+    ENV_DEFAULTS = {
+        "Qube-500-v0": {
+            "alpha": 1.0,
+            "plan_horizon": 600,
+            "explore_episodes": 5,
+            "explore_horizon": 3000,
+            "noise_correlation": 0.87,
+            "epochs": 30,
+            "budget": 60_000,
+        }
+    }
 
     def validate(self) -> None:
         super().validate()  # --barrier >= 0 is in the shared value table

@@ -365,3 +365,18 @@ def test_receding_horizon_acts_with_the_previous_plan_where_a_plan_failed(monkey
     np.testing.assert_array_equal(
         got.ok, np.stack([first.ok, second.ok & ~np.array([0, 1], bool)], 1)
     )
+
+
+def test_mbrl_qube_500_takes_its_own_defaults_unless_typed():
+    """Reference: ``MBRLQubeConfig.ENV_DEFAULTS`` written out: ``--env Qube-500-v0`` changes
+    the defaults it lists, a typed value wins, Qube-100 keeps the dataclass defaults."""
+    from experiments.core import config_from_args
+    from experiments.mbrl_qube import MBRLQubeConfig
+
+    q100 = config_from_args(MBRLQubeConfig, [])
+    assert (q100.alpha, q100.plan_horizon, q100.budget, q100.epochs) == (5.0, 0, 30_000, 100)
+    q500 = config_from_args(MBRLQubeConfig, ["--env", "Qube-500-v0"])
+    for key, value in MBRLQubeConfig.ENV_DEFAULTS["Qube-500-v0"].items():
+        assert getattr(q500, key) == value, key
+    typed = config_from_args(MBRLQubeConfig, ["--env", "Qube-500-v0", "--alpha", "2"])
+    assert typed.alpha == 2.0 and typed.plan_horizon == 600
