@@ -192,7 +192,7 @@ _DISCOUNT = (lambda v: 0 < v <= 1, "in (0, 1]")
 SEED_RANGE = (0, 2**32 - 1)
 #: the counts and sizes of the value table (each >= 1, or 0 where 0 is its default)
 SIZE_KEYS = tuple(
-    "batch_size budget buffer_size data_rollouts dyn_batch_size dyn_epochs"
+    "act_horizon batch_size budget buffer_size data_rollouts dyn_batch_size dyn_epochs"
     " dyn_num_features dyn_hidden dyn_layers episodes episodes_per_round epochs"
     " epochs_per_round eval_episodes eval_rollouts explore_episodes explore_horizon"
     " grad_updates_per_step hidden horizon initial_states iterations layers"

@@ -47,6 +47,9 @@ class MBRLConfig:
     noise_std: float = option(2.0, "iteration 0: std of the smooth random actions (clipped)")
     noise_correlation: float = option(0.9, "iteration 0: AR(1) correlation of the actions")
     episodes: int = option(1, "real episodes of the acting policy per iteration")
+    act_horizon: int = option(
+        0, "steps per real (acting) episode (0: the env's); evaluation runs the env's"
+    )
     dither_std: float = option(0.0, "white dither on the acting policy's actions")
     guide_episodes: int = option(
         0,
@@ -283,6 +286,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
     )
     common = dict(
         episodes=config.episodes,
+        act_horizon=config.act_horizon,
         dither_std=config.dither_std,
         warm_start=config.warm_start,
         keep_better=config.keep_better,

@@ -77,7 +77,7 @@ class MBRLQubeConfig(MBRLConfig):
         "Qube-100-v0",
         "environment id (Qube-500-v0 changes the defaults of --alpha 1, --plan_horizon 600, "
         "--explore_episodes 5, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
-        "--budget 60000)",
+        "--budget 60000, --act_horizon 1000)",
     )
     explore_episodes: int = option(10, "iteration 0: exploration episodes")
     explore_horizon: int = option(600, "iteration 0: steps per exploration episode")
@@ -115,7 +115,8 @@ class MBRLQubeConfig(MBRLConfig):
     #: steps are 2 ms, 5x shorter: the temperature scales with the step (1, not 5), the plan
     #: covers the first 1.2 s (the swing-up; the catch balances the rest), the exploration
     #: noise keeps its correlation time (0.87 a 2 ms step is 0.5 a 10 ms one) over 5
-    #: episodes of 6 s, and the model trains 30 epochs on the 5x denser data
+    #: episodes of 6 s, the model trains 30 epochs on the 5x denser data, and the real
+    #: episodes stop after 2 s (swing-up and a second of balance; evaluation runs 6 s)
     ENV_DEFAULTS = {
         "Qube-500-v0": {
             "alpha": 1.0,
@@ -125,6 +126,7 @@ class MBRLQubeConfig(MBRLConfig):
             "noise_correlation": 0.87,
             "epochs": 30,
             "budget": 60_000,
+            "act_horizon": 1000,
         }
     }
 

@@ -292,7 +292,7 @@ def run(
     solved_at = None if first is None else first["env_steps"]
     solved_k = None if first is None else first["iteration"]
     info, reason = None, "iterations"
-    per_iteration = loop.spec.episodes * loop.spec.episode
+    per_iteration = loop.spec.episodes * loop.spec.act_episode
     while True:
         if (
             until.solved
@@ -435,7 +435,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
         policy = caught(env, spec.distill.learner.policy(policy_params), catch)
         key_guide = jax.random.fold_in(key_act, 1)  # key_act stays the policy's alone
         _, traj = collect(
-            env, policy, key_act, spec.episodes, spec.episode, dither_std=spec.dither_std
+            env, policy, key_act, spec.episodes, spec.act_episode, dither_std=spec.dither_std
         )
         new = real_transitions(traj)
         guide_steps = 0
@@ -445,7 +445,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
                 _expert(spec, plan, ok),
                 key_guide,
                 spec.guide_episodes,
-                spec.episode,
+                spec.act_episode,
                 dither_std=spec.dither_std,
             )
             guided = real_transitions(guided)

@@ -79,6 +79,9 @@ class LoopSpec:
         dynamics: ``dynamics(params, x, u) -> x_next``, the fitted model's mean step.
         episodes: real episodes per iteration ``E``.
         horizon: steps per real and evaluation episode (default: the env's).
+        act_horizon: steps per *real* (acting) episode when shorter than ``horizon`` (0: the
+            same): on a system where balancing is what the catch does, the steps after the
+            swing-up teach little and cost real time; evaluation keeps ``horizon``.
         dither_std: white dither on the acting controllers' actions (0: none).
         warm_start: start each plan from the previous iteration's controllers.
         keep_better: per initial state, the previous controller acts again where the new
@@ -118,6 +121,7 @@ class LoopSpec:
     dynamics: Callable[[Any, jax.Array, jax.Array], jax.Array]
     episodes: int = 1
     horizon: int | None = None
+    act_horizon: int = 0
     dither_std: float = 0.0
     warm_start: bool = False
     keep_better: bool = False
@@ -138,8 +142,15 @@ class LoopSpec:
             raise ValueError(f"guide_episodes must be >= 0, got {self.guide_episodes}")
         if not self.dither_std >= 0:
             raise ValueError(f"dither_std must be >= 0, got {self.dither_std}")
+        if int(self.act_horizon) < 0:
+            raise ValueError(f"act_horizon must be >= 0, got {self.act_horizon}")
         if not 0 <= self.catch_zone < np.pi:
             raise ValueError(f"catch_zone must be in [0, pi) rad, got {self.catch_zone}")
+
+    @property
+    def act_episode(self) -> int:
+        """Steps per real (acting) episode: ``act_horizon``, or the episode's."""
+        return int(self.act_horizon) or self.episode
 
     @property
     def episode(self) -> int:
@@ -354,7 +365,7 @@ def iterate(
             controllers.take(rows),
             key_act,
             spec.episodes,
-            spec.episode,
+            spec.act_episode,
             x0=x0[rows],
             dither_std=spec.dither_std,
         )

@@ -268,3 +268,21 @@ def test_catch_zone_acts_with_the_dare_gain_of_the_fitted_model():
     np.testing.assert_allclose(it.new.actions, -np.asarray(it.new.states) @ K.T, rtol=1e-9)
     ev = it.evaluation.trajectory
     np.testing.assert_allclose(ev.actions, -np.asarray(ev.states[:, :-1]) @ K.T, rtol=1e-9)
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_act_horizon_shortens_the_real_episodes_not_the_evaluation():
+    """Reference: the step accounting written out: with ``act_horizon=10`` each of the two
+    acting episodes adds 10 real steps (the env's horizon is 30), the evaluation still runs
+    30 steps from every start."""
+    spec = dataclasses.replace(_spec(episodes=2), act_horizon=10)
+    x0 = jnp.array([[0.3, 0.0], [-0.2, 0.1], [0.1, -0.2]])
+    buffer = TransitionBuffer.create(1000, 2, 1, dtype=jnp.float64)
+    explore, _ = collect(spec.env, lambda k, x, t: jnp.zeros(1), jax.random.key(1), 1, 5)
+    buffer = buffer.add(explore._replace(actions=explore.actions + 1.0))
+    after, it = iterate(spec, jax.random.key(0), 1, buffer, x0)
+    assert it.new.states.shape[0] == 2 * 10 and int(after.size) == 5 + 20
+    assert it.evaluation.trajectory.actions.shape[:2] == (3, T)
+    with pytest.raises(ValueError, match="act_horizon"):
+        dataclasses.replace(spec, act_horizon=-1)
