@@ -531,6 +531,8 @@ def _log_iteration(ctx: RunContext, task: Task, info) -> None:
         if f"{k}_s" in row
     )
     n_plan = len(row["i2c_iterations"])
+    if row.get("distil_error"):
+        dagger += f"; DAgger failed, the previous policy acted ({row['distil_error']})"
     if "kept_previous" in row:
         dagger += (
             f", kept {row['kept_previous']} previous (model returns "

@@ -196,7 +196,8 @@ class IterationInfo(NamedTuple):
         trajectory: the real acting episodes (whole).
         evaluations: ``{name: Evaluation}`` per evaluation start set.
         dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; ``None`` with
-            the controllers, and when every plan failed and the previous policy acted again).
+            the controllers, and when every plan failed or every DAgger roll-out in the model
+            diverged, and the previous policy acted again: ``row["distil_error"]`` says which).
         catch: the :class:`~jmbrl.control.Catch` that balanced near upright
             (``spec.catch_zone > 0``; else ``None``).
     """
@@ -422,12 +423,17 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
             )
 
     with stages("distil"):
-        # every plan failed on this model: no expert to distil, the previous policy acts again
-        out = (
-            _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
-            if ok.any()
-            else None
-        )
+        # every plan failed on this model: no expert to distil, the previous policy acts
+        # again; likewise when every DAgger roll-out in the model diverged (mbrl-qube seed 1,
+        # iteration 2: the model left the float range along all 10 expert roll-outs)
+        out, distil_error = None, ""
+        if ok.any():
+            try:
+                out = _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
+            except FloatingPointError as err:
+                if state.policy_params is None:
+                    raise
+                distil_error = str(err)
     policy_params = state.policy_params if out is None else out.params
 
     catch = spec.balancer(params) if spec.catch_zone > 0 else None
@@ -471,6 +477,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     row.update(**_eval_columns(spec, evaluations), **_dagger_columns(out))
     row.update(_catch_columns(catch))
     row["guide_steps"] = guide_steps
+    row["distil_error"] = distil_error  # "" unless DAgger failed and the previous policy acted
     row["solved"] = _solved(spec, evaluations)
     controllers = plan.controller if ok.any() else state.plan
     new_state = LoopState(

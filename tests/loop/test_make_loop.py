@@ -220,6 +220,36 @@ def test_when_every_plan_fails_the_previous_policy_acts_again():
 
 @pytest.mark.x64
 @pytest.mark.compiled
+def test_when_dagger_diverges_in_the_model_the_previous_policy_acts_again(monkeypatch):
+    """Reference: the previous iteration's policy rolled out by ``collect`` with the
+    iteration's acting key. When DAgger raises (every roll-out in the model not finite) the
+    previous policy acts and the row names the error; in the first iteration the error
+    stops the run."""
+    import jmbrl.loop.loop as loop_module
+
+    root = jax.random.key(0)
+    spec = _policy_spec()
+    data = _exploration(spec.env)
+    loop = make_loop(spec)
+    state, _ = loop.update(loop.init(root, data))
+
+    def diverged(*args, **kwargs):
+        raise FloatingPointError("DAgger round 0: the roll-outs or labels are not finite")
+
+    monkeypatch.setattr(loop_module, "_distil", diverged)
+    after, info = loop.update(state)
+    assert info.dagger is None and "not finite" in info.row["distil_error"]
+    np.testing.assert_array_equal(after.policy_params, state.policy_params)
+    key_act = jax.random.split(jax.random.fold_in(root, 2), 4)[3]
+    policy = spec.distill.learner.policy(state.policy_params)
+    want, _ = collect(spec.env, policy, key_act, 1, T, dither_std=spec.dither_std)
+    np.testing.assert_allclose(info.new.states, want.states, rtol=1e-12)
+    with pytest.raises(FloatingPointError, match="not finite"):
+        loop.update(loop.init(root, data))
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
 def test_a_saved_and_resumed_loop_ends_as_the_uninterrupted_one(tmp_path):
     """Reference: the uninterrupted run (three iterations with the policy acting); the
     resumed one saved after the first, read back and continued."""
