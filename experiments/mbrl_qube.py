@@ -86,6 +86,11 @@ class MBRLQubeConfig(MBRLConfig):
     episodes: int = option(2, "real episodes of the acting policy per iteration")
     budget: int = option(30_000, "real env steps, exploration included")
     iterations: int = option(40, "iteration limit (the budget binds first)")
+    plan_states: int = option(10, "policy acting: planning starts drawn afresh each iteration")
+    plan_spread: float = option(
+        0.0, "policy acting: the share of the planning starts spread (0: the env's reset only)"
+    )
+    dagger_epochs: int = option(40, "policy acting: training epochs per DAgger round")
     catch_zone: float = option(
         0.35,
         "within this many rad of upright the acting controllers (or policy) hand over to the "
