@@ -68,6 +68,13 @@ def option(default, help_text: str, allow_nan: bool = False):
     return dataclasses.field(default=default, metadata={"help": help_text, "allow_nan": allow_nan})
 
 
+def redefault(config_cls: type, key: str, default):
+    """``config_cls``'s option ``key`` with another default and the same help text (a
+    subclass changes a default without a second definition of the key)."""
+    field = config_cls.__dataclass_fields__[key]
+    return option(default, field.metadata["help"], field.metadata.get("allow_nan", False))
+
+
 class ConfigError(ValueError):
     """A bad experiment name, key or value (the CLI exits with code 2)."""
 
@@ -374,7 +381,7 @@ def _i2c_terms(config, n: int, m: int, horizon: float, states="initial_states") 
     order = _size(config, "cost_order", 3)
     nodes = 100 * order if getattr(config, "cost_rule", "") == "monte-carlo" else order**d
     per_step = 120 * (d / 3) ** 2 + nodes
-    keys = (states, "horizon", "episode", "plan_margin", "cost_order")
+    keys = (states, "horizon", "episode", "plan_margin", "plan_horizon", "cost_order")
     terms = [MemoryTerm(keys, "I2C's beliefs and controllers", F32 * N * horizon * per_step)]
     if hasattr(config, "cost_order"):
         terms.append(MemoryTerm(("cost_order", states), "I2C's nudge nodes", F32 * N * nodes * d))
@@ -514,7 +521,9 @@ def _mbrl_memory(c) -> list:
     env_id = _env_id(c, "env")
     qube = env_id.startswith("Qube")
     n = 4 if qube else 2
-    horizon = HORIZONS[env_id] + _size(c, "plan_margin", 0 if qube else 40)
+    horizon = getattr(c, "plan_horizon", 0) or (
+        HORIZONS[env_id] + _size(c, "plan_margin", 0 if qube else 40)
+    )
     states = max(_size(c, "initial_states"), _size(c, "plan_states"))
     plan = [
         t._replace(bytes=t.bytes * states / _size(c, "initial_states"))
@@ -526,8 +535,8 @@ def _mbrl_memory(c) -> list:
                    4 * F32 * _size(c, "budget") * (3 * n + 4)),
         _rollouts(("explore_episodes", "explore_horizon"), "the exploration episodes",
                   _size(c, "explore_episodes"), _size(c, "explore_horizon"), 3 * n + 3),
-        _rollouts(("episodes",), "an iteration's real episodes", _size(c, "episodes"),
-                  HORIZONS[env_id], 3 * n + 3),
+        _rollouts(("episodes", "act_horizon"), "an iteration's real episodes",
+                  _size(c, "episodes"), _size(c, "act_horizon", HORIZONS[env_id]), 3 * n + 3),
         _rollouts(("eval_states",), "the evaluation roll-outs",
                   2 * _size(c, "eval_states", 20), HORIZONS[env_id], 3 * n + 3),
         *_net_terms(c),

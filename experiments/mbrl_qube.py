@@ -58,7 +58,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, option, register
+from experiments.core import RunContext, option, redefault, register
 from experiments.mbrl_common import MBRLConfig, Task, run_loop
 
 __all__ = ["MBRLQubeConfig", "SAC_RETURN", "SAC_RETURNS", "qube_problem", "run"]
@@ -86,16 +86,10 @@ class MBRLQubeConfig(MBRLConfig):
     episodes: int = option(2, "real episodes of the acting policy per iteration")
     budget: int = option(30_000, "real env steps, exploration included")
     iterations: int = option(40, "iteration limit (the budget binds first)")
-    plan_states: int = option(10, "policy acting: planning starts drawn afresh each iteration")
-    plan_spread: float = option(
-        0.0, "policy acting: the share of the planning starts spread (0: the env's reset only)"
-    )
-    dagger_epochs: int = option(40, "policy acting: training epochs per DAgger round")
-    catch_zone: float = option(
-        0.35,
-        "within this many rad of upright the acting controllers (or policy) hand over to the "
-        "LQR of the fitted model at upright (0: no catch)",
-    )
+    plan_states: int = redefault(MBRLConfig, "plan_states", 10)
+    plan_spread: float = redefault(MBRLConfig, "plan_spread", 0.0)
+    dagger_epochs: int = redefault(MBRLConfig, "dagger_epochs", 40)
+    catch_zone: float = redefault(MBRLConfig, "catch_zone", 0.35)
     hidden: int = option(128, "SNGP width")
     num_features: int = option(256, "random Fourier features")
     epochs: int = option(100, "training epochs per iteration")
