@@ -228,8 +228,8 @@ def save_controllers(
         env_cost=np.asarray(env_cost),
         env_id=np.asarray(env_id),
         **({} if reward is None else {"reward": np.asarray(reward)}),
-        **({} if catch is None else {f"catch_{k}": np.asarray(v) for k, v in
-                                     zip(catch._fields, catch, strict=True)}),
+        **({} if catch is None else {f"catch_{k}": np.asarray(v)
+                                     for k, v in catch.as_dict().items()}),
     )  # fmt: skip
     atomic_write_bytes(path, buf.getvalue())
 

@@ -51,7 +51,7 @@ import numpy as np
 from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import evaluate
-from jmbrl.loop.mbrl import LoopSpec, iterate, real_transitions, state_error
+from jmbrl.loop.mbrl import LoopSpec, frozen_model_step, iterate, real_transitions, state_error
 from jmbrl.loop.policies import caught
 from jmbrl.utils.stages import Stages
 
@@ -528,15 +528,10 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
     def terminated(x):
         return env.terminated(env.params, x)
 
-    def step(x, u):
-        # a real episode ends at its done; in the model the state stays where it ended
-        # (the Qube's box) instead of running on where the model has no data and diverges
-        return jnp.where(terminated(x), x, spec.dynamics(params, x, u))
-
     return dagger(
         _expert(spec, plan, ok),
         learner,
-        step,
+        frozen_model_step(spec, params),
         reward,
         starts,
         distill.config,

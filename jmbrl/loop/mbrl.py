@@ -57,6 +57,7 @@ from jmbrl.utils.stages import Stages
 __all__ = [
     "IterateResult",
     "caught_controllers",
+    "frozen_model_step",
     "Iteration",
     "LoopSpec",
     "acting_rows",
@@ -413,47 +414,57 @@ def _keep_failed(plan, previous, k: int):
             cov=jnp.broadcast_to(ctrl.cov[first], ctrl.cov.shape),
         )
 
-    def pick(new, old):
-        mask = jnp.asarray(ok).reshape((-1,) + (1,) * (new.ndim - 1))
-        return jnp.where(mask, new, old)
-
-    return ctrl._replace(
-        K=pick(ctrl.K, previous.K), k=pick(ctrl.k, previous.k), cov=pick(ctrl.cov, previous.cov)
-    )
+    return _pick_rows(ok, ctrl, previous)
 
 
-def _model_returns(spec: LoopSpec, params, controller, x0, catch=None) -> np.ndarray:
-    """``[N]`` the returns of ``controller`` (one per row of ``x0``) on the model's mean step,
-    with the env's reward and ``done`` (-inf where the model diverged)."""
+def _pick_rows(mask, new, old):
+    """The TVLGC ``[N, ...]`` with row ``i`` from ``new`` where ``mask[i]``, else ``old``."""
+
+    def pick(a, b):
+        return jnp.where(jnp.asarray(mask).reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+    return new._replace(K=pick(new.K, old.K), k=pick(new.k, old.k), cov=pick(new.cov, old.cov))
+
+
+def frozen_model_step(spec: LoopSpec, params):
+    """``step(x, u) -> x'``: the model's mean step, frozen at a ``done`` state (a real episode
+    ends there; the model, with no data past the box, would diverge)."""
     env = spec.env
 
-    def step(key, x, u):
-        # frozen at a done, as a real episode ends there (the model diverges past the box)
-        del key
+    def step(x, u):
         return jnp.where(env.terminated(env.params, x), x, spec.dynamics(params, x, u))
 
-    policies = spec.acting_policies(controller, catch)
-    ev = evaluate(env, policies, x0, horizon=spec.episode, step=step)
+    return step
+
+
+def _model_returns(spec: LoopSpec, params, controllers, x0, catch=None) -> np.ndarray:
+    """``[S, N]`` the returns on the model's mean step (frozen at a ``done``, with the env's
+    reward) of each of ``S`` controller sets (``controllers``, a sequence of TVLGCs ``[N,
+    ...]``, one per row of ``x0``), in one roll-out program; -inf where the model diverged."""
+    n, sets = x0.shape[0], len(controllers)
+    stacked = jax.tree.map(lambda *a: jnp.concatenate(a), *controllers)
+    model = frozen_model_step(spec, params)
+    ev = evaluate(
+        spec.env,
+        spec.acting_policies(stacked, catch),
+        jnp.tile(x0, (sets, 1)),
+        horizon=spec.episode,
+        step=lambda key, x, u: model(x, u),
+    )
     returns = np.asarray(ev.returns, dtype=np.float64)
-    return np.where(np.asarray(ev.finite) & np.isfinite(returns), returns, -np.inf)
+    returns = np.where(np.asarray(ev.finite) & np.isfinite(returns), returns, -np.inf)
+    return returns.reshape(sets, n)
 
 
 def _keep_better(spec: LoopSpec, params, controller, previous, x0, catch=None):
     """Per state, the previous controller where the model predicts it a strictly higher
     return than the new one (both with ``catch``): ``(controllers, kept [N], model returns
     [N] of them)``."""
-    new = _model_returns(spec, params, controller, x0, catch)
-    old = _model_returns(spec, params, previous, x0, catch)
+    new, old = _model_returns(spec, params, (controller, previous), x0, catch)
     kept = old > new
-
-    def pick(a, b):
-        mask = jnp.asarray(kept).reshape((-1,) + (1,) * (a.ndim - 1))
-        return jnp.where(mask, b, a)
-
-    chosen = controller._replace(
-        K=pick(controller.K, previous.K),
-        k=pick(controller.k, previous.k),
-        cov=pick(controller.cov, previous.cov),
-    )
     returns = np.where(kept, old, new)
-    return chosen, kept, np.where(np.isfinite(returns), returns, np.nan)
+    return (
+        _pick_rows(~kept, controller, previous),
+        kept,
+        np.where(np.isfinite(returns), returns, np.nan),
+    )

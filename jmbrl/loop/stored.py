@@ -175,8 +175,6 @@ def _check_sac_fits_env(path: Path, spec: dict, env, env_id: str) -> None:
 
 def _stored_catch(path: Path, data: dict):
     """The :class:`jmbrl.control.Catch` a ``controllers.npz`` holds (``catch_*``), or None."""
-    import jax.numpy as jnp
-
     from jmbrl.control import Catch
 
     names = [f"catch_{k}" for k in Catch._fields]
@@ -185,7 +183,7 @@ def _stored_catch(path: Path, data: dict):
         return None
     if len(present) != len(names):
         raise ValueError(f"{path} holds {present} but not all of {names} (a damaged file)")
-    return Catch(*(jnp.asarray(data[k]) for k in names))
+    return Catch.from_dict({k[len("catch_") :]: data[k] for k in names})
 
 
 def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
