@@ -380,3 +380,36 @@ def test_mbrl_qube_500_takes_its_own_defaults_unless_typed():
         assert getattr(q500, key) == value, key
     typed = config_from_args(MBRLQubeConfig, ["--env", "Qube-500-v0", "--alpha", "2"])
     assert typed.alpha == 2.0 and typed.plan_horizon == 600
+
+
+@pytest.mark.compiled
+@pytest.mark.parametrize("acting", ["controllers", "policy"])
+def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
+    """Reference: jax's count of compiled programs per stage (``<stage>_compiles`` of each
+    row, :class:`jmbrl.utils.stages.Stages`). The data are sized so that every padded size
+    stays in its bucket over the three iterations (1 300, 1 500 and 1 700 real rows: the
+    row-wise programs' 2 048, the training set's 16 minibatches of 128, the evaluation split's
+    256): iterations 2 and 3 then compile nothing, in any stage."""
+    sizes = ["--explore_episodes", "13", "--explore_horizon", "100", "--episodes", "1"]
+    sizes += ["--initial_states", "2", "--epochs", "2", "--layers", "1", "--hidden", "16"]
+    sizes += ["--num_features", "16", "--budget", "100000", "--solved_cost", "1"]
+    sizes += ["--max_iterations", "3", "--plan_margin", "0", *NO_REF, "--acting", acting]
+    if acting == "policy":
+        sizes += ["--plan_states", "2", "--eval_states", "2", "--dagger_rounds", "2"]
+        sizes += ["--dagger_epochs", "2", "--policy_hidden", "16", "--policy_layers", "1"]
+        sizes += ["--policy_features", "16", "--dagger_buffer", "1000"]
+    out = tmp_path / "run"
+    args = ["mbrl-pendulum", *sizes, "--iterations", "3", "--quiet", "--out", str(out)]
+    assert main(args) == 0
+    rows = _metrics(out)["history"]
+    assert [r["env_steps"] for r in rows] == [1500, 1700, 1900]
+    stages = [k for k in rows[0] if k.endswith("_compiles")]
+    assert {"fit_compiles", "plan_compiles", "act_compiles", "eval_compiles"} <= set(stages)
+    assert sum(rows[0][k] for k in stages) > 0  # the first iteration compiles: counted at all
+    for r in rows[1:]:
+        got = {k: r[k] for k in stages}
+        if acting == "policy":
+            # DAgger's roll-out program is built per distillation around this iteration's
+            # expert and model step (constants of it): one program an iteration, known
+            assert got.pop("distil_compiles") == 1
+        assert got == {k: 0 for k in got}, r["iteration"]

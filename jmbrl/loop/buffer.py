@@ -92,6 +92,23 @@ class TransitionBuffer(NamedTuple):
             ((self.insert + k) % c).astype(jnp.int32),
         )
 
+    def extend(self, data: Transitions, size: int | None = None) -> TransitionBuffer:
+        """:meth:`add` from the host, compiled once per padded size instead of once per
+        ``k`` (the loop's new episodes end at their ``done``, so ``k`` changes every
+        iteration): the rows are padded to :func:`jmbrl.utils.rows.bucket` ``(k)``, or to
+        ``size >= k`` when given, and the padding is dropped."""
+        from jmbrl.utils.rows import bucket, pad_rows
+
+        k = int(data.states.shape[0])
+        if k == 0:
+            return self
+        jax.eval_shape(TransitionBuffer.add, self, data)  # add's shape checks; nothing runs
+        size = bucket(k) if size is None else int(size)
+        if size < k:
+            raise ValueError(f"extend: size={size} is less than the {k} new rows")
+        padded = Transitions(*(None if a is None else pad_rows(a, size) for a in data))
+        return _masked_add(self, padded, jnp.asarray(k, jnp.int32))
+
     def ordered(self) -> BufferRows:
         """:class:`BufferRows` ``(states [S, n], actions [S, m], next_states [S, n])`` of the
         ``S = size`` valid transitions, oldest first (numpy; outside ``jit``, as ``S`` is
@@ -101,3 +118,24 @@ class TransitionBuffer(NamedTuple):
         return BufferRows(
             *(np.asarray(a)[idx] for a in (self.states, self.actions, self.next_states))
         )
+
+
+@jax.jit
+def _masked_add(buf: TransitionBuffer, data: Transitions, k: jax.Array) -> TransitionBuffer:
+    """:meth:`TransitionBuffer.add` of the first ``k`` (traced) of ``data``'s rows: row ``j``
+    goes to ``(insert + j) % C``, the rows past ``k`` and all but the last ``C`` are dropped."""
+    c = buf.capacity
+    j = jnp.arange(data.states.shape[0])
+    valid = (j < k) & (j >= k - c)
+    idx = jnp.where(valid, (buf.insert + j) % c, c)  # c: out of bounds, dropped
+
+    def put(store, new):
+        return store.at[idx].set(new.astype(store.dtype), mode="drop")
+
+    return TransitionBuffer(
+        put(buf.states, data.states),
+        put(buf.actions, data.actions),
+        put(buf.next_states, data.next_states),
+        jnp.minimum(buf.size + k, c).astype(jnp.int32),
+        ((buf.insert + k) % c).astype(jnp.int32),
+    )

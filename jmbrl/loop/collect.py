@@ -131,7 +131,9 @@ def collect(
 
     A policy that is a closure is a constant of its roll-out, so each call compiles afresh
     (about a second for the pendulum): collect many episodes per call rather than few. A
-    policy that is a :class:`jax.tree_util.Partial` (e.g.
+    :class:`PerState` in the true system runs a program cached per env, settings and its
+    ``make``, with its ``rows`` an argument. A policy that is a
+    :class:`jax.tree_util.Partial` (e.g.
     :func:`jmbrl.agents.sngp_policy.as_policy`) in the true system is an argument of a
     program cached per env, horizon and dither: a new policy of the same function (the
     loop's next iteration) runs without compiling again.
@@ -170,6 +172,10 @@ def collect(
         # the policy is an argument of a program cached per env and settings: a new
         # iteration's policy of the same function runs without compiling again
         traj = _cached_program(env, *settings)(keys, x0, policy)
+    elif rows is not None and default_step:
+        # per-state policies: their rows are an argument of a program cached per env,
+        # settings and ``make`` (the loop's controllers compile once per run)
+        traj = _cached_per_state(env, make, *settings)(keys, x0, rows)
     else:  # a closure: its values are constants of a program compiled for this call
         one = _episode(env, make, step, *settings)
         traj = jax.jit(jax.vmap(one))(keys, x0, rows)
@@ -201,6 +207,15 @@ def _episode(env, make, step, horizon: int, dither_std: float, dither_correlatio
         )
 
     return one
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_per_state(env, make, horizon: int, dither_std: float, dither_correlation: float):
+    """``program(keys [E], x0 [E, n], rows) -> Trajectory``: :func:`collect`'s episodes of a
+    :class:`PerState` in the true system, compiled once per env, ``make`` and settings."""
+    return jax.jit(
+        jax.vmap(_episode(env, make, env_step(env), horizon, dither_std, dither_correlation))
+    )
 
 
 @functools.lru_cache(maxsize=64)

@@ -53,6 +53,7 @@ from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import evaluate
 from jmbrl.loop.mbrl import LoopSpec, frozen_model_step, iterate, real_transitions, state_error
 from jmbrl.loop.policies import caught
+from jmbrl.utils.rows import map_rows
 from jmbrl.utils.stages import Stages
 
 __all__ = [
@@ -459,9 +460,11 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
             new = jax.tree.map(lambda a, b: np.concatenate([a, b]), new, guided)
         if not np.all(np.isfinite(np.asarray(new.next_states))):
             raise FloatingPointError("the collected transitions contain NaN or inf")
-        pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
+        # both compiled once per size bucket (jmbrl.utils.rows), not per episode length
+        most = (spec.episodes + spec.guide_episodes) * spec.act_episode  # none ends early
+        pred = map_rows(spec.dynamics, params, new.states, new.actions, size=most)
         model_error = np.sqrt(np.mean(state_error(pred, new.next_states, env.angle_dims) ** 2, 0))
-        buffer = state.buffer.add(new)
+        buffer = state.buffer.extend(new, size=most)
 
     with stages("eval"):
         evaluations = {

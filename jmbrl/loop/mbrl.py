@@ -52,6 +52,7 @@ from jmbrl.loop.buffer import TransitionBuffer
 from jmbrl.loop.collect import Transitions, collect
 from jmbrl.loop.evaluate import Evaluation, evaluate
 from jmbrl.loop.policies import PerState
+from jmbrl.utils.rows import map_rows
 from jmbrl.utils.stages import Stages
 
 __all__ = [
@@ -217,9 +218,23 @@ def caught_controllers(env, controller, catch=None) -> PerState:
     upright when given (:func:`jmbrl.loop.policies.caught`)."""
     if catch is None:
         return PerState.controllers(controller)
+    n = int(controller.k.shape[0])
+    # the catch goes into the rows (one copy per state), so the roll-out program takes it as
+    # an argument and compiles once per run, not once per iteration's catch
+    shared = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), catch)
+    return PerState(_caught_maker(env), (controller, shared))
+
+
+@functools.lru_cache(maxsize=16)
+def _caught_maker(env):
+    """``make((controller, catch)) -> policy`` of :func:`caught_controllers`, one per env."""
     from jmbrl.loop.policies import caught
 
-    return PerState(lambda c: caught(env, c.as_policy(), catch), controller)
+    def make(row):
+        ctrl, catch = row
+        return caught(env, ctrl.as_policy(), catch)
+
+    return make
 
 
 class Iteration(NamedTuple):
@@ -372,11 +387,13 @@ def iterate(
         )
         new = real_transitions(traj)
         _check_finite("the collected transitions", new.next_states)
-        pred = jax.vmap(functools.partial(spec.dynamics, params))(new.states, new.actions)
+        # both compiled once per size bucket (jmbrl.utils.rows), not per episode length
+        most = spec.episodes * spec.act_episode  # the rows of episodes that never end early
+        pred = map_rows(spec.dynamics, params, new.states, new.actions, size=most)
         _check_finite("the model's predictions", pred)
         err = state_error(pred, new.next_states, env.angle_dims)
         model_error = np.sqrt(np.mean(err**2, axis=0))
-        buffer = buffer.add(new)
+        buffer = buffer.extend(new, size=most)
 
     with stages("eval"):
         ev = jax.tree.map(np.asarray, evaluate(env, controllers, x0, horizon=spec.episode))

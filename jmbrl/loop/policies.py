@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -16,7 +17,12 @@ Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 class PerState(NamedTuple):
     """One policy per initial state: ``make(row)`` is the policy of ``row``, a slice of
     ``rows`` (a pytree with a leading axis, one entry per initial state; e.g. the I2C
-    controllers, ``PerState.controllers(result.controller)``)."""
+    controllers, ``PerState.controllers(result.controller)``).
+
+    :func:`jmbrl.loop.collect` in the true system compiles its roll-out once per ``make``
+    (and env and settings), with ``rows`` an argument: keep ``make`` a stable function (a
+    module-level one, or one built once) and the values in ``rows``, and the next
+    iteration's controllers run without compiling again."""
 
     make: Callable[[Any], Policy]
     rows: Any
@@ -25,7 +31,7 @@ class PerState(NamedTuple):
     def controllers(cls, ctrl) -> PerState:
         """Each controller of a stacked :class:`~jmbrl.control.TVLGC` (``k [N, T, m]``) as
         the deterministic policy of its own initial state."""
-        return cls(lambda c: c.as_policy(), ctrl)
+        return cls(_controller_policy, ctrl)
 
     def take(self, rows) -> PerState:
         """The policies of ``rows`` (integer indices, repeats allowed), e.g. to cycle ``N``
@@ -37,18 +43,36 @@ class PerState(NamedTuple):
         return int(jax.tree.leaves(self.rows)[0].shape[0])
 
 
+def _controller_policy(ctrl) -> Policy:
+    return ctrl.as_policy()
+
+
 def caught(env, policy: Policy, catch=None) -> Policy:
     """``policy`` switched to ``catch`` (a :class:`jmbrl.control.Catch`, e.g. the loop's LQR
     at upright) within its zone of upright (``env.angle_from_upright``); ``policy`` itself
     when ``catch`` is None."""
     if catch is None:
         return policy
+    if isinstance(policy, jax.tree_util.Partial):
+        # stays a Partial with the policy and the catch as its arguments, so a roll-out
+        # program cached on the function (jmbrl.loop.collect) runs the next iteration's
+        # policy and catch without compiling again
+        return jax.tree_util.Partial(_caught_call(env), policy, catch)
+    return functools.partial(_caught_call(env), policy, catch)
+
+
+@functools.lru_cache(maxsize=16)
+def _caught_call(env):
+    """``call(policy, catch, *args)``: :func:`caught`'s policy, one function per env."""
     from jmbrl.control import with_catch
 
     def upright(x):
         return env.angle_from_upright(env.params, x)
 
-    return with_catch(policy, catch, upright, env.angle_dims)
+    def call(policy, catch, key, x, t):
+        return with_catch(policy, catch, upright, env.angle_dims)(key, x, t)
+
+    return call
 
 
 def from_observation(env, obs_policy: Policy) -> Policy:

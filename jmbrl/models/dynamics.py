@@ -23,6 +23,7 @@ Usage::
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -41,6 +42,7 @@ from jmbrl.models.transforms import (
     validate_regression_data,
 )
 from jmbrl.utils.checks import check_array
+from jmbrl.utils.rows import map_rows
 
 __all__ = [
     "DynamicsFit",
@@ -149,6 +151,21 @@ def encode_inputs(spec: DynamicsSpec, x: jax.Array, u: jax.Array) -> jax.Array:
     )
 
 
+@functools.lru_cache(maxsize=32)
+def _row_encoder(spec: DynamicsSpec):
+    """``(None, x [n], u [m], x' [n]) -> (model input, state delta)`` of one transition."""
+
+    def encode(_, x, u, x_next):
+        return encode_inputs(spec, x, u), x_next - x
+
+    return encode
+
+
+def _whiten_rows(whitenings, inputs, targets):
+    x_white, y_white = whitenings
+    return x_white.apply(inputs), y_white.apply(targets)
+
+
 def fit_dynamics(
     model: nn.Module,
     spec: DynamicsSpec,
@@ -172,12 +189,14 @@ def fit_dynamics(
         raise ValueError(
             f"spec.angle_dims {spec.angle_dims} name a dimension past the state's {states.shape[1]}"
         )
-    inputs = encode_inputs(spec, jnp.asarray(states), actions)
-    targets = jnp.asarray(next_states) - jnp.asarray(states)
+    # row-wise programs compiled once per size bucket (jmbrl.utils.rows): the loop refits on
+    # data that grow every iteration
+    inputs, targets = map_rows(_row_encoder(spec), None, states, actions, next_states)
     validate_regression_data(inputs, targets)
     x_white = fit_whitening(inputs, "zca")
     y_white = fit_whitening(targets, "standard")
-    result = fit(model, x_white.apply(inputs), y_white.apply(targets), config, key, log=log)
+    x_in, y_in = map_rows(_whiten_rows, (x_white, y_white), inputs, targets)
+    result = fit(model, x_in, y_in, config, key, log=log)
     return DynamicsFit(DynamicsModel(model, result.variables, spec, x_white, y_white), result)
 
 
@@ -333,8 +352,12 @@ def model_pair(
     def applied(x, u):
         return u if command is None else command(x, u)
 
+    def applied_rows(_, x, u):
+        return applied(x, u)
+
     def fit_fn(key, states, actions, next_states):
-        actions = jax.vmap(applied)(jnp.asarray(states), jnp.asarray(actions))
+        if command is not None:  # one program per size bucket (jmbrl.utils.rows)
+            actions = map_rows(applied_rows, None, states, actions)
         dm, result = fit_dynamics(model, spec, states, actions, next_states, config, key, log=None)
         return (dm.variables, dm.input_whitening, dm.target_whitening), result
 

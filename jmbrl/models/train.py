@@ -40,6 +40,7 @@ import numpy as np
 import optax
 
 from jmbrl.models.transforms import validate_regression_data
+from jmbrl.utils.rows import bucket, pad_rows
 
 __all__ = [
     "EpochHistory",
@@ -483,11 +484,11 @@ def fit(
     )  # fmt: skip
 
 
-def split_draws(key: jax.Array, n: int) -> jax.Array:
+def split_draws(key: jax.Array, n: int) -> np.ndarray:
     """``[n]`` uniforms whose stable argsort orders :func:`fit`'s rows (the first
     ``n_eval`` evaluate), drawn at :func:`padded_rows` ``(n, 1)`` so their program compiles
     once per doubling of ``n``."""
-    return jax.random.uniform(key, (padded_rows(n, 1),))[:n]
+    return np.asarray(jax.random.uniform(key, (padded_rows(n, 1),)))[:n]  # cut on the host
 
 
 def padded_rows(n: int, batch_size: int) -> int:
@@ -540,9 +541,18 @@ def _fit_programs(model, batch_size, max_batches, optimizer_settings, shardings=
         )
         return params, stats, opt_state, losses.sum() / steps
 
-    def evaluate(params, stats, consts, x, y, num_data):
+    def evaluate(params, stats, consts, x, y, n_eval, num_data):
+        # the loss is a per-point mean plus a constant (the ELBO's KL / num_data), so the
+        # mean of one-row losses over the n_eval real rows is the loss of the n_eval rows,
+        # and the padded rows (jmbrl.utils.rows.bucket) drop out
         variables = {"params": params, **stats, **consts}
-        return model_loss(model, num_data)(variables, x, y, train=False)
+        loss_fn = model_loss(model, num_data)
+
+        def one(xi, yi):
+            return loss_fn(variables, xi[None], yi[None], train=False)
+
+        losses = jax.vmap(one)(x, y)
+        return jnp.sum(jnp.where(jnp.arange(x.shape[0]) < n_eval, losses, 0.0)) / n_eval
 
     jit = functools.partial(jax.jit, out_shardings=replicated)
     return jit(optimizer.init), jit(epoch), jit(evaluate)
@@ -600,5 +610,15 @@ def train_model(
         )
     xp, yp = padded(x), padded(y)
     n_valid = jnp.asarray(n_train, jnp.int32)
-    eval_args = (jnp.asarray(x_eval), jnp.asarray(y_eval), n_valid) if n_eval else None
+    eval_pad = bucket(n_eval)  # one evaluation program per size bucket, not per n_eval
+    eval_args = (
+        (
+            pad_rows(x_eval, eval_pad),
+            pad_rows(y_eval, eval_pad),
+            jnp.asarray(n_eval, x.dtype),
+            n_valid,
+        )
+        if n_eval
+        else None
+    )
     return _run_programs(programs, variables, ((xp, yp, n_valid), eval_args), config, key, log)

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jmbrl.utils.rows import masked_moments
+
 __all__ = [
     "Whitening",
     "clamp_actions",
@@ -73,13 +75,13 @@ def fit_whitening(x: jax.Array, method: str = "zca", eps: float = 1e-6) -> White
     x = jnp.asarray(x)
     if x.ndim != 2 or x.shape[0] < 2:
         raise ValueError(f"fit_whitening needs data of shape [n >= 2, d], got {tuple(x.shape)}")
-    mean = x.mean(axis=0)
-    if method == "standard":
-        std = jnp.sqrt(x.var(axis=0) + eps)
-        return Whitening(mean, jnp.diag(1.0 / std), jnp.diag(std))
-    if method != "zca":
+    if method not in ("zca", "standard"):
         raise ValueError(f"unknown whitening method {method!r}; use 'zca' or 'standard'")
-    cov = jnp.cov(x, rowvar=False).reshape(x.shape[1], x.shape[1])
+    # one program per size bucket, not per number of rows (the loop refits on data that grow)
+    mean, cov, var = masked_moments(x)
+    if method == "standard":
+        std = jnp.sqrt(var + eps)
+        return Whitening(mean, jnp.diag(1.0 / std), jnp.diag(std))
     s, u = jnp.linalg.eigh(0.5 * (cov + cov.T))
     s = jnp.maximum(s, 0.0) + eps
     matrix = (u * s**-0.5) @ u.T

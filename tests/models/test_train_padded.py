@@ -125,3 +125,21 @@ def test_refit_on_more_rows_of_the_bucket_compiles_no_training_program():
     crossed = compiles(700)
     assert first[0] >= 3 and grown[0] <= 2, (first, grown)
     assert crossed[0] >= 1 and crossed[1] > 2 * grown[1], (grown, crossed)
+
+
+@pytest.mark.parametrize("value", [0.0, 1e6])
+def test_padded_evaluation_is_the_loss_of_the_real_rows(value):
+    """The evaluation program on 7 real rows padded to 8 (with zeros, or with 1e6) equals the
+    model's own loss on the 7 rows (the per-point ELBO with ``num_data = 20``): the padding
+    drops out of the mean of the one-row losses."""
+    x, y = _data(7, seed=3)
+    _, _, eval_fn = _fit_programs(MODEL, 4, 2, (0.05, 0.0, "constant", 0))
+    variables = MODEL.init(jax.random.key(1), x[:1])
+    params, stats, consts = split_variables(variables)
+
+    def padded(a):
+        return jnp.asarray(np.concatenate([a, np.full((1, *a.shape[1:]), value, a.dtype)]))
+
+    got = eval_fn(params, stats, consts, padded(x), padded(y), jnp.float32(7), jnp.int32(20))
+    want = MODEL.apply(variables, x, y, 20, method="loss", train=False)
+    np.testing.assert_allclose(float(got), float(want), rtol=1e-5)
