@@ -45,7 +45,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, option, register
+from experiments.core import RunContext, option, redefault, register
 from experiments.mbrl_common import MBRLConfig, Task, run_loop
 
 __all__ = ["MBRLPendulumConfig", "run"]
@@ -66,6 +66,10 @@ class MBRLPendulumConfig(MBRLConfig):
     spread_misses: int = option(
         1, "policy acting, solved: spread evaluation starts allowed to miss (of --eval_states)"
     )
+    # the LQR catch near upright: with the policy acting, seeds 0-4 solve at 700-900 real
+    # steps (1 500 / 700 / 900 / 1 100 / 900 without) and every last policy swings up from
+    # 100 of 100 fresh spread starts (seed 1: 93 without); BENCHMARKS.md
+    catch_zone: float = redefault(MBRLConfig, "catch_zone", 0.35)
 
     POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "solved_cost")
 
