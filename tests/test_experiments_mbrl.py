@@ -101,7 +101,8 @@ def test_mbrl_pendulum_policy_acting_stores_policies_and_resumes_after_a_kill(tm
     (just after iteration 1's state is saved) and ``--resume DIR`` alone end with the
     uninterrupted run's result."""
     from jmbrl.agents.sngp_policy import as_policy, load_sngp_policy
-    from jmbrl.loop import evaluate, load_run
+    from jmbrl.control import Catch
+    from jmbrl.loop import caught, evaluate, load_run
     from jmbrl.models.dynamics import load_dynamics
 
     full = tmp_path / "full"
@@ -116,8 +117,10 @@ def test_mbrl_pendulum_policy_acting_stores_policies_and_resumes_after_a_kill(tm
     pm, info = load_sngp_policy(full / "iter_2" / "policy")
     assert info["env_id"] == "Pendulum-v0"
     env = make("Pendulum-v0")
+    catch = Catch.from_dict(info["catch"])  # the default catch acted with the policy
+    assert float(catch.zone) == pytest.approx(0.35)
     for name in ("env", "spread"):
-        ev = evaluate(env, as_policy(pm), jnp.asarray(got["eval_starts"][name]))
+        ev = evaluate(env, caught(env, as_policy(pm), catch), jnp.asarray(got["eval_starts"][name]))
         np.testing.assert_allclose(ev.returns, last[f"eval_returns_{name}"], rtol=1e-4, atol=1e-3)
         assert int(ev.success.sum()) == last[f"eval_success_{name}"]
     dm, dinfo = load_dynamics(full / "iter_2" / "model")
@@ -127,7 +130,10 @@ def test_mbrl_pendulum_policy_acting_stores_policies_and_resumes_after_a_kill(tm
     assert (run.experiment, run.iterations, run.failed) == ("mbrl-pendulum", (1, 2), None)
     assert run.metrics == got and run.config["acting"] == "policy"
     stored = run.policy()  # the last iteration's
-    assert (stored.label, stored.env_id) == ("SNGP", "Pendulum-v0")
+    assert (stored.label, stored.env_id) == (
+        "SNGP with the LQR catch within 0.35 rad",
+        "Pendulum-v0",
+    )
     ev = evaluate(env, stored.as_loop_policy(), jnp.asarray(got["eval_starts"]["env"]))
     np.testing.assert_allclose(ev.returns, last["eval_returns_env"], rtol=1e-4, atol=1e-3)
     assert run.model(iteration=1).info["iteration"] == 1
@@ -389,7 +395,8 @@ def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
     row, :class:`jmbrl.utils.stages.Stages`). The data are sized so that every padded size
     stays in its bucket over the three iterations (1 300, 1 500 and 1 700 real rows: the
     row-wise programs' 2 048, the training set's 16 minibatches of 128, the evaluation split's
-    256): iterations 2 and 3 then compile nothing, in any stage."""
+    256): iterations 2 and 3 then compile nothing, in any stage (with the policy acting,
+    DAgger's roll-outs in the model included)."""
     sizes = ["--explore_episodes", "13", "--explore_horizon", "100", "--episodes", "1"]
     sizes += ["--initial_states", "2", "--epochs", "2", "--layers", "1", "--hidden", "16"]
     sizes += ["--num_features", "16", "--budget", "100000", "--solved_cost", "1"]
@@ -407,9 +414,4 @@ def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
     assert {"fit_compiles", "plan_compiles", "act_compiles", "eval_compiles"} <= set(stages)
     assert sum(rows[0][k] for k in stages) > 0  # the first iteration compiles: counted at all
     for r in rows[1:]:
-        got = {k: r[k] for k in stages}
-        if acting == "policy":
-            # DAgger's roll-out program is built per distillation around this iteration's
-            # expert and model step (constants of it): one program an iteration, known
-            assert got.pop("distil_compiles") == 1
-        assert got == {k: 0 for k in got}, r["iteration"]
+        assert {k: r[k] for k in stages} == {k: 0 for k in stages}, r["iteration"]

@@ -33,6 +33,7 @@ state=loaded)`` continues with the next round and ends as the uninterrupted run 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -241,10 +242,38 @@ def _episodes(
 
     The returns follow gym's ``done`` (as :func:`jmbrl.envs.rollout.episode_returns`): with
     ``terminated(x_t)`` true at step ``t``, that step's reward counts and later ones do not.
-    The roll-outs themselves run the whole horizon."""
+    The roll-outs themselves run the whole horizon.
+
+    An ``expert`` and a ``step`` that are both :class:`jax.tree_util.Partial` are arguments
+    of a program cached per ``learner.policy``, ``reward``, ``T`` and ``terminated``: the
+    loop's next distillation (a new plan's mixture, a refitted model) compiles nothing.
+    Otherwise they are constants of a program compiled for this call."""
+    if isinstance(expert, jax.tree_util.Partial) and isinstance(step, jax.tree_util.Partial):
+        return functools.partial(
+            _cached_episodes(learner.policy, reward, T, terminated), expert, step
+        )
+    one = _episode_fn(expert, learner.policy, step, reward, T, terminated)
+    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_episodes(policy_of: Callable, reward: Callable, T: int, terminated):
+    """``program(expert, step, params, beta, x0 [E, o], keys [E])``: :func:`_episodes` with
+    the expert and the step as arguments, compiled once per policy, reward, horizon and
+    termination (jit's own cache for their shapes)."""
+
+    def program(expert, step, params, beta, x0, keys):
+        one = _episode_fn(expert, policy_of, step, reward, T, terminated)
+        return jax.vmap(one, in_axes=(None, None, 0, 0))(params, beta, x0, keys)
+
+    return jax.jit(program)
+
+
+def _episode_fn(expert, policy_of, step, reward, T: int, terminated):
+    """``run_episode(params, beta, x0 [o], key) -> (xs [T, o], labels [T, m], return [])``."""
 
     def run_episode(params, beta, x0, key):
-        policy = learner.policy(params)
+        policy = policy_of(params)
 
         def body(carry, inp):
             x, running = carry  # running: no done before this step
@@ -263,7 +292,7 @@ def _episodes(
         _, (xs, labels, r) = jax.lax.scan(body, start, (jnp.arange(T), keys))
         return xs, labels, jnp.sum(r)
 
-    return jax.jit(jax.vmap(run_episode, in_axes=(None, None, 0, 0)))
+    return run_episode
 
 
 def _aggregate(buffer, xs: np.ndarray, labels: np.ndarray, size: int):

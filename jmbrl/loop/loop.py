@@ -492,21 +492,37 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
 
 def _expert(spec: LoopSpec, plan, ok):
     """DAgger's expert ``expert(key, x, t) -> u``: the mixture of the plan's controllers
-    (failed starts weighted 0), its action clipped to the env's bound."""
-    from jmbrl.agents.dagger import mixture_from_i2c, mixture_policy
+    (failed starts weighted 0), its action clipped to the env's bound; a
+    :class:`jax.tree_util.Partial` of the mixture, so that DAgger's roll-out program takes
+    each iteration's plan as an argument."""
+    from jmbrl.agents.dagger import mixture_from_i2c
 
     mix = mixture_from_i2c(plan, bandwidth=spec.distill.bandwidth)
     mix = mix._replace(log_prior=jnp.where(jnp.asarray(ok), mix.log_prior, -jnp.inf))
-    mixture = mixture_policy(mix)
-    bound = spec.env.action_bound
+    return jax.tree_util.Partial(_clipped_mixture, mix, jnp.asarray(spec.env.action_bound))
 
-    def expert(key, x, t):
-        # label what the expert does: the env clips its commands to the action bound, so an
-        # unclipped label (tens of volts where the learner strays from a plan) is an outlier
-        # the learner's standardised fit would chase for nothing
-        return jnp.clip(mixture(key, x, t), -bound, bound)
 
-    return expert
+def _clipped_mixture(mix, bound, key, x, t):
+    from jmbrl.agents.dagger import mixture_policy
+
+    # label what the expert does: the env clips its commands to the action bound, so an
+    # unclipped label (tens of volts where the learner strays from a plan) is an outlier
+    # the learner's standardised fit would chase for nothing
+    return jnp.clip(mixture_policy(mix)(key, x, t), -bound, bound)
+
+
+@functools.lru_cache(maxsize=16)
+def _env_terms(env):
+    """``(reward(x, u), terminated(x))`` of ``env``, one pair per env (stable functions, so
+    DAgger's cached roll-out program is found again)."""
+
+    def reward(x, u):
+        return env.reward(env.params, x, u)
+
+    def terminated(x):
+        return env.terminated(env.params, x)
+
+    return reward, terminated
 
 
 def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
@@ -525,12 +541,7 @@ def _distil(spec: LoopSpec, params, plan, x0, ok, previous, key):
     def starts(key, num):
         return x0[good[jax.random.randint(key, (num,), 0, good.shape[0])]]
 
-    def reward(x, u):
-        return env.reward(env.params, x, u)
-
-    def terminated(x):
-        return env.terminated(env.params, x)
-
+    reward, terminated = _env_terms(env)
     return dagger(
         _expert(spec, plan, ok),
         learner,

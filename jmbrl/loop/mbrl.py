@@ -445,11 +445,16 @@ def _pick_rows(mask, new, old):
 
 def frozen_model_step(spec: LoopSpec, params):
     """``step(x, u) -> x'``: the model's mean step, frozen at a ``done`` state (a real episode
-    ends there; the model, with no data past the box, would diverge)."""
-    env = spec.env
+    ends there; the model, with no data past the box, would diverge). A
+    :class:`jax.tree_util.Partial` of ``params``, so a program that takes it as an argument
+    (DAgger's roll-outs) runs the next refit without compiling again."""
+    return jax.tree_util.Partial(_frozen_step(spec.env, spec.dynamics), params)
 
-    def step(x, u):
-        return jnp.where(env.terminated(env.params, x), x, spec.dynamics(params, x, u))
+
+@functools.lru_cache(maxsize=16)
+def _frozen_step(env, dynamics):
+    def step(params, x, u):
+        return jnp.where(env.terminated(env.params, x), x, dynamics(params, x, u))
 
     return step
 
