@@ -21,6 +21,10 @@ hand-written controller) from the env's own reset, the pendulum hanging. Then ea
 With ``--acting controllers`` the I2C controllers themselves act from the ``N`` fixed
 evaluation starts (cycling) and are evaluated from them: bound to those starts.
 
+Whatever acts hands over, within ``--catch_zone`` rad of upright (default 0.35; 0: off), to
+the LQR of the iteration's model at upright (:func:`jmbrl.control.balance_lqr`), in the real
+episodes and in the evaluation alike; the catch is stored with the policy or controllers.
+
 Solved: the policy swings up and holds from every ``env`` start and all but
 ``--spread_misses`` of the ``spread`` starts (controllers: all ``N``), with a mean cost of at
 most ``--solved_cost`` over every evaluation episode; else the run stops when the next
