@@ -92,6 +92,11 @@ class MBRLConfig:
         "controllers acting: per start, the previous controller acts again where the refit "
         "model predicts it a higher return than the new plan's",
     )
+    warm_model: int = option(
+        0,
+        "from the second fit on, train the model on from the last iteration's for this many "
+        "epochs instead of afresh for --epochs (0: afresh)",
+    )
     plan_margin: int = option(40, "steps I2C plans past the episode")
     plan_horizon: int = option(
         0,
@@ -121,6 +126,8 @@ class MBRLConfig:
         for key in self.POSITIVE_FLOATS:
             if not getattr(self, key) > 0:  # also NaN
                 raise ValueError(f"--{key} must be > 0, got {getattr(self, key)}")
+        if self.warm_model < 0:
+            raise ValueError(f"--warm_model must be >= 0 epochs, got {self.warm_model}")
         if not 0.0 <= self.plan_spread <= 1.0:
             raise ValueError(f"--plan_spread must be in [0, 1], got {self.plan_spread}")
         if self.explore_episodes * self.explore_horizon > self.budget:
@@ -290,6 +297,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         dither_std=config.dither_std,
         warm_start=config.warm_start,
         keep_better=config.keep_better,
+        warm_model=config.warm_model,
         catch_zone=config.catch_zone,
         acting=config.acting,
         explore=explore,

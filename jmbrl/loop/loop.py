@@ -366,7 +366,9 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
 
     k = state.iteration + 1
     x0 = jnp.asarray(spec.plan_starts)
-    buffer, it = iterate(spec, jax.random.fold_in(state.key, k), k, state.buffer, x0, state.plan)
+    buffer, it = iterate(
+        spec, jax.random.fold_in(state.key, k), k, state.buffer, x0, state.plan, state.model_params
+    )
     env_steps = state.env_steps + int(it.new.states.shape[0])
     evaluations = {}
     stages = Stages()
@@ -408,7 +410,7 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
     stages = Stages()
 
     with stages("fit"):
-        params, model_info = spec.fit(key_fit, *state.buffer.ordered())
+        params, model_info = spec.fit_model(key_fit, state.buffer, state.model_params)
         jax.block_until_ready(params)
 
     with stages("plan"):

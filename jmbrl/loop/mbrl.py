@@ -90,6 +90,10 @@ class LoopSpec:
             model predicts it a higher return than the new plan's (both rolled out on the
             model's mean with the env's reward and ``done``): a refit model's new plan must
             beat, in that model, what acted before.
+        warm_model: > 0: from the second fit on, train the model on from the last
+            iteration's parameters for this many epochs (``fit(..., init=params,
+            epochs=warm_model)``, :class:`jmbrl.models.dynamics.ModelPair`) instead of afresh
+            for the fit's own; 0: afresh every iteration.
         catch_zone: > 0: within this many rad of upright the acting controllers hand over to
             the LQR of the fitted model's linearisation at ``env.upright_state``
             (:func:`jmbrl.control.balance_lqr`, weighted by the planning cost's Hessians
@@ -127,6 +131,7 @@ class LoopSpec:
     dither_std: float = 0.0
     warm_start: bool = False
     keep_better: bool = False
+    warm_model: int = 0
     catch_zone: float = 0.0
     acting: str = "controllers"
     plan_starts: Any = None
@@ -146,8 +151,17 @@ class LoopSpec:
             raise ValueError(f"dither_std must be >= 0, got {self.dither_std}")
         if int(self.act_horizon) < 0:
             raise ValueError(f"act_horizon must be >= 0, got {self.act_horizon}")
+        if int(self.warm_model) < 0:
+            raise ValueError(f"warm_model must be >= 0 epochs, got {self.warm_model}")
         if not 0 <= self.catch_zone < np.pi:
             raise ValueError(f"catch_zone must be in [0, pi) rad, got {self.catch_zone}")
+
+    def fit_model(self, key, buffer, previous=None):
+        """``spec.fit`` on all of ``buffer``'s rows: afresh, or on from ``previous`` (the last
+        model's parameters) for ``warm_model`` epochs when both are given."""
+        if self.warm_model and previous is not None:
+            return self.fit(key, *buffer.ordered(), init=previous, epochs=self.warm_model)
+        return self.fit(key, *buffer.ordered())
 
     @property
     def act_episode(self) -> int:
@@ -328,6 +342,7 @@ def iterate(
     buffer: TransitionBuffer,
     x0: jax.Array,
     previous=None,
+    previous_params=None,
 ) -> IterateResult:
     """Run iteration ``k >= 1`` of the loop: fit, plan, act, evaluate (see the module).
 
@@ -338,6 +353,8 @@ def iterate(
         buffer: all real data so far (at least one transition).
         x0: ``[N, n]`` the planning and evaluation initial states.
         previous: the previous iteration's controllers (used when ``spec.warm_start``).
+        previous_params: the previous iteration's model parameters (used when
+            ``spec.warm_model``).
 
     Returns:
         :class:`IterateResult` ``(buffer with the new transitions, Iteration)``.
@@ -357,7 +374,7 @@ def iterate(
     stages = Stages()
 
     with stages("fit"):
-        params, info = spec.fit(key_fit, *buffer.ordered())
+        params, info = spec.fit_model(key_fit, buffer, previous_params)
         jax.block_until_ready(params)
 
     with stages("plan"):

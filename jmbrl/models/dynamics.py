@@ -175,10 +175,12 @@ def fit_dynamics(
     config: TrainConfig = TrainConfig(),
     key: jax.Array | None = None,
     log: Callable[[str], None] | None = print,
+    variables: Any = None,
 ) -> DynamicsFit:
     """Fit ``model`` on transitions ``states [N, n], actions [N, m] -> next_states [N, n]``:
     :class:`DynamicsFit` ``(DynamicsModel, FitResult)``; ``log`` as in
-    :func:`~jmbrl.models.train.fit` (None: silent)."""
+    :func:`~jmbrl.models.train.fit` (None: silent); ``variables``: start from these (e.g. the
+    last fit's, to train on) instead of a fresh ``model.init``."""
     states, next_states = validate_regression_data(states, next_states)
     actions = jnp.asarray(actions)
     if actions.ndim != 2 or actions.shape[0] != states.shape[0]:
@@ -196,7 +198,7 @@ def fit_dynamics(
     x_white = fit_whitening(inputs, "zca")
     y_white = fit_whitening(targets, "standard")
     x_in, y_in = map_rows(_whiten_rows, (x_white, y_white), inputs, targets)
-    result = fit(model, x_in, y_in, config, key, log=log)
+    result = fit(model, x_in, y_in, config, key, variables=variables, log=log)
     return DynamicsFit(DynamicsModel(model, result.variables, spec, x_white, y_white), result)
 
 
@@ -316,8 +318,10 @@ class ModelPair(NamedTuple):
     ``fit, dynamics, as_model``.
 
     Attributes:
-        fit: ``fit(key, states [D, n], actions [D, m], next_states [D, n]) -> (params,
-            FitResult)``, trained afresh from ``key`` on all the data.
+        fit: ``fit(key, states [D, n], actions [D, m], next_states [D, n], init=None,
+            epochs=None) -> (params, FitResult)``, trained on all the data afresh from
+            ``key``, or on from the parameters ``init`` of an earlier fit (the whitening is
+            fitted anew either way), for ``epochs`` instead of the config's ``max_epochs``.
         dynamics: ``dynamics(params, x [n], u [m]) -> x_next [n]``, the predictive mean.
         as_model: ``as_model(params) -> DynamicsModel`` (for :func:`save_dynamics`,
             :func:`predict` and :func:`jmbrl.loop.model_step`); note that it sees the
@@ -355,10 +359,14 @@ def model_pair(
     def applied_rows(_, x, u):
         return applied(x, u)
 
-    def fit_fn(key, states, actions, next_states):
+    def fit_fn(key, states, actions, next_states, init=None, epochs=None):
         if command is not None:  # one program per size bucket (jmbrl.utils.rows)
             actions = map_rows(applied_rows, None, states, actions)
-        dm, result = fit_dynamics(model, spec, states, actions, next_states, config, key, log=None)
+        cfg = config if epochs is None else dataclasses.replace(config, max_epochs=int(epochs))
+        variables = None if init is None else init[0]
+        dm, result = fit_dynamics(
+            model, spec, states, actions, next_states, cfg, key, log=None, variables=variables
+        )
         return (dm.variables, dm.input_whitening, dm.target_whitening), result
 
     def dynamics(params, x, u):

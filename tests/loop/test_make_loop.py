@@ -349,3 +349,43 @@ def test_run_goes_on_after_the_solve_when_asked():
     on = run(loop, start, Until(budget=10_000, after_solved=2))
     assert (on.reason, on.state.iteration, on.solved_at) == ("solved", 3, 5 + T)
     assert all(h["solved"] for h in on.state.history)
+
+
+@pytest.mark.compiled
+@pytest.mark.parametrize("acting", ["controllers", "policy"])
+def test_warm_model_trains_on_from_the_last_fit(acting):
+    """Reference: the calls the loop makes to ``spec.fit``, recorded: afresh (no ``init``) in
+    the first iteration, then from the previous iteration's returned parameters for
+    ``warm_model`` epochs; with ``warm_model=0`` always afresh."""
+    from tests.loop.test_mbrl import ridge_fit
+
+    base = _spec() if acting == "controllers" else _policy_spec()
+    for warm in (0, 7):
+        calls = []
+
+        def fit(key, *data, init=None, epochs=None):
+            params, info = ridge_fit(key, *data)
+            calls.append((init, epochs, params))
+            return params, info
+
+        spec = dataclasses.replace(
+            base,
+            fit=fit,
+            warm_model=warm,
+            i2c=dataclasses.replace(base.i2c, max_iterations=3),  # plans do not matter here
+            plan_starts=base.plan_starts if acting == "policy" else X0,
+        )
+        loop = make_loop(spec)
+        state = loop.init(jax.random.key(0), _exploration(spec.env))
+        for _ in range(2):
+            state, _ = loop.update(state)
+        assert calls[0][:2] == (None, None)
+        for (init, epochs, _), (_, _, before) in zip(calls[1:], calls[:-1], strict=True):
+            if warm:
+                assert epochs == warm
+                for a, b in zip(jax.tree.leaves(init), jax.tree.leaves(before), strict=True):
+                    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            else:
+                assert (init, epochs) == (None, None)
+    with pytest.raises(ValueError, match="warm_model must be >= 0"):
+        dataclasses.replace(base, warm_model=-1)
