@@ -198,7 +198,8 @@ class IterationInfo(NamedTuple):
         evaluations: ``{name: Evaluation}`` per evaluation start set.
         dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; ``None`` with
             the controllers, and when every plan failed or every DAgger roll-out in the model
-            diverged, and the previous policy acted again: ``row["distil_error"]`` says which).
+            diverged, and the previous policy acted again, in the first iteration the learner's initial
+            one: ``row["distil_error"]`` says which).
         catch: the :class:`~jmbrl.control.Catch` that balanced near upright
             (``spec.catch_zone > 0``; else ``None``).
     """
@@ -434,10 +435,13 @@ def _policy_iteration(spec: LoopSpec, state: LoopState):
             try:
                 out = _distil(spec, params, plan, x0, ok, state.policy_params, key_distil)
             except FloatingPointError as err:
-                if state.policy_params is None:
-                    raise
                 distil_error = str(err)
     policy_params = state.policy_params if out is None else out.params
+    if policy_params is None:
+        # the first distillation diverged (mbrl-qube --acting policy, seed 0, iteration 1:
+        # all 10 roll-outs in the first model left the float range): the learner's initial
+        # policy acts, the run gathers data and the next iteration distils from scratch
+        policy_params = spec.distill.learner.init(jax.random.fold_in(key_distil, 1))
 
     catch = spec.balancer(params) if spec.catch_zone > 0 else None
     with stages("act"):

@@ -223,8 +223,8 @@ def test_when_every_plan_fails_the_previous_policy_acts_again():
 def test_when_dagger_diverges_in_the_model_the_previous_policy_acts_again(monkeypatch):
     """Reference: the previous iteration's policy rolled out by ``collect`` with the
     iteration's acting key. When DAgger raises (every roll-out in the model not finite) the
-    previous policy acts and the row names the error; in the first iteration the error
-    stops the run."""
+    previous policy acts and the row names the error; in the first iteration, with no
+    previous policy, the learner's initial one (``init(fold_in(key_distil, 1))``) acts."""
     import jmbrl.loop.loop as loop_module
 
     root = jax.random.key(0)
@@ -244,8 +244,15 @@ def test_when_dagger_diverges_in_the_model_the_previous_policy_acts_again(monkey
     policy = spec.distill.learner.policy(state.policy_params)
     want, _ = collect(spec.env, policy, key_act, 1, T, dither_std=spec.dither_std)
     np.testing.assert_allclose(info.new.states, want.states, rtol=1e-12)
-    with pytest.raises(FloatingPointError, match="not finite"):
-        loop.update(loop.init(root, data))
+    first, info = loop.update(loop.init(root, data))
+    assert info.dagger is None and "not finite" in info.row["distil_error"]
+    key_distil = jax.random.split(jax.random.fold_in(root, 1), 4)[2]
+    init = spec.distill.learner.init(jax.random.fold_in(key_distil, 1))
+    np.testing.assert_array_equal(first.policy_params, init)
+    key_act = jax.random.split(jax.random.fold_in(root, 1), 4)[3]
+    policy = spec.distill.learner.policy(init)
+    want, _ = collect(spec.env, policy, key_act, 1, T, dither_std=spec.dither_std)
+    np.testing.assert_allclose(info.new.states, want.states, rtol=1e-12)
 
 
 @pytest.mark.x64
