@@ -198,8 +198,8 @@ class IterationInfo(NamedTuple):
         evaluations: ``{name: Evaluation}`` per evaluation start set.
         dagger: the :class:`~jmbrl.agents.dagger.DAggerResult` (policy acting; ``None`` with
             the controllers, and when every plan failed or every DAgger roll-out in the model
-            diverged, and the previous policy acted again, in the first iteration the learner's initial
-            one: ``row["distil_error"]`` says which).
+            diverged, and the previous policy acted again (in the first iteration the
+            learner's initial one): ``row["distil_error"]`` says which).
         catch: the :class:`~jmbrl.control.Catch` that balanced near upright
             (``spec.catch_zone > 0``; else ``None``).
     """
