@@ -370,7 +370,7 @@ def test_warm_model_trains_on_from_the_last_fit(acting):
     for warm in (0, 7):
         calls = []
 
-        def fit(key, *data, init=None, epochs=None):
+        def fit(key, *data, init=None, epochs=None, calls=calls):
             params, info = ridge_fit(key, *data)
             calls.append((init, epochs, params))
             return params, info
