@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmbrl.loop import Transitions, TransitionBuffer
+from jmbrl.loop import TransitionBuffer, Transitions
 from jmbrl.utils.rows import bucket, map_rows, masked_moments
 from jmbrl.utils.stages import compile_counts
 
