@@ -80,17 +80,8 @@ class TransitionBuffer(NamedTuple):
             raise ValueError(f"actions must have shape [{k}, {m}], got {tuple(data.actions.shape)}")
         kept = min(k, c)  # static: scatter indices must be distinct
         idx = (self.insert + (k - kept) + jnp.arange(kept)) % c
-
-        def put(store, new):
-            return store.at[idx].set(jnp.asarray(new)[k - kept :].astype(store.dtype))
-
-        return TransitionBuffer(
-            put(self.states, data.states),
-            put(self.actions, data.actions),
-            put(self.next_states, data.next_states),
-            jnp.minimum(self.size + k, c).astype(jnp.int32),
-            ((self.insert + k) % c).astype(jnp.int32),
-        )
+        rows = (jnp.asarray(a)[k - kept :] for a in (data.states, data.actions, data.next_states))
+        return _written(self, *rows, idx, k)
 
     def extend(self, data: Transitions, size: int | None = None) -> TransitionBuffer:
         """:meth:`add` from the host, compiled once per padded size instead of once per
@@ -128,14 +119,21 @@ def _masked_add(buf: TransitionBuffer, data: Transitions, k: jax.Array) -> Trans
     j = jnp.arange(data.states.shape[0])
     valid = (j < k) & (j >= k - c)
     idx = jnp.where(valid, (buf.insert + j) % c, c)  # c: out of bounds, dropped
+    return _written(buf, data.states, data.actions, data.next_states, idx, k, mode="drop")
+
+
+def _written(buf: TransitionBuffer, states, actions, next_states, idx, k, mode=None):
+    """``buf`` with the rows written to the ring rows ``idx`` (``mode``: jax's scatter
+    mode for indices out of bounds) and ``k`` more transitions counted."""
+    c = buf.capacity
 
     def put(store, new):
-        return store.at[idx].set(new.astype(store.dtype), mode="drop")
+        return store.at[idx].set(new.astype(store.dtype), mode=mode)
 
     return TransitionBuffer(
-        put(buf.states, data.states),
-        put(buf.actions, data.actions),
-        put(buf.next_states, data.next_states),
+        put(buf.states, states),
+        put(buf.actions, actions),
+        put(buf.next_states, next_states),
         jnp.minimum(buf.size + k, c).astype(jnp.int32),
         ((buf.insert + k) % c).astype(jnp.int32),
     )
