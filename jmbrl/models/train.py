@@ -484,11 +484,14 @@ def fit(
     )  # fmt: skip
 
 
-def split_draws(key: jax.Array, n: int) -> np.ndarray:
+def split_draws(key: jax.Array, n: int):
     """``[n]`` uniforms whose stable argsort orders :func:`fit`'s rows (the first
     ``n_eval`` evaluate), drawn at :func:`padded_rows` ``(n, 1)`` so their program compiles
     once per doubling of ``n``."""
-    return np.asarray(jax.random.uniform(key, (padded_rows(n, 1),)))[:n]  # cut on the host
+    draws = jax.random.uniform(key, (padded_rows(n, 1),))
+    if isinstance(draws, jax.core.Tracer):  # under jit (jmbrl.utils.distributed's split)
+        return draws[:n]
+    return np.asarray(draws)[:n]  # cut on the host: a device slice would compile per n
 
 
 def padded_rows(n: int, batch_size: int) -> int:
