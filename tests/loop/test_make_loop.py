@@ -358,6 +358,7 @@ def test_run_goes_on_after_the_solve_when_asked():
     assert all(h["solved"] for h in on.state.history)
 
 
+@pytest.mark.x64
 @pytest.mark.compiled
 @pytest.mark.parametrize("acting", ["controllers", "policy"])
 def test_warm_model_trains_on_from_the_last_fit(acting):
