@@ -614,10 +614,18 @@ def train_model(
     xp, yp = padded(x), padded(y)
     n_valid = jnp.asarray(n_train, jnp.int32)
     eval_pad = bucket(n_eval)  # one evaluation program per size bucket, not per n_eval
+
+    def eval_padded(a):
+        if shardings is None:
+            return pad_rows(a, eval_pad)
+        # global arrays of several processes: pad on the devices (the masked rows are zeros)
+        widths = [(0, eval_pad - a.shape[0])] + [(0, 0)] * (a.ndim - 1)
+        return jax.jit(lambda b: jnp.pad(b, widths))(a)
+
     eval_args = (
         (
-            pad_rows(x_eval, eval_pad),
-            pad_rows(y_eval, eval_pad),
+            eval_padded(x_eval),
+            eval_padded(y_eval),
             jnp.asarray(n_eval, x.dtype),
             n_valid,
         )
