@@ -28,7 +28,12 @@ Run from the repository root::
   evaluation reports only the mean), so it is, if anything, lenient to SAC.
 
 The JSON holds per system and acting ``loop_steps`` and ``loop_wall_s`` (lists over seeds)
-beside the per-seed rows, and ``sac_steps``/``sac_wall_s``.
+beside the per-seed rows, and ``sac_steps``/``sac_wall_s``. Both wall times are to the bar:
+SAC's from ``train_sac``'s call to its first evaluation at the bar, the loop's from
+``experiments.run.main``'s call to its first solving row in ``loop.jsonl`` (``None`` when
+unsolved); ``run_wall_s`` is the loop's whole run (iterations past the solve, figures).
+Every loop run passes ``--reference false``: the true-dynamics reference plan is a
+diagnostic the loop does not use, so its seconds are not the loop's.
 
 ``--quick`` (``make bench QUICK=1``) is a smoke test of the same runs and JSON on tiny
 settings (:data:`QUICK_LOOP`: one iteration of a tiny model, plan and policy; seed 0 unless
@@ -64,18 +69,24 @@ class _SolvedError(Exception):
 
 
 def mbrl(name: str, seed: int, args: list[str]) -> dict:
-    """One run of experiment ``name``: steps to solve and the per-stage mean seconds."""
+    """One run of experiment ``name``: steps to solve and the per-stage mean seconds.
+
+    Always with ``--reference false``: the true-dynamics reference plan is a diagnostic the
+    loop never uses (the experiments' own runs log it), so it is not timed as the loop's."""
     from experiments.run import main
 
+    if "--reference" not in args:
+        args = [*args, "--reference", "false"]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
-        t0 = time.perf_counter()
+        t0, t0_unix = time.perf_counter(), time.time()
         rc = main([name, "--seed", str(seed), *args, "--quiet", "--out", str(out)])
         wall = time.perf_counter() - t0
         if rc != 0:
             return {"seed": seed, "failed": rc}
         metrics = json.loads((out / "metrics.json").read_text())
         history = metrics["history"]
+        solve_wall = _solve_wall_s(out / "loop.jsonl", t0_unix)
         spread100 = None
         if metrics.get("acting") == "policy":
             spread100 = _spread100(name, out / f"iter_{len(history)}" / "policy")
@@ -100,12 +111,27 @@ def mbrl(name: str, seed: int, args: list[str]) -> dict:
             k[len("eval_success_") :]: v for k, v in last.items() if k.startswith("eval_success_")
         },
         "wall_s": wall,
+        "solve_wall_s": solve_wall,
         "per_iteration_s": stages,
         "compiles_and_seconds": compiles,
     }
     if spread100 is not None:
         row["spread100_up"] = spread100
     return row
+
+
+def _solve_wall_s(rows_file: Path, t0_unix: float) -> float | None:
+    """Seconds from the run's start to the row of the first solving iteration (``None``
+    if none solved): the loop's time to the bar, as SAC's is to its first evaluation at
+    the bar. It leaves out what follows the solve (iterations past it with
+    ``--after_solved``, the end-of-run figures) but counts all before it: imports are
+    already done, the env, the exploration, every compile, every evaluation and, unless
+    ``--reference false``, the true-dynamics reference plan."""
+    for line in rows_file.read_text().splitlines():
+        row = json.loads(line)
+        if row.get("solved"):
+            return row["wall_time"] - t0_unix
+    return None
 
 
 def _spread100(name: str, policy_dir: Path) -> int:
@@ -168,7 +194,8 @@ def sac(kind: str, seed: int, eval_every: int, quick: bool = False) -> dict:
         "bar": bar,
         "solved": solved,
         "solved_at_env_steps": curve[-1][0] if solved else None,
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": time.perf_counter() - t0,  # to the bar, if met: it stops there
+        "solve_wall_s": time.perf_counter() - t0 if solved else None,
         "curve": curve,
     }
 
@@ -188,9 +215,15 @@ def _table(name: str, rows: list[dict]) -> None:
         extra = f", {r['spread100_up']}/100 spread starts up" if "spread100_up" in r else ""
         print(
             f"  seed {r['seed']}: solved {r['solved']} at {r['solved_at_env_steps']} real steps"
-            f", {r['wall_s']:.0f} s{extra}{times}",
+            f"{_seconds(r)}{extra}{times}",
             flush=True,
         )
+
+
+def _seconds(r: dict) -> str:
+    solve = r.get("solve_wall_s")
+    to_solve = f"{solve:.0f} s to the solve, " if solve is not None else ""
+    return f" ({to_solve}{r['wall_s']:.0f} s the whole run)"
 
 
 def main(argv=None) -> int:
@@ -269,7 +302,8 @@ def _summaries(results: dict) -> None:
         for acting, rows in results[system].items():
             summary[f"{system}_{acting}"] = {
                 "loop_steps": [r.get("solved_at_env_steps") for r in rows],
-                "loop_wall_s": [r.get("wall_s") for r in rows],
+                "loop_wall_s": [r.get("solve_wall_s") for r in rows],
+                "run_wall_s": [r.get("wall_s") for r in rows],
             }
     for r in results["sac"]:
         summary[f"sac_{r['env']}"] = {

@@ -45,7 +45,9 @@ _ENVS = {
 _LOOP_ROW = {"seed", "acting", "solved", "solved_at_env_steps", "iterations", "final_n_success"}
 _LOOP_ROW |= {"best_score"}
 _LOOP_ROW |= {"final_eval_success", "wall_s", "per_iteration_s", "compiles_and_seconds"}
+_LOOP_ROW |= {"solve_wall_s"}
 _SAC_ROW = {"env", "seed", "bar", "solved", "solved_at_env_steps", "wall_s", "curve"}
+_SAC_ROW |= {"solve_wall_s"}
 #: output file -> {path: keys} of the full run's JSON (module docstring)
 FULL_KEYS: dict[str, dict[str, set[str]]] = {
     "envs.json": _ENVS,
@@ -231,6 +233,23 @@ def test_bench_mbrl_runs_the_qube_seed_table_with_the_controllers(monkeypatch, t
     got = json.loads(out.read_text())
     assert [r["seed"] for r in got["qube"]["controllers"]] == [0, 2]
     assert got["summary"]["qube_controllers"]["loop_steps"] == [1, 1]
+
+
+def test_bench_mbrl_times_the_loop_to_its_first_solving_row(tmp_path):
+    """Reference: rows written by hand: the time to the solve is the first solving row's
+    unix time less the run's start (here 130 s), not the last row's (an iteration past the
+    solve); no solving row: ``None``."""
+    import json
+
+    from benchmarks import bench_mbrl
+
+    rows = [{"wall_time": 1000.0 + t, "solved": s} for t, s in ((40, False), (130, True))]
+    rows.append({"wall_time": 1150.0, "solved": True})
+    path = tmp_path / "loop.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench_mbrl._solve_wall_s(path, 1000.0) == 130.0
+    path.write_text(json.dumps(rows[0]) + "\n")
+    assert bench_mbrl._solve_wall_s(path, 1000.0) is None
 
 
 def test_bench_sac_exits_nonzero_when_a_run_failed(monkeypatch, tmp_path):
