@@ -86,6 +86,11 @@ class MBRLConfig:
     max_iterations: int = option(100, "I2C iteration limit per plan")
     dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
     warm_start: bool = option(False, "start each iteration's I2C from the previous plan")
+    time_parallel: bool = option(
+        False,
+        "I2C's filter and smoother as associative scans over time (I2CConfig.time_parallel): "
+        "slower on a 2-core CPU (BENCHMARKS.md), for many-lane devices",
+    )
     catch_zone: float = option(
         0.0,
         "within this many rad of upright the acting controllers (or policy) hand over to the "
@@ -289,6 +294,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         max_iterations=config.max_iterations,
         threshold=1.0,
         dynamics_jitter=config.dynamics_jitter,
+        time_parallel=config.time_parallel,
     )
     fit, dynamics, as_model = sngp_model(config, env, task.command)
     explore = Exploration(

@@ -94,10 +94,12 @@ class MBRLQubeConfig(MBRLConfig):
     num_features: int = option(256, "random Fourier features")
     epochs: int = option(100, "training epochs per iteration")
     batch_size: int = option(128, "minibatch size")
-    # 20, not 50: on the models I2C never converges within 50, and a plan of 20 iterations
-    # solves seeds 0-4 as frugally in half the plan time (BENCHMARKS.md, the loop's levers)
+    # 10, not 50: on the models I2C never converges within 50, and plans of 10 iterations
+    # solve seeds 0-4 in fewer real steps (median 8 786 against 9 865) in a fifth of the
+    # plan time (BENCHMARKS.md, the loop's levers: 50 -> 20 -> 10)
     max_iterations: int = option(
-        20, "I2C iteration limit per plan (Qube-500: 50; --max_iterations 50: the older runs)"
+        10,
+        "I2C iteration limit per plan (Qube-500: 50; --max_iterations 20 or 50: older runs)",
     )
     dynamics_jitter: float = option(
         1e-6, "I2C: variance added to each predicted state covariance (1e-7 loses PD here)"

@@ -242,13 +242,17 @@ def test_mbrl_qube_500_with_a_short_plan_counts_its_steps_and_catches(tmp_path):
     """References: the loop's own accounting, as above, with 3 000-step episodes of 2 ms
     (at most 3 000 new steps an episode); the plan is ``--plan_horizon`` steps long while
     the episodes run the env's 3 000; the stored controllers carry the catch and
-    ``evaluate`` on them reproduces the iteration's evaluation."""
+    ``evaluate`` on them reproduces the iteration's evaluation. It plans with the
+    time-parallel I2C (``--time_parallel true``; the Qube-100 runs above plan sequentially),
+    so the loop runs with either strategy."""
     out = tmp_path / "q500"
     tiny = ["--env", "Qube-500-v0", "--explore_episodes", "2", "--explore_horizon", "50"]
     tiny += ["--episodes", "1", "--initial_states", "2", "--epochs", "2", "--layers", "1"]
     tiny += ["--hidden", "16", "--num_features", "16", "--max_iterations", "2"]
     tiny += ["--plan_horizon", "20", "--budget", "6100", "--iterations", "2", *NO_REF]
+    tiny += ["--time_parallel", "true"]
     assert main(["mbrl-qube", *tiny, "--quiet", "--out", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["config"]["time_parallel"] is True
     got = _metrics(out)
     hist = got["history"]
     assert got["solved_return"] == pytest.approx(0.9 * 2633.3)
