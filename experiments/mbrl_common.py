@@ -101,6 +101,12 @@ class MBRLConfig:
         "controllers acting: per start, the previous controller acts again where the refit "
         "model predicts it a higher return than the new plan's",
     )
+    reject_surprise: float = option(
+        0.0,
+        "controllers acting: set an iteration's new controllers aside (the last accepted act "
+        "on, with their catch) when the refit model's error on their own acting episodes is "
+        "over this many times the last accepted iteration's (0: off)",
+    )
     warm_model: int = option(
         0,
         "from the second fit on, train the model on from the last iteration's for this many "
@@ -137,6 +143,12 @@ class MBRLConfig:
                 raise ValueError(f"--{key} must be > 0, got {getattr(self, key)}")
         if self.warm_model < 0:
             raise ValueError(f"--warm_model must be >= 0 epochs, got {self.warm_model}")
+        if not (self.reject_surprise == 0 or self.reject_surprise >= 1):  # also NaN
+            raise ValueError(
+                f"--reject_surprise must be 0 (off) or >= 1, got {self.reject_surprise}"
+            )
+        if self.reject_surprise and self.acting != "controllers":
+            raise ValueError("--reject_surprise needs --acting controllers")
         if not 0.0 <= self.plan_spread <= 1.0:
             raise ValueError(f"--plan_spread must be in [0, 1], got {self.plan_spread}")
         if self.explore_episodes * self.explore_horizon > self.budget:
@@ -310,6 +322,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         dither_std=config.dither_std,
         warm_start=config.warm_start,
         keep_better=config.keep_better,
+        reject_surprise=config.reject_surprise,
         warm_model=config.warm_model,
         catch_zone=config.catch_zone,
         catch_cost=task.catch_cost,

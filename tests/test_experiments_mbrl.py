@@ -419,3 +419,16 @@ def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
     assert sum(rows[0][k] for k in stages) > 0  # the first iteration compiles: counted at all
     for r in rows[1:]:
         assert {k: r[k] for k in stages} == {k: 0 for k in stages}, r["iteration"]
+
+
+def test_reject_surprise_is_checked_before_the_run(tmp_path, capsys):
+    """Reference: the rule's domain (0 off, else a ratio >= 1; the controllers acting):
+    a value outside it exits 2 naming the option, and no run directory is made."""
+    for extra, message in (
+        (["--reject_surprise", "0.5"], "--reject_surprise must be 0 (off) or >= 1"),
+        (["--reject_surprise", "2", "--acting", "policy"], "--reject_surprise needs --acting"),
+    ):
+        out = tmp_path / "never"
+        assert main(["mbrl-qube", *extra, "--quiet", "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err
+        assert not out.exists()

@@ -376,35 +376,74 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
         spec, jax.random.fold_in(state.key, k), k, state.buffer, x0, state.plan, state.model_params
     )
     env_steps = state.env_steps + int(it.new.states.shape[0])
+    surprise, last = _surprise(spec, state, it.model_error)
+    rejected = surprise is not None and surprise > spec.reject_surprise
+    controller, catch = it.controller, it.catch
+    if rejected:  # the last accepted controllers act on, with their catch
+        controller, catch = state.plan, _row_catch(spec, last, state.plan.k.dtype)
     evaluations = {}
     stages = Stages()
     stages.times.update(it.times)
     with stages("eval"):  # the other sets, added to iterate's evaluation
         for name, starts in _eval_sets(spec).items():
-            if starts is spec.plan_starts:
+            if starts is spec.plan_starts and not rejected:
                 evaluations[name] = it.evaluation
                 continue
             starts = jnp.asarray(starts)
             rows = nearest_rows(x0, starts, spec.env.angle_dims)
-            policy = spec.acting_policies(it.controller, it.catch).take(rows)
+            policy = spec.acting_policies(controller, catch).take(rows)
             evaluations[name] = jax.tree.map(
                 np.asarray, evaluate(spec.env, policy, starts, horizon=spec.episode)
             )
     times = stages.times
     row = _common_row(k, env_steps, it.new, it.info, it.plan, it.model_error, times)
     row.update(_eval_columns(spec, evaluations), acting_rows=it.rows.tolist())
-    row.update(_catch_columns(it.catch))
+    row.update(_catch_columns(catch))
     if it.model_returns is not None:  # spec.keep_better
         row["kept_previous"] = int(np.sum(it.kept))
         row["model_returns"] = np.asarray(it.model_returns).tolist()
+    if spec.reject_surprise:
+        row["surprise"] = surprise  # None in the first iteration (nothing to compare)
+        row["rejected"] = bool(rejected)
     row["solved"] = _solved(spec, evaluations)
     new_state = LoopState(
-        k, buffer, env_steps, it.params, it.controller, None, (*state.history, row), state.key
+        k, buffer, env_steps, it.params, controller, None, (*state.history, row), state.key
     )
-    info = IterationInfo(
-        row, it.info, it.plan, x0, it.new, it.trajectory, evaluations, catch=it.catch
-    )
+    info = IterationInfo(row, it.info, it.plan, x0, it.new, it.trajectory, evaluations, catch=catch)
     return new_state, info
+
+
+def _surprise(spec: LoopSpec, state: LoopState, model_error) -> tuple[float | None, dict | None]:
+    """``(surprise, last accepted row)`` for ``spec.reject_surprise``: the norm of the refit
+    model's per-state RMSE on this iteration's acting episodes over the same of the last
+    accepted iteration's (a row without ``rejected``); ``(None, None)`` when the rule is
+    off or nothing came before."""
+    if not spec.reject_surprise or state.plan is None:
+        return None, None
+    last = next((r for r in reversed(state.history) if not r.get("rejected")), None)
+    if last is None or "model_rmse_new_data" not in last:
+        return None, None
+    before = float(np.linalg.norm(last["model_rmse_new_data"]))
+    now = float(np.linalg.norm(np.asarray(model_error, np.float64)))
+    if before > 0:
+        return now / before, last
+    return (1.0 if now == 0 else float("inf")), last
+
+
+def _row_catch(spec: LoopSpec, row: dict, dtype):
+    """The :class:`~jmbrl.control.Catch` a history ``row`` acted with, from its
+    ``catch_gain`` and ``catch_converged`` (the goal and zone are the spec's); ``None``
+    without a catch. Rebuilt from the row, so a resumed run has it too."""
+    from jmbrl.control import Catch
+
+    if spec.catch_zone <= 0 or "catch_gain" not in row:
+        return None
+    return Catch(
+        jnp.asarray(row["catch_gain"], dtype),
+        jnp.asarray(spec.env.upright_state, dtype),
+        jnp.asarray(spec.catch_zone, dtype),
+        jnp.asarray(bool(row["catch_converged"])),
+    )
 
 
 def _policy_iteration(spec: LoopSpec, state: LoopState):

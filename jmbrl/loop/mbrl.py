@@ -90,6 +90,13 @@ class LoopSpec:
             model predicts it a higher return than the new plan's (both rolled out on the
             model's mean with the env's reward and ``done``): a refit model's new plan must
             beat, in that model, what acted before.
+        reject_surprise: > 0 (controllers acting): the iteration's new controllers are set
+            aside, and the last accepted ones act on with their catch, when the refit
+            model's error on the real steps those new controllers just took (the acting
+            episodes, counted real data) exceeds this many times the error of the last
+            accepted iteration's model on its own acting episodes (the norm of the per-state
+            RMSE): the plan went where the model is wrong. The data are kept either way, so
+            the next fit learns from them; 0: every new plan is accepted.
         warm_model: > 0: from the second fit on, train the model on from the last
             iteration's parameters for this many epochs (``fit(..., init=params,
             epochs=warm_model)``, :class:`jmbrl.models.dynamics.ModelPair`) instead of afresh
@@ -135,6 +142,7 @@ class LoopSpec:
     dither_std: float = 0.0
     warm_start: bool = False
     keep_better: bool = False
+    reject_surprise: float = 0.0
     warm_model: int = 0
     catch_zone: float = 0.0
     catch_cost: Callable | None = None
@@ -156,6 +164,13 @@ class LoopSpec:
             raise ValueError(f"dither_std must be >= 0, got {self.dither_std}")
         if int(self.act_horizon) < 0:
             raise ValueError(f"act_horizon must be >= 0, got {self.act_horizon}")
+        if not (self.reject_surprise == 0 or self.reject_surprise >= 1):
+            raise ValueError(
+                f"reject_surprise must be 0 (off) or >= 1 (a ratio of errors), "
+                f"got {self.reject_surprise}"
+            )
+        if self.reject_surprise and self.acting != "controllers":
+            raise ValueError("reject_surprise needs acting='controllers' (it keeps controllers)")
         if int(self.warm_model) < 0:
             raise ValueError(f"warm_model must be >= 0 epochs, got {self.warm_model}")
         if not 0 <= self.catch_zone < np.pi:

@@ -405,3 +405,71 @@ def test_warm_model_trains_on_from_the_last_fit(acting):
                 assert (init, epochs) == (None, None)
     with pytest.raises(ValueError, match="warm_model must be >= 0"):
         dataclasses.replace(base, warm_model=-1)
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_reject_surprise_keeps_the_last_accepted_controllers_where_the_model_was_wrong():
+    """Reference: the rule recomputed by hand from the rows and the same loop without it.
+    With ``reject_surprise=1`` an iteration whose refit model erred more on its acting
+    episodes (the norm of the per-state RMSE) than the last accepted iteration's did on its
+    own is rejected: the last accepted controllers stay the state's plan and its
+    evaluation is theirs again (the roll-outs are deterministic); otherwise the new plan is
+    the plain loop's. The data are the plain loop's either way."""
+    spec = dataclasses.replace(
+        _spec(episodes=1), plan_starts=X0, capacity=1_000, reject_surprise=1.0
+    )
+    data = _exploration(spec.env)
+    loop, plain = make_loop(spec), make_loop(dataclasses.replace(spec, reject_surprise=0.0))
+    state, other = loop.init(jax.random.key(0), data), plain.init(jax.random.key(0), data)
+    accepted = None  # (row, plan, evaluation returns) of the last accepted iteration
+    verdicts = []
+    for k in range(1, 7):
+        state, info = loop.update(state)
+        other, other_info = plain.update(other)
+        for a, b in zip(state.buffer, other.buffer, strict=True):
+            np.testing.assert_array_equal(a, b)
+        row = info.row
+        assert "rejected" not in other_info.row
+        if k == 1:
+            assert row["surprise"] is None and row["rejected"] is False
+        else:
+            want = np.linalg.norm(row["model_rmse_new_data"]) / np.linalg.norm(
+                accepted[0]["model_rmse_new_data"]
+            )
+            assert row["surprise"] == pytest.approx(want, rel=1e-12)
+            assert row["rejected"] is bool(want > 1.0)
+        verdicts.append(row["rejected"])
+        returns = np.asarray(info.evaluations["plan"].returns)
+        if row["rejected"]:
+            np.testing.assert_array_equal(state.plan.K, accepted[1].K)
+            np.testing.assert_array_equal(state.plan.k, accepted[1].k)
+            np.testing.assert_allclose(returns, accepted[2], rtol=1e-12)
+        else:
+            np.testing.assert_array_equal(state.plan.K, other.plan.K)
+            np.testing.assert_array_equal(returns, other_info.evaluations["plan"].returns)
+            accepted = (row, state.plan, returns)
+    assert any(verdicts) and not all(verdicts), verdicts
+
+
+def test_reject_surprise_rebuilds_the_catch_from_its_row_and_checks_its_value():
+    """Reference: a :class:`jmbrl.control.Catch` written into a row as the loop writes it
+    (``catch_gain``, ``catch_converged``) is rebuilt field for field, dtype included; a
+    ratio below 1, or the rule with the policy acting, is refused by name."""
+    from jmbrl.control import Catch
+    from jmbrl.envs import make
+    from jmbrl.loop.loop import _catch_columns, _row_catch
+
+    env = make("Qube-100-v0")
+    base = dataclasses.replace(_spec(), env=env, catch_zone=0.35)
+    gain = jnp.asarray([[-4.4, 59.0, -1.1, 3.5]], jnp.float32) / 3.0  # not round in float32
+    catch = Catch(gain, jnp.asarray(env.upright_state, jnp.float32), jnp.float32(0.35), True)
+    rebuilt = _row_catch(base, _catch_columns(catch), jnp.float32)
+    for a, b in zip(rebuilt, catch, strict=True):
+        assert jnp.asarray(a).dtype == jnp.asarray(b).dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert _row_catch(dataclasses.replace(base, catch_zone=0.0), {}, jnp.float32) is None
+    with pytest.raises(ValueError, match="reject_surprise must be 0"):
+        dataclasses.replace(_spec(), reject_surprise=0.5)
+    with pytest.raises(ValueError, match="reject_surprise needs acting='controllers'"):
+        dataclasses.replace(_policy_spec(), reject_surprise=2.0)
