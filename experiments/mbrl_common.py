@@ -103,9 +103,9 @@ class MBRLConfig:
     )
     reject_surprise: float = option(
         0.0,
-        "controllers acting: set an iteration's new controllers aside (the last accepted act "
-        "on, with their catch) when the refit model's error on their own acting episodes is "
-        "over this many times the last accepted iteration's (0: off)",
+        "controllers acting (off with the policy): set an iteration's new controllers aside "
+        "(the last accepted act on, with their catch) when the refit model's error on their "
+        "own acting episodes is over this many times the last accepted iteration's (0: off)",
     )
     warm_model: int = option(
         0,
@@ -147,8 +147,6 @@ class MBRLConfig:
             raise ValueError(
                 f"--reject_surprise must be 0 (off) or >= 1, got {self.reject_surprise}"
             )
-        if self.reject_surprise and self.acting != "controllers":
-            raise ValueError("--reject_surprise needs --acting controllers")
         if not 0.0 <= self.plan_spread <= 1.0:
             raise ValueError(f"--plan_spread must be in [0, 1], got {self.plan_spread}")
         if self.explore_episodes * self.explore_horizon > self.budget:
@@ -322,7 +320,8 @@ def _loop_spec(config: MBRLConfig, task: Task):
         dither_std=config.dither_std,
         warm_start=config.warm_start,
         keep_better=config.keep_better,
-        reject_surprise=config.reject_surprise,
+        # the rule keeps controllers: with the policy acting it is off (run_loop says so)
+        reject_surprise=config.reject_surprise if config.acting == "controllers" else 0.0,
         warm_model=config.warm_model,
         catch_zone=config.catch_zone,
         catch_cost=task.catch_cost,
@@ -382,6 +381,8 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     from jmbrl.loop import Until, make_loop, run
 
     spec, as_model = _loop_spec(config, task)
+    if config.reject_surprise and not spec.reject_surprise:
+        ctx.log("--reject_surprise acts with the controllers acting only: off with the policy")
     loop = make_loop(spec)
     record = _state_record(config, task)
     state = _resumed_state(config, task, spec)  # checked before any work

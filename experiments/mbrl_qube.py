@@ -77,7 +77,7 @@ class MBRLQubeConfig(MBRLConfig):
         "Qube-100-v0",
         "environment id (Qube-500-v0 changes the defaults of --alpha 1, --plan_horizon 600, "
         "--explore_episodes 5, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
-        "--budget 60000, --act_horizon 1000, --max_iterations 50)",
+        "--budget 60000, --act_horizon 1000, --max_iterations 50, --reject_surprise 0)",
     )
     explore_episodes: int = option(10, "iteration 0: exploration episodes")
     explore_horizon: int = option(600, "iteration 0: steps per exploration episode")
@@ -90,6 +90,9 @@ class MBRLQubeConfig(MBRLConfig):
     plan_spread: float = redefault(MBRLConfig, "plan_spread", 0.0)
     dagger_epochs: int = redefault(MBRLConfig, "dagger_epochs", 40)
     catch_zone: float = redefault(MBRLConfig, "catch_zone", 0.35)
+    # 2.5: over seeds 0-4 the iterations after the solve stayed 10/10 up in 14 of 15 (11 of 15
+    # without); collapses to 0-5/10 had surprises of 3.0-10.6, solving iterations <= 1.4
+    reject_surprise: float = redefault(MBRLConfig, "reject_surprise", 2.5)
     hidden: int = option(128, "SNGP width")
     num_features: int = option(256, "random Fourier features")
     epochs: int = option(100, "training epochs per iteration")
@@ -136,6 +139,7 @@ class MBRLQubeConfig(MBRLConfig):
             "budget": 60_000,
             "act_horizon": 1000,
             "max_iterations": 50,
+            "reject_surprise": 0.0,
         }
     }
 

@@ -229,6 +229,7 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     steps = [100] + got["env_steps"]  # exploration: 2 x 50 (none ends in 50 small steps)
     for h, before, after in zip(hist, steps[:-1], steps[1:], strict=True):
         assert 1 <= h["new_steps"] == after - before <= 600
+        assert "rejected" in h  # --reject_surprise 2.5, the Qube-100 default
     ev = tmp_path / "ev"
     args = ["evaluate", "--policy", "tvlgc", str(out / "iter_2" / "controllers.npz")]
     assert main([*args, "--quiet", "--out", str(ev)]) == 0
@@ -260,6 +261,7 @@ def test_mbrl_qube_500_with_a_short_plan_counts_its_steps_and_catches(tmp_path):
     for h, before, after in zip(hist, steps[:-1], steps[1:], strict=True):
         assert 1 <= h["new_steps"] == after - before <= 3000
         assert len(h["eval_returns_plan"]) == 2 and "catch_gain" in h
+        assert "rejected" not in h  # Qube-500's default: --reject_surprise 0
     with np.load(out / "iter_2" / "controllers.npz") as npz:
         assert npz["K"].shape[1] == 20 and float(npz["catch_zone"]) == pytest.approx(0.35)
     ev = tmp_path / "ev"
@@ -422,13 +424,10 @@ def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
 
 
 def test_reject_surprise_is_checked_before_the_run(tmp_path, capsys):
-    """Reference: the rule's domain (0 off, else a ratio >= 1; the controllers acting):
-    a value outside it exits 2 naming the option, and no run directory is made."""
-    for extra, message in (
-        (["--reject_surprise", "0.5"], "--reject_surprise must be 0 (off) or >= 1"),
-        (["--reject_surprise", "2", "--acting", "policy"], "--reject_surprise needs --acting"),
-    ):
+    """Reference: the rule's domain (0 off, else a ratio >= 1): a value outside it, NaN
+    included, exits 2 naming the option, and no run directory is made."""
+    for value in ("0.5", "nan"):
         out = tmp_path / "never"
-        assert main(["mbrl-qube", *extra, "--quiet", "--out", str(out)]) == 2
-        assert message in capsys.readouterr().err
+        assert main(["mbrl-qube", "--reject_surprise", value, "--quiet", "--out", str(out)]) == 2
+        assert "--reject_surprise" in capsys.readouterr().err
         assert not out.exists()
