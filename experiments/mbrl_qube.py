@@ -76,7 +76,7 @@ class MBRLQubeConfig(MBRLConfig):
     env: Literal["Qube-100-v0", "Qube-500-v0"] = option(
         "Qube-100-v0",
         "environment id (Qube-500-v0 changes the defaults of --alpha 1, --plan_horizon 600, "
-        "--explore_episodes 5, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
+        "--explore_episodes 2, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
         "--budget 60000, --act_horizon 1000, --max_iterations 50, --reject_surprise 0)",
     )
     explore_episodes: int = option(10, "iteration 0: exploration episodes")
@@ -125,14 +125,16 @@ class MBRLQubeConfig(MBRLConfig):
     #: the defaults that change with ``--env`` (keys neither typed nor recorded). Qube-500
     #: steps are 2 ms, 5x shorter: the temperature scales with the step (1, not 5), the plan
     #: covers the first 1.2 s (the swing-up; the catch balances the rest), the exploration
-    #: noise keeps its correlation time (0.87 a 2 ms step is 0.5 a 10 ms one) over 5
+    #: noise keeps its correlation time (0.87 a 2 ms step is 0.5 a 10 ms one) over 2
     #: episodes of 6 s, the model trains 30 epochs on the 5x denser data, and the real
     #: episodes stop after 2 s (swing-up and a second of balance; evaluation runs 6 s)
     ENV_DEFAULTS = {
         "Qube-500-v0": {
             "alpha": 1.0,
             "plan_horizon": 600,
-            "explore_episodes": 5,
+            # 2, not 5: seeds 0-2 solved at 18 894 / 17 957 / 23 321 real steps against
+            # 35 252 / 37 412 (seeds 0-1) with 5 (BENCHMARKS.md, the Qube at 500 Hz)
+            "explore_episodes": 2,
             "explore_horizon": 3000,
             "noise_correlation": 0.87,
             "epochs": 30,
