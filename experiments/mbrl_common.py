@@ -381,7 +381,8 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     from jmbrl.loop import Until, make_loop, run
 
     spec, as_model = _loop_spec(config, task)
-    if config.reject_surprise and not spec.reject_surprise:
+    default = type(config).__dataclass_fields__["reject_surprise"].default
+    if config.reject_surprise != default and not spec.reject_surprise:  # typed, not in force
         ctx.log("--reject_surprise acts with the controllers acting only: off with the policy")
     loop = make_loop(spec)
     record = _state_record(config, task)
