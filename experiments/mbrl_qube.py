@@ -132,7 +132,7 @@ class MBRLQubeConfig(MBRLConfig):
         "Qube-500-v0": {
             "alpha": 1.0,
             "plan_horizon": 600,
-            # 2, not 5: seeds 0-2 solved at 18 894 / 17 957 / 23 321 real steps against
+            # 2, not 5: seeds 0-4 solved at 16 039-23 321 real steps (median 17 957) against
             # 35 252 / 37 412 (seeds 0-1) with 5 (BENCHMARKS.md, the Qube at 500 Hz)
             "explore_episodes": 2,
             "explore_horizon": 3000,
