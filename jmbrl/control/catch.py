@@ -60,15 +60,16 @@ class Catch(NamedTuple):
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> Catch:
-        """The inverse of :meth:`as_dict` (float32 arrays); a missing key is a ValueError."""
+    def from_dict(cls, d: dict, dtype=jnp.float32) -> Catch:
+        """The inverse of :meth:`as_dict` (arrays of ``dtype``, default float32); a missing
+        key is a ValueError."""
         missing = [k for k in cls._fields if k not in d]
         if missing:
             raise ValueError(f"a stored catch lacks {missing}")
         return cls(
-            jnp.asarray(d["K"], jnp.float32),
-            jnp.asarray(d["goal"], jnp.float32),
-            jnp.asarray(d["zone"], jnp.float32),
+            jnp.asarray(d["K"], dtype),
+            jnp.asarray(d["goal"], dtype),
+            jnp.asarray(d["zone"], dtype),
             jnp.asarray(bool(d["converged"])),
         )
 

@@ -438,12 +438,9 @@ def _row_catch(spec: LoopSpec, row: dict, dtype):
 
     if spec.catch_zone <= 0 or "catch_gain" not in row:
         return None
-    return Catch(
-        jnp.asarray(row["catch_gain"], dtype),
-        jnp.asarray(spec.env.upright_state, dtype),
-        jnp.asarray(spec.catch_zone, dtype),
-        jnp.asarray(bool(row["catch_converged"])),
-    )
+    stored = {"K": row["catch_gain"], "goal": spec.env.upright_state}
+    stored |= {"zone": spec.catch_zone, "converged": row["catch_converged"]}
+    return Catch.from_dict(stored, dtype)
 
 
 def _policy_iteration(spec: LoopSpec, state: LoopState):
