@@ -189,13 +189,14 @@ def sac(kind: str, seed: int, eval_every: int, quick: bool = False) -> dict:
         solved = False
     except _SolvedError:
         solved = True
+    wall = time.perf_counter() - t0  # to the bar, if met: it stops there
     return {
         "seed": seed,
         "bar": bar,
         "solved": solved,
         "solved_at_env_steps": curve[-1][0] if solved else None,
-        "wall_s": time.perf_counter() - t0,  # to the bar, if met: it stops there
-        "solve_wall_s": time.perf_counter() - t0 if solved else None,
+        "wall_s": wall,
+        "solve_wall_s": wall if solved else None,
         "curve": curve,
     }
 
