@@ -107,6 +107,12 @@ class MBRLConfig:
         "(the last accepted act on, with their catch) when the refit model's error on their "
         "own acting episodes is over this many times the last accepted iteration's (0: off)",
     )
+    keep_validated: bool = option(
+        False,
+        "controllers acting (off with the policy): per start, the controller and catch that "
+        "swung up and held in that start's own real acting episode act in the evaluation, "
+        "and are saved, until a newer plan does so (needs --act_horizon 0, no dither)",
+    )
     warm_model: int = option(
         0,
         "from the second fit on, train the model on from the last iteration's for this many "
@@ -287,6 +293,13 @@ def _plan_starts(config: MBRLConfig, env):
     return plan_starts
 
 
+def _keeps_validated(config: MBRLConfig, env) -> bool:
+    """``--keep_validated`` where it can act: the controllers acting, in acting episodes
+    that are evaluation episodes (:class:`jmbrl.loop.LoopSpec`'s ``keep_validated``)."""
+    full = config.act_horizon in (0, int(env.horizon)) and config.dither_std == 0
+    return bool(config.keep_validated and config.acting == "controllers" and full)
+
+
 def _loop_spec(config: MBRLConfig, task: Task):
     """``(LoopSpec, as_model)`` of ``task``: I2C planning one episode plus ``--plan_margin``
     steps on the SNGP model (``as_model(params)``: its :class:`DynamicsModel`); with
@@ -322,6 +335,7 @@ def _loop_spec(config: MBRLConfig, task: Task):
         keep_better=config.keep_better,
         # the rule keeps controllers: with the policy acting it is off (run_loop says so)
         reject_surprise=config.reject_surprise if config.acting == "controllers" else 0.0,
+        keep_validated=_keeps_validated(config, env),
         warm_model=config.warm_model,
         catch_zone=config.catch_zone,
         catch_cost=task.catch_cost,
@@ -384,6 +398,12 @@ def run_loop(config: MBRLConfig, ctx: RunContext, task: Task) -> dict:
     default = type(config).__dataclass_fields__["reject_surprise"].default
     if config.reject_surprise != default and not spec.reject_surprise:  # typed, not in force
         ctx.log("--reject_surprise acts with the controllers acting only: off with the policy")
+    typed = config.keep_validated != type(config).__dataclass_fields__["keep_validated"].default
+    if config.keep_validated and not spec.keep_validated and (typed or config.acting != "policy"):
+        ctx.log(
+            "--keep_validated acts with the controllers acting, in acting episodes as long as "
+            "the evaluation's and without dither only: off"
+        )
     loop = make_loop(spec)
     record = _state_record(config, task)
     state = _resumed_state(config, task, spec)  # checked before any work
@@ -515,14 +535,16 @@ def _record_iteration(ctx: RunContext, task: Task, spec, saving, state, info, re
     else:
         from jmbrl.loop.stored import save_controllers
 
+        # what the evaluation ran: the kept pairs where --keep_validated holds one
+        controller, catch = (state.plan, info.catch) if info.deployed is None else info.deployed
         save_controllers(
             it_dir / "controllers.npz",
-            info.plan._replace(controller=state.plan),
+            info.plan._replace(controller=controller),
             info.plan_starts,
             task.score[1](info.evaluations["plan"].returns),
             task.env_id,
             task.reward,
-            catch=info.catch,
+            catch=catch,
             env=task.env,
         )
     save_loop_state(ctx.out_dir / STATE_DIR, state, record)
@@ -577,6 +599,9 @@ def _log_iteration(ctx: RunContext, task: Task, info) -> None:
     n_plan = len(row["i2c_iterations"])
     if row.get("distil_error"):
         dagger += f"; DAgger failed, the previous policy acted ({row['distil_error']})"
+    if "validated_since" in row and any(row["validated_since"]):
+        kept = sum(1 for j in row["validated_since"] if j)
+        dagger += f", {kept} of {len(row['validated_since'])} starts act with a validated plan"
     if "kept_previous" in row:
         dagger += (
             f", kept {row['kept_previous']} previous (model returns "

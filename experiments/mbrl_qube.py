@@ -77,7 +77,8 @@ class MBRLQubeConfig(MBRLConfig):
         "Qube-100-v0",
         "environment id (Qube-500-v0 changes the defaults of --alpha 1, --plan_horizon 600, "
         "--explore_episodes 2, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
-        "--budget 60000, --act_horizon 1000, --max_iterations 50, --reject_surprise 0)",
+        "--budget 60000, --act_horizon 1000, --max_iterations 50, --reject_surprise 0, "
+        "--keep_validated false)",
     )
     explore_episodes: int = option(10, "iteration 0: exploration episodes")
     explore_horizon: int = option(600, "iteration 0: steps per exploration episode")
@@ -93,6 +94,9 @@ class MBRLQubeConfig(MBRLConfig):
     # 2.5: over seeds 0-4 the iterations after the solve stayed 10/10 up in 14 of 15 (11 of 15
     # without); collapses to 0-5/10 had surprises of 3.0-10.6, solving iterations <= 1.4
     reject_surprise: float = redefault(MBRLConfig, "reject_surprise", 2.5)
+    # on: seed 4's one start that fell after the solve (an untried new plan, 9/10) keeps the
+    # controller that swung up in its own acting episode (BENCHMARKS.md, staying solved)
+    keep_validated: bool = redefault(MBRLConfig, "keep_validated", True)
     hidden: int = option(128, "SNGP width")
     num_features: int = option(256, "random Fourier features")
     epochs: int = option(100, "training epochs per iteration")
@@ -142,6 +146,7 @@ class MBRLQubeConfig(MBRLConfig):
             "act_horizon": 1000,
             "max_iterations": 50,
             "reject_surprise": 0.0,
+            "keep_validated": False,  # its acting episodes (2 s) are shorter than evaluation's
         }
     }
 

@@ -395,6 +395,51 @@ def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
 
 
 @pytest.mark.x64
+def test_stored_controllers_with_one_catch_each_act_each_with_its_own(tmp_path):
+    """Reference: the switch in NumPy, per controller. ``save_controllers`` with catch rows
+    (``K [C, m, n]``, what ``LoopSpec.keep_validated`` hands out) writes them as rows;
+    ``load_stored_policy("tvlgc")`` balances controller ``c`` with catch ``c``; rows that
+    are not one per controller are refused, naming the file."""
+    from types import SimpleNamespace
+
+    from jmbrl.control import TVLGC, Catch
+    from jmbrl.loop.stored import load_stored_policy, save_controllers
+
+    T, rng = 5, np.random.default_rng(1)
+    ctrl = TVLGC(
+        jnp.asarray(rng.normal(size=(2, T, 1, 2))),
+        jnp.asarray(rng.normal(size=(2, T, 1))),
+        jnp.ones((2, T, 1, 1)),
+    )
+    posterior = SimpleNamespace(mean=jnp.zeros((2, T, 3)), cov=jnp.zeros((2, T, 3, 3)))
+    gains, zones = np.array([[[3.0, 0.5]], [[-1.0, 2.0]]]), np.array([0.3, 0.6])
+    catch = Catch(jnp.asarray(gains), jnp.zeros((2, 2)), jnp.asarray(zones), jnp.ones(2, bool))
+    path = tmp_path / "controllers.npz"
+    result = SimpleNamespace(controller=ctrl, posterior=posterior)
+    save_controllers(path, result, np.zeros((2, 2)), np.zeros(2), catch=catch)
+    stored = load_stored_policy("tvlgc", str(path))
+    assert "one per controller" in stored.label
+    policy = stored.as_loop_policy()
+    for x in ([0.1, -0.4], [2 * np.pi - 0.45, 0.3], [1.0, 0.0]):
+        x = np.array(x)
+        angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
+        dx = np.array([angle, x[1]])
+        for row in (0, 1):
+            c = jax.tree.map(lambda a, r=row: a[r], ctrl)
+            near = abs(angle) < zones[row]
+            want = -gains[row] @ dx if near else c.mean(2, x)
+            got = policy.take(jnp.asarray([row])).make(
+                jax.tree.map(lambda a: a[0], policy.take(jnp.asarray([row])).rows)
+            )(None, jnp.asarray(x), 2)
+            np.testing.assert_allclose(got, want, rtol=1e-10)
+    with np.load(path) as npz:
+        wrong = {k: npz[k] for k in npz.files} | {"catch_zone": np.array([0.3, 0.6, 0.1])}
+    np.savez(tmp_path / "rows.npz", **wrong)
+    with pytest.raises(ValueError, match="rows.npz: its catch rows are not one per controller"):
+        load_stored_policy("tvlgc", str(tmp_path / "rows.npz"))
+
+
+@pytest.mark.x64
 def test_a_stored_sngp_policy_with_a_catch_acts_as_the_loop_did(tmp_path):
     """Reference: the switch in NumPy. ``save_sngp_policy`` with ``catch=Catch.as_dict()``
     (what an mbrl run stores): ``load_stored_policy("sngp")`` balances with it within its

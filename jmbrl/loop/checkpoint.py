@@ -1,9 +1,10 @@
 """One checkpoint of a :class:`jmbrl.loop.LoopState`, in the project's checked format.
 
 :func:`save_loop_state` writes a directory, each file atomically: ``loop_state.<sha>.msgpack``
-(the real data, oldest first, the last plan's controllers, the policy's parameters, the root
-key) and then ``loop_state.json`` (format, version, the iteration, the real steps, the
-history, the caller's ``spec`` record and the payload's SHA-256). A kill mid-write leaves
+(the real data, oldest first, the last plan's controllers, the kept pairs of
+``LoopSpec.keep_validated``, the policy's parameters, the root key) and then
+``loop_state.json`` (format, version, the iteration, the real steps, the history, the
+caller's ``spec`` record and the payload's SHA-256). A kill mid-write leaves
 the previous checkpoint readable. :func:`load_loop_state` checks the format, the checksum
 and the recorded ``spec`` against the caller's, and rebuilds the state; the loop continued
 from it ends as the uninterrupted one (every key is ``fold_in(root, k)``; every fit starts
@@ -56,6 +57,12 @@ def save_loop_state(path, state: LoopState, spec: dict | None = None) -> Path:
     }
     if state.plan is not None:
         payload["plan"] = {f: np.asarray(getattr(state.plan, f)) for f in _PLAN_FIELDS}
+    if state.kept is not None:  # LoopSpec.keep_validated
+        payload["kept"] = {f: np.asarray(getattr(state.kept.controller, f)) for f in _PLAN_FIELDS}
+        payload["kept"]["since"] = np.asarray(state.kept.since)
+        if state.kept.catch is not None:
+            catch = state.kept.catch._asdict()
+            payload["kept_catch"] = {f: np.asarray(v) for f, v in catch.items()}
     if state.policy_params is not None:
         payload["policy"] = serialization.to_state_dict(
             jax.tree.map(np.asarray, state.policy_params)
@@ -113,6 +120,19 @@ def load_loop_state(path, spec: dict | None = None, policy_template: Any = None)
         plan = None
         if "plan" in raw:
             plan = TVLGC(*(jnp.asarray(raw["plan"][f]) for f in _PLAN_FIELDS))
+        kept = None
+        if "kept" in raw:
+            from jmbrl.control import Catch
+            from jmbrl.loop.loop import Kept
+
+            catch = None
+            if "kept_catch" in raw:
+                catch = Catch(*(jnp.asarray(raw["kept_catch"][f]) for f in Catch._fields))
+            kept = Kept(
+                TVLGC(*(jnp.asarray(raw["kept"][f]) for f in _PLAN_FIELDS)),
+                catch,
+                np.asarray(raw["kept"]["since"], np.int64),
+            )
         policy = None
         if "policy" in raw:
             if policy_template is None:
@@ -136,4 +156,5 @@ def load_loop_state(path, spec: dict | None = None, policy_template: Any = None)
         policy,
         tuple(record["history"]),
         key,
+        kept,
     )

@@ -60,6 +60,7 @@ __all__ = [
     "Distill",
     "Exploration",
     "IterationInfo",
+    "Kept",
     "Loop",
     "LoopState",
     "RunResult",
@@ -173,6 +174,7 @@ class LoopState(NamedTuple):
         policy_params: the distilled policy's parameters (policy acting; else ``None``).
         history: one metrics row (a dict of JSON values) per finished iteration.
         key: the loop's root key (iteration ``k`` uses ``fold_in(key, k)``).
+        kept: the :class:`Kept` pairs of ``LoopSpec.keep_validated`` (else ``None``).
     """
 
     iteration: int
@@ -183,6 +185,23 @@ class LoopState(NamedTuple):
     policy_params: Any
     history: tuple
     key: jax.Array
+    kept: Any = None
+
+
+class Kept(NamedTuple):
+    """Per start, the controller and catch that last swung up and held in that start's own
+    real acting episode (``LoopSpec.keep_validated``).
+
+    Attributes:
+        controller: :class:`~jmbrl.control.TVLGC` ``[N, ...]`` (a row with ``since`` 0 is
+            a placeholder, never acted with).
+        catch: :class:`~jmbrl.control.Catch` rows ``[N, ...]`` (``None`` without a catch).
+        since: ``[N]`` int, the iteration whose acting episode validated the row (0: none).
+    """
+
+    controller: Any
+    catch: Any
+    since: np.ndarray
 
 
 class IterationInfo(NamedTuple):
@@ -202,6 +221,9 @@ class IterationInfo(NamedTuple):
             learner's initial one): ``row["distil_error"]`` says which).
         catch: the :class:`~jmbrl.control.Catch` that balanced near upright
             (``spec.catch_zone > 0``; else ``None``).
+        deployed: ``spec.keep_validated``: ``(controllers [N, ...], catch rows [N, ...] or
+            None)`` that the evaluation ran, the kept pairs where a start has one (what the
+            loop hands out); else ``None`` (the state's ``plan`` with ``catch``).
     """
 
     row: dict
@@ -213,6 +235,7 @@ class IterationInfo(NamedTuple):
     evaluations: dict
     dagger: Any = None
     catch: Any = None
+    deployed: Any = None
 
 
 class Loop(NamedTuple):
@@ -381,17 +404,25 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
     controller, catch = it.controller, it.catch
     if rejected:  # the last accepted controllers act on, with their catch
         controller, catch = state.plan, _row_catch(spec, last, state.plan.k.dtype)
+    kept, deployed = state.kept, None
+    policies = spec.acting_policies(controller, catch)
+    if spec.keep_validated:  # what worked in reality acts where a start has it
+        kept = _validated(spec, k, kept, it)
+        deployed = _deployed(kept, controller, catch)
+        if np.any(kept.since > 0):
+            policies = _policies(spec, *deployed)
+    reuse = not rejected and (kept is None or not np.any(kept.since > 0))
     evaluations = {}
     stages = Stages()
     stages.times.update(it.times)
     with stages("eval"):  # the other sets, added to iterate's evaluation
         for name, starts in _eval_sets(spec).items():
-            if starts is spec.plan_starts and not rejected:
+            if starts is spec.plan_starts and reuse:
                 evaluations[name] = it.evaluation
                 continue
             starts = jnp.asarray(starts)
             rows = nearest_rows(x0, starts, spec.env.angle_dims)
-            policy = spec.acting_policies(controller, catch).take(rows)
+            policy = policies.take(rows)
             evaluations[name] = jax.tree.map(
                 np.asarray, evaluate(spec.env, policy, starts, horizon=spec.episode)
             )
@@ -405,12 +436,60 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
     if spec.reject_surprise:
         row["surprise"] = surprise  # None in the first iteration (nothing to compare)
         row["rejected"] = bool(rejected)
+    if kept is not None:
+        row["validated_since"] = np.asarray(kept.since).tolist()
     row["solved"] = _solved(spec, evaluations)
     new_state = LoopState(
-        k, buffer, env_steps, it.params, controller, None, (*state.history, row), state.key
+        k, buffer, env_steps, it.params, controller, None, (*state.history, row), state.key, kept
     )
-    info = IterationInfo(row, it.info, it.plan, x0, it.new, it.trajectory, evaluations, catch=catch)
+    info = IterationInfo(
+        row, it.info, it.plan, x0, it.new, it.trajectory, evaluations, catch=catch,
+        deployed=deployed,
+    )  # fmt: skip
     return new_state, info
+
+
+def _validated(spec: LoopSpec, k: int, kept: Kept | None, it) -> Kept:
+    """``kept`` with the rows whose acting episode in iteration ``k`` swung up and held
+    replaced by the controller and catch that acted there (``it``: the :class:`Iteration`;
+    its acting episodes are evaluation episodes, so their success is the evaluation's)."""
+    from jmbrl.loop.mbrl import _pick_rows, catch_rows
+
+    n = int(it.controller.k.shape[0])
+    traj = it.trajectory
+    won = np.zeros(n, bool)
+    won[np.asarray(it.rows)[np.asarray(spec.env.success(traj.states, traj.dones), bool)]] = True
+    acted_catch = None if it.catch is None else catch_rows(it.catch, n)
+    if kept is None:
+        kept = Kept(it.controller, acted_catch, np.zeros(n, np.int64))
+    catch = kept.catch
+    if acted_catch is not None:
+        catch = acted_catch if catch is None else _pick_rows(won, acted_catch, catch)
+    return Kept(
+        _pick_rows(won, it.controller, kept.controller), catch, np.where(won, k, kept.since)
+    )
+
+
+def _policies(spec: LoopSpec, controller, catches):
+    """The :class:`~jmbrl.loop.PerState` policies of ``controller`` with one catch per row."""
+    from jmbrl.loop.mbrl import caught_rows
+    from jmbrl.loop.policies import PerState
+
+    if catches is None:
+        return PerState.controllers(controller)
+    return caught_rows(spec.env, controller, catches)
+
+
+def _deployed(kept: Kept, controller, catch) -> tuple:
+    """``(controllers, catch rows or None)`` that act in the evaluation: the kept pair where
+    a start has one, else ``controller`` with ``catch``."""
+    from jmbrl.loop.mbrl import _pick_rows, catch_rows
+
+    have = np.asarray(kept.since) > 0
+    ctrl = _pick_rows(have, kept.controller, controller)
+    if catch is None or kept.catch is None:
+        return ctrl, None
+    return ctrl, _pick_rows(have, kept.catch, catch_rows(catch, int(controller.k.shape[0])))
 
 
 def _surprise(spec: LoopSpec, state: LoopState, model_error) -> tuple[float | None, dict | None]:

@@ -57,7 +57,9 @@ from jmbrl.utils.stages import Stages
 
 __all__ = [
     "IterateResult",
+    "catch_rows",
     "caught_controllers",
+    "caught_rows",
     "frozen_model_step",
     "Iteration",
     "LoopSpec",
@@ -97,6 +99,14 @@ class LoopSpec:
             accepted iteration's model on its own acting episodes (the norm of the per-state
             RMSE): the plan went where the model is wrong. The data are kept either way, so
             the next fit learns from them; 0: every new plan is accepted.
+        keep_validated: (controllers acting) per start, the controller and catch that
+            swung up and held in that start's own real acting episode act in the
+            evaluation (and are what the loop hands out) until a newer plan does so in a
+            later acting episode; starts with none use the newest plan. The acting
+            episodes always try the newest plan, so the real data are the same as without
+            it. Needs acting episodes that are evaluation episodes (``act_horizon`` 0 or
+            the episode's, no dither). A start whose plans the model improves no further
+            thus keeps what worked in reality, instead of an untried new plan.
         warm_model: > 0: from the second fit on, train the model on from the last
             iteration's parameters for this many epochs (``fit(..., init=params,
             epochs=warm_model)``, :class:`jmbrl.models.dynamics.ModelPair`) instead of afresh
@@ -143,6 +153,7 @@ class LoopSpec:
     warm_start: bool = False
     keep_better: bool = False
     reject_surprise: float = 0.0
+    keep_validated: bool = False
     warm_model: int = 0
     catch_zone: float = 0.0
     catch_cost: Callable | None = None
@@ -171,6 +182,14 @@ class LoopSpec:
             )
         if self.reject_surprise and self.acting != "controllers":
             raise ValueError("reject_surprise needs acting='controllers' (it keeps controllers)")
+        if self.keep_validated and self.acting != "controllers":
+            raise ValueError("keep_validated needs acting='controllers' (it keeps controllers)")
+        if self.keep_validated and (self.act_episode != self.episode or self.dither_std > 0):
+            raise ValueError(
+                "keep_validated needs acting episodes that are evaluation episodes (act_horizon "
+                f"0 or {self.episode}, dither_std 0), got act_horizon {self.act_horizon}, "
+                f"dither_std {self.dither_std}"
+            )
         if int(self.warm_model) < 0:
             raise ValueError(f"warm_model must be >= 0 epochs, got {self.warm_model}")
         if not 0 <= self.catch_zone < np.pi:
@@ -252,11 +271,21 @@ def caught_controllers(env, controller, catch=None) -> PerState:
     upright when given (:func:`jmbrl.loop.policies.caught`)."""
     if catch is None:
         return PerState.controllers(controller)
-    n = int(controller.k.shape[0])
     # the catch goes into the rows (one copy per state), so the roll-out program takes it as
     # an argument and compiles once per run, not once per iteration's catch
-    shared = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), catch)
-    return PerState(_caught_maker(env), (controller, shared))
+    return caught_rows(env, controller, catch_rows(catch, int(controller.k.shape[0])))
+
+
+def catch_rows(catch, n: int):
+    """``catch`` (one :class:`jmbrl.control.Catch`) as ``n`` rows, each leaf ``[n, ...]``."""
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), catch)
+
+
+def caught_rows(env, controller, catches) -> PerState:
+    """:func:`caught_controllers` with one catch per state: ``catches`` a
+    :class:`jmbrl.control.Catch` whose leaves have the controllers' leading axis ``[N, ...]``
+    (e.g. :func:`catch_rows`, or the kept pairs of ``LoopSpec.keep_validated``)."""
+    return PerState(_caught_maker(env), (controller, catches))
 
 
 @functools.lru_cache(maxsize=16)

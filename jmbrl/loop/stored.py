@@ -140,8 +140,10 @@ def save_controllers(
     marginals (for the mixture), ``env_cost``, the env (id, reward kind and, given ``env``,
     its parameters: :func:`jmbrl.utils.physics.env_params`, as JSON in ``env_params``) and the
     :class:`jmbrl.control.Catch` that balanced with them (``catch_K``, ``catch_goal``,
-    ``catch_zone``, ``catch_converged``; none when ``catch`` is None) atomically, as
-    :func:`load_controllers` and :func:`load_stored_policy` read them."""
+    ``catch_zone``, ``catch_converged``; none when ``catch`` is None; with a leading axis of
+    one catch per controller when ``catch.K`` is ``[C, m, n]``, as
+    ``LoopSpec.keep_validated`` hands them out) atomically, as :func:`load_controllers` and
+    :func:`load_stored_policy` read them."""
     import io
     import json
 
@@ -170,11 +172,18 @@ def save_controllers(
         env_cost=np.asarray(env_cost),
         env_id=np.asarray(env_id),
         **({} if reward is None else {"reward": np.asarray(reward)}),
-        **({} if catch is None else {f"catch_{k}": np.asarray(v)
-                                     for k, v in catch.as_dict().items()}),
+        **({} if catch is None else _catch_arrays(catch)),
         **recorded,
     )  # fmt: skip
     atomic_write_bytes(path, buf.getvalue())
+
+
+def _catch_arrays(catch) -> dict[str, np.ndarray]:
+    """``catch_<field>`` arrays of one :class:`jmbrl.control.Catch` (its JSON values) or of
+    per-controller rows (``K [C, m, n]``, as they are)."""
+    if np.ndim(catch.K) == 3:
+        return {f"catch_{k}": np.asarray(v) for k, v in catch._asdict().items()}
+    return {f"catch_{k}": np.asarray(v) for k, v in catch.as_dict().items()}
 
 
 def load_controllers(path: Path) -> StoredControllers:
@@ -272,6 +281,14 @@ def _stored_catch(path: Path, data: dict):
         return None
     if len(present) != len(names):
         raise ValueError(f"{path} holds {present} but not all of {names} (a damaged file)")
+    if np.ndim(data["catch_K"]) == 3:  # one catch per controller (LoopSpec.keep_validated)
+        import jax.numpy as jnp
+
+        rows = Catch(*(jnp.asarray(data[k]) for k in names))
+        count = int(np.shape(data["K"])[0])
+        if any(np.shape(leaf)[:1] != (count,) for leaf in rows):
+            raise ValueError(f"{path}: its catch rows are not one per controller ({count})")
+        return rows
     return Catch.from_dict({k[len("catch_") :]: data[k] for k in names})
 
 
@@ -344,16 +361,26 @@ def load_stored_policy(kind: str, path: str, env_id: str = "") -> StoredPolicy:
         reward = str(data["reward"]) if "reward" in data else None
         catch = _stored_catch(path, data)
         label = "I2C TVLGC"
+        rows = ctrl
         if catch is not None:  # balanced near upright by the LQR the loop acted with
             from jmbrl.loop.policies import caught
 
             env = _recorded_env(path, env_id, reward, physics)
+            zone = float(np.max(np.asarray(catch.zone)))
+            label = f"I2C TVLGC with the LQR catch within {zone:.2f} rad"
+            if np.ndim(catch.K) == 3:  # each controller with the catch it acted with
+                rows = (ctrl, catch)
 
-            def policy(key, x, t, c):
-                return caught(env, c.as_policy(), catch)(key, x, t)
+                def policy(key, x, t, row):
+                    return caught(env, row[0].as_policy(), row[1])(key, x, t)
 
-            label = f"I2C TVLGC with the LQR catch within {float(catch.zone):.2f} rad"
-        return StoredPolicy(policy, env_id, reward, x0, label, per_row=ctrl, env_params=physics)
+                label += " (one per controller)"
+            else:
+
+                def policy(key, x, t, c):
+                    return caught(env, c.as_policy(), catch)(key, x, t)
+
+        return StoredPolicy(policy, env_id, reward, x0, label, per_row=rows, env_params=physics)
     from jmbrl.agents.dagger import Mixture, mixture_policy
 
     for name in ("state_mean", "state_cov"):

@@ -33,7 +33,7 @@ from jmbrl.loop import (
 )
 from jmbrl.loop.checkpoint import load_loop_state, save_loop_state
 from tests.control.test_i2c import np_lqr
-from tests.loop.test_mbrl import T, _spec
+from tests.loop.test_mbrl import LinearEnv, T, _spec
 
 X0 = np.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8]])
 X_EVAL = np.array([[0.8, 0.3], [-1.0, -0.2]])
@@ -473,3 +473,77 @@ def test_reject_surprise_rebuilds_the_catch_from_its_row_and_checks_its_value():
         dataclasses.replace(_spec(), reject_surprise=0.5)
     with pytest.raises(ValueError, match="reject_surprise needs acting='controllers'"):
         dataclasses.replace(_policy_spec(), reject_surprise=2.0)
+
+
+class _TightLinearEnv(LinearEnv):
+    """The double integrator judged within 0.05 of 0 (not 0.25): some starts' plans hold
+    there and some not, and a start that held may lose it under a later plan."""
+
+    upright_tolerance = 0.05
+
+
+@pytest.mark.x64
+@pytest.mark.compiled
+def test_keep_validated_acts_with_what_held_in_its_own_real_episode(tmp_path):
+    """Reference: the rule recomputed by hand from the plain loop (the same spec without
+    it), which has the same data. Per start, ``since`` is the last iteration whose acting
+    episode from it held (the env's ``success`` on the plain loop's acting episodes); a
+    start with one is evaluated with that iteration's controller and catch, so its return
+    is the plain loop's of that iteration (the roll-outs are deterministic), and the others'
+    the plain loop's of now. A state saved and read back holds the same pairs and goes on
+    as the uninterrupted run."""
+    x0 = np.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8], [2.0, 1.0]])
+    spec = dataclasses.replace(
+        _spec(episodes=1, dither_std=0.0),
+        env=_TightLinearEnv(),
+        plan_starts=x0,
+        capacity=1_000,
+        keep_validated=True,
+    )
+    data = _exploration(spec.env)
+    loop, plain = make_loop(spec), make_loop(dataclasses.replace(spec, keep_validated=False))
+    state, other = loop.init(jax.random.key(0), data), plain.init(jax.random.key(0), data)
+    since, by_iteration, kept_any = np.zeros(4, int), {}, False
+    for k in range(1, 7):
+        state, info = loop.update(state)
+        other, other_info = plain.update(other)
+        for a, b in zip(state.buffer, other.buffer, strict=True):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(state.plan.K, other.plan.K)  # what acts is the same
+        traj = other_info.trajectory
+        held = np.asarray(spec.env.success(traj.states, traj.dones))
+        since[np.asarray(other_info.row["acting_rows"])[held]] = k
+        assert info.row["validated_since"] == since.tolist()
+        by_iteration[k] = np.asarray(other_info.evaluations["plan"].returns)
+        want = np.array([by_iteration[j][i] if j else by_iteration[k][i] for i, j in
+                         enumerate(since)])  # fmt: skip
+        got = np.asarray(info.evaluations["plan"].returns)
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+        ctrl, _ = info.deployed
+        for i, j in enumerate(since):
+            if j:
+                np.testing.assert_array_equal(ctrl.K[i], state.kept.controller.K[i])
+        kept_any |= bool(np.any((since > 0) & (since < k)))
+    # the rule mattered: a start kept an older pair while the plain loop's plan changed
+    assert kept_any and not np.allclose(got, by_iteration[6])
+    # saved and resumed: the same pairs, and the same rows after three more iterations
+    three = run(loop, loop.init(jax.random.key(0), data), Until(10_000, 3, solved=False)).state
+    save_loop_state(tmp_path / "s", three, {"experiment": "test"})
+    back = load_loop_state(tmp_path / "s", {"experiment": "test"})
+    for a, b in zip(jax.tree.leaves(back.kept), jax.tree.leaves(three.kept), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    resumed = run(loop, back, Until(10_000, 6, solved=False)).state
+    assert _strip_times(resumed.history) == _strip_times(state.history)
+
+
+def test_keep_validated_is_refused_where_acting_episodes_are_not_evaluation_episodes():
+    """Reference: the contract (a ValueError naming the setting): dither, a shorter acting
+    episode or the policy acting would make an acting episode's success not the
+    evaluation's."""
+    with pytest.raises(ValueError, match="keep_validated needs acting episodes"):
+        dataclasses.replace(_spec(dither_std=0.5), keep_validated=True)
+    with pytest.raises(ValueError, match="keep_validated needs acting episodes"):
+        dataclasses.replace(_spec(dither_std=0.0), act_horizon=T // 2, keep_validated=True)
+    with pytest.raises(ValueError, match="keep_validated needs acting='controllers'"):
+        dataclasses.replace(_policy_spec(), keep_validated=True)
+    assert dataclasses.replace(_spec(dither_std=0.0), act_horizon=T, keep_validated=True)
