@@ -230,6 +230,7 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     for h, before, after in zip(hist, steps[:-1], steps[1:], strict=True):
         assert 1 <= h["new_steps"] == after - before <= 600
         assert "rejected" in h  # --reject_surprise 2.5, the Qube-100 default
+        assert len(h["validated_since"]) == 2  # --keep_validated, the Qube-100 default
     ev = tmp_path / "ev"
     args = ["evaluate", "--policy", "tvlgc", str(out / "iter_2" / "controllers.npz")]
     assert main([*args, "--quiet", "--out", str(ev)]) == 0

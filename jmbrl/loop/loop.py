@@ -464,7 +464,7 @@ def _validated(spec: LoopSpec, k: int, kept: Kept | None, it) -> Kept:
         kept = Kept(it.controller, acted_catch, np.zeros(n, np.int64))
     catch = kept.catch
     if acted_catch is not None:
-        catch = acted_catch if catch is None else _pick_rows(won, acted_catch, catch)
+        catch = acted_catch if catch is None else _pick_leaves(won, acted_catch, catch)
     return Kept(
         _pick_rows(won, it.controller, kept.controller), catch, np.where(won, k, kept.since)
     )
@@ -489,7 +489,16 @@ def _deployed(kept: Kept, controller, catch) -> tuple:
     ctrl = _pick_rows(have, kept.controller, controller)
     if catch is None or kept.catch is None:
         return ctrl, None
-    return ctrl, _pick_rows(have, kept.catch, catch_rows(catch, int(controller.k.shape[0])))
+    return ctrl, _pick_leaves(have, kept.catch, catch_rows(catch, int(controller.k.shape[0])))
+
+
+def _pick_leaves(mask, new, old):
+    """The pytree (every leaf ``[N, ...]``, e.g. catch rows) with row ``i`` of ``new``
+    where ``mask[i]``, else of ``old``."""
+    mask = jnp.asarray(mask)
+    return jax.tree.map(
+        lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old
+    )
 
 
 def _surprise(spec: LoopSpec, state: LoopState, model_error) -> tuple[float | None, dict | None]:

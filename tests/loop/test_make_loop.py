@@ -490,7 +490,7 @@ def test_keep_validated_acts_with_what_held_in_its_own_real_episode(tmp_path):
     episode from it held (the env's ``success`` on the plain loop's acting episodes); a
     start with one is evaluated with that iteration's controller and catch, so its return
     is the plain loop's of that iteration (the roll-outs are deterministic), and the others'
-    the plain loop's of now. A state saved and read back holds the same pairs and goes on
+    the plain loop's of now; the kept catch rows are those iterations' catches. A state saved and read back holds the same pairs and goes on
     as the uninterrupted run."""
     x0 = np.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8], [2.0, 1.0]])
     spec = dataclasses.replace(
@@ -499,11 +499,12 @@ def test_keep_validated_acts_with_what_held_in_its_own_real_episode(tmp_path):
         plan_starts=x0,
         capacity=1_000,
         keep_validated=True,
+        catch_zone=0.1,  # each iteration's own catch, kept with its controller
     )
     data = _exploration(spec.env)
     loop, plain = make_loop(spec), make_loop(dataclasses.replace(spec, keep_validated=False))
     state, other = loop.init(jax.random.key(0), data), plain.init(jax.random.key(0), data)
-    since, by_iteration, kept_any = np.zeros(4, int), {}, False
+    since, by_iteration, catches_of, kept_any = np.zeros(4, int), {}, {}, False
     for k in range(1, 7):
         state, info = loop.update(state)
         other, other_info = plain.update(other)
@@ -519,10 +520,12 @@ def test_keep_validated_acts_with_what_held_in_its_own_real_episode(tmp_path):
                          enumerate(since)])  # fmt: skip
         got = np.asarray(info.evaluations["plan"].returns)
         np.testing.assert_allclose(got, want, rtol=1e-12)
-        ctrl, _ = info.deployed
+        ctrl, catches = info.deployed
+        catches_of[k] = np.asarray(other_info.catch.K)
         for i, j in enumerate(since):
             if j:
                 np.testing.assert_array_equal(ctrl.K[i], state.kept.controller.K[i])
+                np.testing.assert_array_equal(catches.K[i], catches_of[j])
         kept_any |= bool(np.any((since > 0) & (since < k)))
     # the rule mattered: a start kept an older pair while the plain loop's plan changed
     assert kept_any and not np.allclose(got, by_iteration[6])
