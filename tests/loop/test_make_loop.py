@@ -490,8 +490,8 @@ def test_keep_validated_acts_with_what_held_in_its_own_real_episode(tmp_path):
     episode from it held (the env's ``success`` on the plain loop's acting episodes); a
     start with one is evaluated with that iteration's controller and catch, so its return
     is the plain loop's of that iteration (the roll-outs are deterministic), and the others'
-    the plain loop's of now; the kept catch rows are those iterations' catches. A state saved and read back holds the same pairs and goes on
-    as the uninterrupted run."""
+    the plain loop's of now; the kept catch rows are those iterations' catches. A state
+    saved and read back holds the same pairs and goes on as the uninterrupted run."""
     x0 = np.array([[1.0, 0.0], [-0.5, 1.0], [0.3, -0.8], [2.0, 1.0]])
     spec = dataclasses.replace(
         _spec(episodes=1, dither_std=0.0),
