@@ -354,25 +354,33 @@ def test_evaluate_sngp_draws_fresh_starts_per_seed_and_from_the_spread(tmp_path,
     assert other.shape == (4, 2) and not np.allclose(other, runs["env"]["initial_states"])
 
 
-@pytest.mark.x64
-def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
-    """Reference: the switch in NumPy. ``save_controllers`` with a :class:`Catch` writes it
-    beside the controllers; ``load_stored_policy("tvlgc")`` balances with it within its zone
-    of upright (the pendulum's angle 0) and follows the controller outside; a file with part
-    of a catch is refused, naming the file."""
+def _two_stored_controllers(seed: int):
+    """Two random 5-step pendulum TVLGCs and an I2C-result stand-in to save them from:
+    ``(controller, result)``."""
     from types import SimpleNamespace
 
-    from jmbrl.control import TVLGC, Catch
-    from jmbrl.loop.stored import load_stored_policy, save_controllers
+    from jmbrl.control import TVLGC
 
-    T, rng = 5, np.random.default_rng(0)
+    T, rng = 5, np.random.default_rng(seed)
     ctrl = TVLGC(
         jnp.asarray(rng.normal(size=(2, T, 1, 2))),
         jnp.asarray(rng.normal(size=(2, T, 1))),
         jnp.ones((2, T, 1, 1)),
     )
     posterior = SimpleNamespace(mean=jnp.zeros((2, T, 3)), cov=jnp.zeros((2, T, 3, 3)))
-    result = SimpleNamespace(controller=ctrl, posterior=posterior)
+    return ctrl, SimpleNamespace(controller=ctrl, posterior=posterior)
+
+
+@pytest.mark.x64
+def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
+    """Reference: the switch in NumPy. ``save_controllers`` with a :class:`Catch` writes it
+    beside the controllers; ``load_stored_policy("tvlgc")`` balances with it within its zone
+    of upright (the pendulum's angle 0) and follows the controller outside; a file with part
+    of a catch is refused, naming the file."""
+    from jmbrl.control import Catch
+    from jmbrl.loop.stored import load_stored_policy, save_controllers
+
+    ctrl, result = _two_stored_controllers(0)
     catch = Catch(jnp.array([[3.0, 0.5]]), jnp.zeros(2), jnp.asarray(0.3), jnp.asarray(True))
     path = tmp_path / "controllers.npz"
     save_controllers(path, result, np.zeros((2, 2)), np.zeros(2), catch=catch)
@@ -400,22 +408,13 @@ def test_stored_controllers_with_one_catch_each_act_each_with_its_own(tmp_path):
     (``K [C, m, n]``, what ``LoopSpec.keep_validated`` hands out) writes them as rows;
     ``load_stored_policy("tvlgc")`` balances controller ``c`` with catch ``c``; rows that
     are not one per controller are refused, naming the file."""
-    from types import SimpleNamespace
-
-    from jmbrl.control import TVLGC, Catch
+    from jmbrl.control import Catch
     from jmbrl.loop.stored import load_stored_policy, save_controllers
 
-    T, rng = 5, np.random.default_rng(1)
-    ctrl = TVLGC(
-        jnp.asarray(rng.normal(size=(2, T, 1, 2))),
-        jnp.asarray(rng.normal(size=(2, T, 1))),
-        jnp.ones((2, T, 1, 1)),
-    )
-    posterior = SimpleNamespace(mean=jnp.zeros((2, T, 3)), cov=jnp.zeros((2, T, 3, 3)))
+    ctrl, result = _two_stored_controllers(1)
     gains, zones = np.array([[[3.0, 0.5]], [[-1.0, 2.0]]]), np.array([0.3, 0.6])
     catch = Catch(jnp.asarray(gains), jnp.zeros((2, 2)), jnp.asarray(zones), jnp.ones(2, bool))
     path = tmp_path / "controllers.npz"
-    result = SimpleNamespace(controller=ctrl, posterior=posterior)
     save_controllers(path, result, np.zeros((2, 2)), np.zeros(2), catch=catch)
     stored = load_stored_policy("tvlgc", str(path))
     assert "one per controller" in stored.label
