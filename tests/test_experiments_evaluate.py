@@ -371,6 +371,20 @@ def _two_stored_controllers(seed: int):
     return ctrl, SimpleNamespace(controller=ctrl, posterior=posterior)
 
 
+def _check_switch(ctrl, act, gains, zones, states) -> None:
+    """``act(row, controller row, x) -> u`` against the switch in NumPy: ``-gains[row] dx``
+    within ``zones[row]`` of upright (the pendulum's angle 0, wrapped), the controller's
+    mean action at step 2 outside."""
+    for x in states:
+        x = np.array(x)
+        angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
+        dx = np.array([angle, x[1]])
+        for row in (0, 1):
+            c = jax.tree.map(lambda a, r=row: a[r], ctrl)
+            want = -gains[row] @ dx if abs(angle) < zones[row] else c.mean(2, x)
+            np.testing.assert_allclose(act(row, c, jnp.asarray(x)), want, rtol=1e-10)
+
+
 @pytest.mark.x64
 def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
     """Reference: the switch in NumPy. ``save_controllers`` with a :class:`Catch` writes it
@@ -386,15 +400,10 @@ def test_stored_controllers_with_a_catch_act_as_the_loop_did(tmp_path):
     save_controllers(path, result, np.zeros((2, 2)), np.zeros(2), catch=catch)
     stored = load_stored_policy("tvlgc", str(path))
     assert "catch" in stored.label
-    for x in ([0.1, -0.4], [2 * np.pi - 0.2, 0.3], [1.0, 0.0]):
-        x = np.array(x)
-        angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
-        dx = np.array([angle, x[1]])
-        for row in (0, 1):
-            c = jax.tree.map(lambda a, r=row: a[r], ctrl)
-            want = -np.array([[3.0, 0.5]]) @ dx if abs(angle) < 0.3 else c.mean(2, x)
-            got = stored.policy(None, jnp.asarray(x), 2, c)
-            np.testing.assert_allclose(got, want, rtol=1e-10)
+    _check_switch(
+        ctrl, lambda row, c, x: stored.policy(None, x, 2, c), np.array([[[3.0, 0.5]]] * 2),
+        np.array([0.3, 0.3]), ([0.1, -0.4], [2 * np.pi - 0.2, 0.3], [1.0, 0.0]),
+    )  # fmt: skip
     with np.load(path) as npz:
         partial = {k: npz[k] for k in npz.files if k != "catch_zone"}
     np.savez(tmp_path / "part.npz", **partial)
@@ -419,18 +428,12 @@ def test_stored_controllers_with_one_catch_each_act_each_with_its_own(tmp_path):
     stored = load_stored_policy("tvlgc", str(path))
     assert "one per controller" in stored.label
     policy = stored.as_loop_policy()
-    for x in ([0.1, -0.4], [2 * np.pi - 0.45, 0.3], [1.0, 0.0]):
-        x = np.array(x)
-        angle = np.mod(x[0] + np.pi, 2 * np.pi) - np.pi
-        dx = np.array([angle, x[1]])
-        for row in (0, 1):
-            c = jax.tree.map(lambda a, r=row: a[r], ctrl)
-            near = abs(angle) < zones[row]
-            want = -gains[row] @ dx if near else c.mean(2, x)
-            got = policy.take(jnp.asarray([row])).make(
-                jax.tree.map(lambda a: a[0], policy.take(jnp.asarray([row])).rows)
-            )(None, jnp.asarray(x), 2)
-            np.testing.assert_allclose(got, want, rtol=1e-10)
+
+    def act(row, c, x):  # the loop's way: the policy of row `row` of the PerState
+        one = policy.take(jnp.asarray([row]))
+        return one.make(jax.tree.map(lambda a: a[0], one.rows))(None, x, 2)
+
+    _check_switch(ctrl, act, gains, zones, ([0.1, -0.4], [2 * np.pi - 0.45, 0.3], [1.0, 0.0]))
     with np.load(path) as npz:
         wrong = {k: npz[k] for k in npz.files} | {"catch_zone": np.array([0.3, 0.6, 0.1])}
     np.savez(tmp_path / "rows.npz", **wrong)
