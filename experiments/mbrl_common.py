@@ -678,7 +678,10 @@ def _final_figures(ctx: RunContext, task: Task, spec, state) -> None:
         policy = caught(env, spec.distill.learner.policy(state.policy_params), catch)
         x0 = jnp.asarray(spec.eval_starts["env"])[:10]
     else:
-        policy, x0 = spec.acting_policies(state.plan, catch), jnp.asarray(spec.plan_starts)
+        from jmbrl.loop.loop import deployed_policies
+
+        # what the last evaluation ran: the kept pairs where --keep_validated holds one
+        policy, x0 = deployed_policies(spec, state, catch), jnp.asarray(spec.plan_starts)
     in_env = evaluate(env, policy, x0, horizon=episode)
 
     def model_step(key, x, u, params=state.model_params):

@@ -470,6 +470,15 @@ def _validated(spec: LoopSpec, k: int, kept: Kept | None, it) -> Kept:
     )
 
 
+def deployed_policies(spec: LoopSpec, state: LoopState, catch):
+    """The :class:`~jmbrl.loop.PerState` policies the evaluation of ``state`` ran with the
+    controllers acting: the kept pairs of ``spec.keep_validated`` where a start has one,
+    else ``state.plan`` with ``catch``."""
+    if state.kept is None or not np.any(np.asarray(state.kept.since) > 0):
+        return spec.acting_policies(state.plan, catch)
+    return _policies(spec, *_deployed(state.kept, state.plan, catch))
+
+
 def _policies(spec: LoopSpec, controller, catches):
     """The :class:`~jmbrl.loop.PerState` policies of ``controller`` with one catch per row."""
     from jmbrl.loop.mbrl import caught_rows

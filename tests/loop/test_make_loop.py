@@ -529,6 +529,12 @@ def test_keep_validated_acts_with_what_held_in_its_own_real_episode(tmp_path):
         kept_any |= bool(np.any((since > 0) & (since < k)))
     # the rule mattered: a start kept an older pair while the plain loop's plan changed
     assert kept_any and not np.allclose(got, by_iteration[6])
+    # what a run's end-of-run figure rolls out is what the last evaluation ran
+    from jmbrl.loop import evaluate
+    from jmbrl.loop.loop import deployed_policies
+
+    again = evaluate(spec.env, deployed_policies(spec, state, info.catch), jnp.asarray(x0))
+    np.testing.assert_allclose(np.asarray(again.returns), got, rtol=1e-12)
     # saved and resumed: the same pairs, and the same rows after three more iterations
     three = run(loop, loop.init(jax.random.key(0), data), Until(10_000, 3, solved=False)).state
     save_loop_state(tmp_path / "s", three, {"experiment": "test"})
