@@ -405,13 +405,14 @@ def _controllers_iteration(spec: LoopSpec, state: LoopState):
     if rejected:  # the last accepted controllers act on, with their catch
         controller, catch = state.plan, _row_catch(spec, last, state.plan.k.dtype)
     kept, deployed = state.kept, None
-    policies = spec.acting_policies(controller, catch)
     if spec.keep_validated:  # what worked in reality acts where a start has it
         kept = _validated(spec, k, kept, it)
         deployed = _deployed(kept, controller, catch)
-        if np.any(kept.since > 0):
-            policies = _policies(spec, *deployed)
-    reuse = not rejected and (kept is None or not np.any(kept.since > 0))
+    if _holds_pairs(kept):  # deployed: computed above from the same kept pairs
+        policies = _policies(spec, *deployed)
+    else:
+        policies = spec.acting_policies(controller, catch)
+    reuse = not rejected and not _holds_pairs(kept)
     evaluations = {}
     stages = Stages()
     stages.times.update(it.times)
@@ -453,7 +454,7 @@ def _validated(spec: LoopSpec, k: int, kept: Kept | None, it) -> Kept:
     """``kept`` with the rows whose acting episode in iteration ``k`` swung up and held
     replaced by the controller and catch that acted there (``it``: the :class:`Iteration`;
     its acting episodes are evaluation episodes, so their success is the evaluation's)."""
-    from jmbrl.loop.mbrl import _pick_rows, catch_rows
+    from jmbrl.loop.mbrl import _pick_leaves, _pick_rows, catch_rows
 
     n = int(it.controller.k.shape[0])
     traj = it.trajectory
@@ -474,9 +475,14 @@ def deployed_policies(spec: LoopSpec, state: LoopState, catch):
     """The :class:`~jmbrl.loop.PerState` policies the evaluation of ``state`` ran with the
     controllers acting: the kept pairs of ``spec.keep_validated`` where a start has one,
     else ``state.plan`` with ``catch``."""
-    if state.kept is None or not np.any(np.asarray(state.kept.since) > 0):
+    if not _holds_pairs(state.kept):
         return spec.acting_policies(state.plan, catch)
     return _policies(spec, *_deployed(state.kept, state.plan, catch))
+
+
+def _holds_pairs(kept: Kept | None) -> bool:
+    """Whether ``kept`` holds a validated pair for some start."""
+    return kept is not None and bool(np.any(np.asarray(kept.since) > 0))
 
 
 def _policies(spec: LoopSpec, controller, catches):
@@ -492,22 +498,13 @@ def _policies(spec: LoopSpec, controller, catches):
 def _deployed(kept: Kept, controller, catch) -> tuple:
     """``(controllers, catch rows or None)`` that act in the evaluation: the kept pair where
     a start has one, else ``controller`` with ``catch``."""
-    from jmbrl.loop.mbrl import _pick_rows, catch_rows
+    from jmbrl.loop.mbrl import _pick_leaves, _pick_rows, catch_rows
 
     have = np.asarray(kept.since) > 0
     ctrl = _pick_rows(have, kept.controller, controller)
     if catch is None or kept.catch is None:
         return ctrl, None
     return ctrl, _pick_leaves(have, kept.catch, catch_rows(catch, int(controller.k.shape[0])))
-
-
-def _pick_leaves(mask, new, old):
-    """The pytree (every leaf ``[N, ...]``, e.g. catch rows) with row ``i`` of ``new``
-    where ``mask[i]``, else of ``old``."""
-    mask = jnp.asarray(mask)
-    return jax.tree.map(
-        lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old
-    )
 
 
 def _surprise(spec: LoopSpec, state: LoopState, model_error) -> tuple[float | None, dict | None]:

@@ -501,12 +501,19 @@ def _keep_failed(plan, previous, k: int):
 
 
 def _pick_rows(mask, new, old):
-    """The TVLGC ``[N, ...]`` with row ``i`` from ``new`` where ``mask[i]``, else ``old``."""
+    """The TVLGC ``[N, ...]`` with row ``i`` from ``new`` where ``mask[i]``, else ``old``
+    (the bounds are ``new``'s)."""
+    gains = _pick_leaves(mask, (new.K, new.k, new.cov), (old.K, old.k, old.cov))
+    return new._replace(K=gains[0], k=gains[1], cov=gains[2])
 
-    def pick(a, b):
-        return jnp.where(jnp.asarray(mask).reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
 
-    return new._replace(K=pick(new.K, old.K), k=pick(new.k, old.k), cov=pick(new.cov, old.cov))
+def _pick_leaves(mask, new, old):
+    """The pytree (every leaf ``[N, ...]``, e.g. catch rows) with row ``i`` of ``new``
+    where ``mask[i]``, else of ``old``."""
+    mask = jnp.asarray(mask)
+    return jax.tree.map(
+        lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, b), new, old
+    )
 
 
 def frozen_model_step(spec: LoopSpec, params):
