@@ -55,11 +55,12 @@ STAGES = ("fit_s", "plan_s", "distil_s", "act_s", "eval_s")
 #: ``--quick``: the closed loops' options (both systems, both actings): one iteration of a
 #: tiny exploration, model, plan and policy (the sizes of tests/test_experiments_mbrl.py)
 QUICK_LOOP = ["--iterations", "1", "--explore_episodes", "2", "--explore_horizon", "50"]
-QUICK_LOOP += ["--episodes", "1", "--initial_states", "2", "--epochs", "2", "--layers", "1"]
-QUICK_LOOP += ["--hidden", "16", "--num_features", "16", "--max_iterations", "2"]
+QUICK_LOOP += ["--episodes", "1", "--initial_states", "2", "--dynamics.epochs", "2"]
+QUICK_LOOP += ["--dynamics.layers", "1", "--dynamics.hidden", "16", "--dynamics.num_features", "16"]
+QUICK_LOOP += ["--max_iterations", "2"]
 QUICK_LOOP += ["--reference", "false", "--plan_states", "2", "--eval_states", "2"]
-QUICK_LOOP += ["--dagger_rounds", "1", "--dagger_epochs", "2", "--dagger_buffer", "1000"]
-QUICK_LOOP += ["--policy_hidden", "16", "--policy_layers", "1", "--policy_features", "16"]
+QUICK_LOOP += ["--dagger_rounds", "1", "--policy.epochs", "2", "--dagger_buffer", "1000"]
+QUICK_LOOP += ["--policy.hidden", "16", "--policy.layers", "1", "--policy.num_features", "16"]
 #: ``--quick``: SAC's env steps (and replay pre-fill) on each system
 QUICK_SAC_STEPS, QUICK_SAC_PREFILL = 1000, 500
 

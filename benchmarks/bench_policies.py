@@ -31,14 +31,14 @@ import time
 
 #: ``--quick``: SAC's steps per setting and replay pre-fill
 QUICK_SAC = {"steps": 1000, "min_replay_size": 500}
-#: ``--quick``: the DAgger round's settings (fields of QubeChapter4Config) and rounds; the
-#: buffer holds two rounds (``2 x episodes_per_round`` x the horizon): full from the second
+#: ``--quick``: the DAgger round's settings (keys of qube-chapter4) and rounds; the buffer
+#: holds two rounds (``2 x episodes_per_round`` x the horizon): full from the second
 QUICK_DAGGER = {
     "episodes_per_round": 2,
-    "epochs_per_round": 2,
-    "pol_layers": 1,
-    "pol_hidden": 32,
-    "pol_num_features": 32,
+    "policy.epochs": 2,
+    "policy.layers": 1,
+    "policy.hidden": 32,
+    "policy.num_features": 32,
 }
 QUICK_ROUNDS = 2
 
@@ -81,30 +81,23 @@ def bench_sac(steps: int, min_replay_size: int = 3000) -> list[dict]:
 
 
 def bench_dagger(rounds: int, quick: bool = False) -> dict:
-    import dataclasses
-
     import jax
 
     from experiments import REGISTRY  # the CLI's registry: qube-chapter4's own defaults
+    from experiments.core import build_config
     from jmbrl.agents.dagger import DAggerConfig, dagger
     from jmbrl.agents.sngp_policy import sngp_learner
     from jmbrl.envs import make, qube
-    from jmbrl.models import SNGP
-    from jmbrl.models.train import TrainConfig
 
-    c = REGISTRY["qube-chapter4"].config_cls()
     env = make("Qube-100-v0", reward="modified")
+    settings = {}
     if quick:
         buffer = 2 * QUICK_DAGGER["episodes_per_round"] * int(env.horizon)
-        c = dataclasses.replace(c, **QUICK_DAGGER, buffer_size=buffer)
+        settings = {**QUICK_DAGGER, "buffer_size": buffer}
+    c = build_config(REGISTRY["qube-chapter4"].config_cls, settings)
     p = env.params
-    model = SNGP(out_dim=1, hidden=(c.pol_hidden,) * c.pol_layers, num_features=c.pol_num_features)
-    train = TrainConfig(
-        learning_rate=c.pol_learning_rate,
-        batch_size=c.pol_batch_size,
-        max_epochs=c.epochs_per_round,
-        log_every=0,
-    )
+    model = c.policy.sngp(1)
+    train = c.policy.train_config(log_every=0)
     learner = sngp_learner(model, 4, train, angle_dims=(0, 1), action_bound=float(p.act_max))
     config = DAggerConfig(
         rounds=rounds,
@@ -138,7 +131,7 @@ def bench_dagger(rounds: int, quick: bool = False) -> dict:
     steady = sum(full) / len(full) if full else None
     print(
         f"DAgger round (Qube-100, {c.episodes_per_round} x {env.horizon}-step roll-outs, "
-        f"{c.epochs_per_round} epochs, buffer {c.buffer_size}): first {round_s[0]:.2f} s "
+        f"{c.policy.epochs} epochs, buffer {c.buffer_size}): first {round_s[0]:.2f} s "
         "(with compile), full-buffer mean "
         + (f"{steady:.2f} s" if steady is not None else "n/a (buffer never full)"),
         flush=True,
@@ -148,9 +141,9 @@ def bench_dagger(rounds: int, quick: bool = False) -> dict:
         "steady_round_s": steady,
         "episodes_per_round": c.episodes_per_round,
         "horizon": int(env.horizon),
-        "epochs_per_round": c.epochs_per_round,
+        "epochs_per_round": c.policy.epochs,
         "buffer_size": c.buffer_size,
-        "policy": f"SNGP {c.pol_layers}x{c.pol_hidden}, {c.pol_num_features} features",
+        "policy": f"SNGP {c.policy.describe()}",
     }
 
 

@@ -8,7 +8,9 @@ An experiment is a frozen dataclass config plus a function ``run(config, ctx) ->
 ``python -m experiments.run NAME --key value`` parses ``--key value`` (or ``--key=value``)
 against the dataclass field types (``int``, ``float``, ``bool``, ``str``, ``Literal[...]``,
 ``tuple[int, ...]`` as ``1,2,3``). Unknown names or keys exit with code 2 and list the valid
-ones.
+ones. A library config's keys nest as a group (:func:`group`): ``--dynamics.hidden 128`` sets
+``config.dynamics.hidden``, and :class:`FitOptions` defines an SNGP's and its fit's keys once
+for every experiment.
 
 Why a parser of our own rather than ``argparse`` (or tyro, simple-parsing): the configs are
 the frozen dataclasses the experiments pass on, so parsing straight into them keeps one
@@ -44,6 +46,17 @@ __all__ = [
     "REGISTRY",
     "ConfigError",
     "Experiment",
+    "FitOptions",
+    "Key",
+    "NetOptions",
+    "ScheduledFitOptions",
+    "build_config",
+    "config_keys",
+    "flat_settings",
+    "group",
+    "key_value",
+    "renamed_group_keys",
+    "renamed_keys",
     "RunContext",
     "check_finite",
     "check_memory",
@@ -69,11 +82,206 @@ def option(default, help_text: str, allow_nan: bool = False):
     return dataclasses.field(default=default, metadata={"help": help_text, "allow_nan": allow_nan})
 
 
-def redefault(config_cls: type, key: str, default):
+def redefault(config_cls: type, key: str, default=None, **changes):
     """``config_cls``'s option ``key`` with another default and the same help text (a
-    subclass changes a default without a second definition of the key)."""
+    subclass changes a default without a second definition of the key). For a group
+    (:func:`group`) pass the keys that change: ``redefault(MBRLConfig, "dynamics",
+    hidden=128)``."""
     field = config_cls.__dataclass_fields__[key]
+    if field.metadata.get("group"):
+        base = field.default if default is None else default
+        return group(dataclasses.replace(base, **changes), field.metadata["help"])
     return option(default, field.metadata["help"], field.metadata.get("allow_nan", False))
+
+
+def group(default, help_text: str):
+    """A config field holding a group of keys: a frozen dataclass instance (e.g.
+    :class:`FitOptions`) whose own fields are the keys ``--NAME.KEY`` on the command line::
+
+        dynamics: FitOptions = group(FitOptions(hidden=64), "the SNGP dynamics model")
+
+    gives ``--dynamics.hidden``, ``--dynamics.epochs``, ... with the group class's types and
+    help texts (one definition per key, whichever experiment uses it) and this field's
+    defaults. ``config.json`` records a group as a nested object."""
+    if not (dataclasses.is_dataclass(default) and type(default).__dataclass_params__.frozen):
+        raise TypeError(f"a group's default must be a frozen dataclass instance, got {default!r}")
+    return dataclasses.field(default=default, metadata={"help": help_text, "group": True})
+
+
+@dataclasses.dataclass(frozen=True)
+class NetOptions:
+    """An SNGP's size as :class:`jmbrl.models.SNGP` takes it: ``layers`` residual layers of
+    width ``hidden`` (``SNGP.hidden = (hidden,) * layers``) and ``num_features`` random
+    Fourier features. The one definition of these keys for every experiment."""
+
+    layers: int = option(2, "residual layers")
+    hidden: int = option(128, "width of each residual layer")
+    num_features: int = option(256, "random Fourier features")
+
+    @property
+    def widths(self) -> tuple[int, ...]:
+        """``SNGP.hidden``: ``(hidden,) * layers``."""
+        return (self.hidden,) * self.layers
+
+    def sngp(self, out_dim: int, **kwargs):
+        """The :class:`jmbrl.models.SNGP` of this size with ``out_dim`` outputs."""
+        from jmbrl.models import SNGP
+
+        return SNGP(out_dim=out_dim, hidden=self.widths, num_features=self.num_features, **kwargs)
+
+    def describe(self) -> str:
+        """``"2x128, 256 features"``."""
+        return f"{self.layers}x{self.hidden}, {self.num_features} features"
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions(NetOptions):
+    """A network and its training, as :class:`jmbrl.models.train.TrainConfig` (and
+    :class:`jmbrl.agents.distill.DistillConfig`) take it; the defaults are the library's."""
+
+    epochs: int = option(1000, "training epochs of a fit (DAgger: of each round)")
+    batch_size: int = option(256, "minibatch size")
+    learning_rate: float = option(1e-3, "Adam step size")
+    eval_fraction: float = option(0.2, "share of the data held out for the evaluation loss")
+    stop_loss: float = option(
+        -math.inf, "stop once the train and eval losses are both below it (-inf: never)"
+    )
+
+    def fit_settings(self) -> dict:
+        """The training keys by the library's names (``epochs`` is ``max_epochs``)."""
+        return {
+            "learning_rate": self.learning_rate,
+            "batch_size": self.batch_size,
+            "max_epochs": self.epochs,
+            "eval_fraction": self.eval_fraction,
+            "stop_loss": self.stop_loss,
+        }
+
+    def train_config(self, **kwargs):
+        """:class:`jmbrl.models.train.TrainConfig` of these keys; ``kwargs`` adds the others
+        (``log_every``)."""
+        from jmbrl.models.train import TrainConfig
+
+        return TrainConfig(**self.fit_settings(), **kwargs)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduledFitOptions(FitOptions):
+    """:class:`FitOptions` with TrainConfig's learning-rate schedule."""
+
+    lr_schedule: Literal["constant", "cosine"] = option(
+        "constant", "the learning rate: constant, or cosine decay to 1 % over the epochs"
+    )
+
+    def fit_settings(self) -> dict:
+        return {**super().fit_settings(), "lr_schedule": self.lr_schedule}
+
+
+def renamed_group_keys(group_name: str, keys) -> dict[str, str]:
+    """``{old flat key: "GROUP.key"}`` for a config's ``RENAMED``: ``keys`` are the old keys
+    that kept their name in the group (an iterable), or ``{old: key in the group}``."""
+    pairs = keys.items() if isinstance(keys, dict) else ((k, k) for k in keys)
+    return {old: f"{group_name}.{new}" for old, new in pairs}
+
+
+class Key(NamedTuple):
+    """One command-line key of a config: ``name`` (``"seed"``, or ``"dynamics.hidden"`` in a
+    group), its type, default, help text and whether it takes NaN."""
+
+    name: str
+    type: Any
+    default: Any
+    help: str
+    allow_nan: bool
+
+
+def config_keys(config_cls: type) -> list[Key]:
+    """Every key of ``config_cls`` as the command line spells it, a group's keys as
+    ``GROUP.KEY`` (:func:`group`), in field order."""
+    hints = typing.get_type_hints(config_cls)
+    keys = []
+    for f in dataclasses.fields(config_cls):
+        if not f.metadata.get("group"):
+            meta = f.metadata
+            keys.append(
+                Key(
+                    f.name,
+                    hints[f.name],
+                    f.default,
+                    meta.get("help", ""),
+                    meta.get("allow_nan", False),
+                )
+            )
+            continue
+        sub_hints = typing.get_type_hints(type(f.default))
+        for g in dataclasses.fields(f.default):
+            keys.append(
+                Key(
+                    f"{f.name}.{g.name}",
+                    sub_hints[g.name],
+                    getattr(f.default, g.name),
+                    f"{f.metadata['help']}: {g.metadata.get('help', '')}",
+                    g.metadata.get("allow_nan", False),
+                )
+            )
+    return keys
+
+
+def key_value(config, name: str, default=AttributeError):
+    """``config``'s value of key ``name`` (``"dynamics.hidden"``: ``config.dynamics.hidden``);
+    a missing key raises ``AttributeError`` unless a ``default`` is given."""
+    value = config
+    for part in name.split("."):
+        if default is not AttributeError and not hasattr(value, part):
+            return default
+        value = getattr(value, part)
+    return value
+
+
+def flat_settings(settings: dict) -> dict:
+    """A config as a dict with its groups' keys spelled ``GROUP.KEY``
+    (``{"dynamics": {"hidden": 64}}`` -> ``{"dynamics.hidden": 64}``)."""
+    flat = {}
+    for k, v in settings.items():
+        if isinstance(v, dict):
+            flat.update({f"{k}.{sub}": value for sub, value in v.items()})
+        else:
+            flat[k] = v
+    return flat
+
+
+def build_config(config_cls: type, settings: dict):
+    """``config_cls`` from flat ``settings`` (:func:`flat_settings`): a group's keys replace
+    its default's (a group's own check names the bad setting as a :class:`ConfigError`)."""
+    top, groups = {}, {}
+    for k, v in settings.items():
+        head, dot, leaf = k.partition(".")
+        if dot:
+            groups.setdefault(head, {})[leaf] = v
+        else:
+            top[k] = v
+    for name, changes in groups.items():
+        base = top.get(name, config_cls.__dataclass_fields__[name].default)
+        try:
+            top[name] = dataclasses.replace(base, **changes)
+        except ValueError as err:
+            raise ConfigError(f"--{name}: {err}") from None
+    return config_cls(**top)
+
+
+def renamed_keys(config_cls: type) -> dict[str, str]:
+    """The old spellings of ``config_cls``'s keys (:data:`RENAMED` and the config's own
+    ``RENAMED``), each followed to the key it now is."""
+    table = {**RENAMED, **getattr(config_cls, "RENAMED", {})}
+    valid = {k.name for k in config_keys(config_cls)}
+    out = {}
+    for old, new in table.items():
+        seen = {old}
+        while new not in valid and new in table and new not in seen:
+            seen.add(new)
+            new = table[new]
+        out[old] = new
+    return out
 
 
 class ConfigError(ValueError):
@@ -170,21 +378,20 @@ def _type_name(tp: Any) -> str:
 
 
 def describe_config(config_cls: type) -> str:
-    """One line per key: ``--name TYPE (default ...)`` plus the field's help metadata."""
-    hints = typing.get_type_hints(config_cls)
+    """One line per key: ``--name TYPE (default ...)`` plus the field's help metadata (a
+    group's keys as ``--GROUP.KEY``, :func:`group`)."""
     companions = getattr(config_cls, "companions", {})
     taken = set(companions.values())
+    keys = {k.name: k for k in config_keys(config_cls)}
     lines = []
-    for f in dataclasses.fields(config_cls):
-        if f.name in taken:  # shown with its key: --policy KIND PATH
+    for key in keys.values():
+        if key.name in taken:  # shown with its key: --policy KIND PATH
             continue
-        help_text = f.metadata.get("help", "")
-        form = _type_name(hints[f.name])
-        if f.name in companions:  # --key VALUE PATH
+        help_text, form = key.help, _type_name(key.type)
+        if key.name in companions:  # --key VALUE PATH
             form += " PATH"
-            path = next(g for g in dataclasses.fields(config_cls) if g.name == companions[f.name])
-            help_text = f"{help_text}; PATH: {path.metadata.get('help', '')}"
-        lines.append(f"  --{f.name} {form} (default {f.default!r}) {help_text}")
+            help_text = f"{help_text}; PATH: {keys[companions[key.name]].help}"
+        lines.append(f"  --{key.name} {form} (default {key.default!r}) {help_text}")
     return "\n".join(lines)
 
 
@@ -200,21 +407,16 @@ _DISCOUNT = (lambda v: 0 < v <= 1, "in (0, 1]")
 SEED_RANGE = (0, 2**32 - 1)
 #: the counts and sizes of the value table (each >= 1, or 0 where 0 is its default)
 SIZE_KEYS = tuple(
-    "act_horizon batch_size budget buffer_size data_rollouts dyn_batch_size dyn_epochs"
-    " dyn_num_features dyn_hidden dyn_layers episodes episodes_per_round epochs"
-    " epochs_per_round eval_episodes eval_rollouts explore_episodes explore_horizon"
+    "act_horizon batch_size budget buffer_size data_rollouts episodes episodes_per_round"
+    " epochs eval_episodes eval_rollouts explore_episodes explore_horizon"
     " grad_updates_per_step hidden horizon initial_states iterations layers"
     " max_iterations max_replay_size num_envs num_features num_points num_rollouts"
-    " pendulum_steps pol_batch_size pol_num_features pol_hidden pol_layers qube_steps"
-    " rounds steps replan_every cost_order episode".split()
+    " pendulum_steps qube_steps rounds steps replan_every cost_order episode".split()
 )
 VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "seed": (lambda v: SEED_RANGE[0] <= v <= SEED_RANGE[1], f"in [0, {SEED_RANGE[1]}]"),
     **dict.fromkeys(
-        (
-            "learning_rate alpha_learning_rate dyn_learning_rate pol_learning_rate alpha"
-            " reward_scaling kl_epsilon"
-        ).split(),
+        ("learning_rate alpha_learning_rate alpha reward_scaling kl_epsilon").split(),
         _POSITIVE,
     ),
     **dict.fromkeys(SIZE_KEYS, _AT_LEAST_ONE),
@@ -238,7 +440,8 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
 
 
 #: keys renamed so that one concept has one name in every experiment (old -> new): an old
-#: key gets an error that names the new one
+#: key gets an error that names the new one (a config adds its own in ``RENAMED``, e.g. its
+#: flat keys now in a group, :func:`renamed_group_keys`; :func:`renamed_keys` follows chains)
 RENAMED = {
     "sac_steps": "steps",
     "sac_alpha_lr": "alpha_learning_rate",
@@ -255,20 +458,21 @@ RENAMED = {
 
 def check_values(config) -> None:
     """``ConfigError`` naming every ``--key`` whose value breaks :data:`VALUE_RULES`
-    (a list key: each entry). A key whose default is 0 keeps 0 as a legal value: there it
-    means "choose for me" (its help says what)."""
+    (a list key: each entry; a group's key by its own name: ``--dynamics.hidden`` follows
+    ``hidden``). A key whose default is 0 keeps 0 as a legal value: there it means "choose
+    for me" (its help says what)."""
     problems = []
-    for f in dataclasses.fields(config):
-        rule = VALUE_RULES.get(f.name)
+    for key in config_keys(type(config)):
+        rule = VALUE_RULES.get(key.name.rpartition(".")[2])
         if rule is None:
             continue
         test, what = rule
-        value = getattr(config, f.name)
+        value = key_value(config, key.name)
         items = value if isinstance(value, tuple) else (value,)
-        auto = f.default == 0 and not isinstance(f.default, bool)
+        auto = key.default == 0 and not isinstance(key.default, bool)
         if not all(test(v) or (auto and v == 0) for v in items):
             what = f"{what} (or 0, the default)" if auto else what
-            problems.append(f"--{f.name} {_show(value)} must be {what}")
+            problems.append(f"--{key.name} {_show(value)} must be {what}")
     if problems:
         raise ConfigError("; ".join(problems))
 
@@ -280,16 +484,22 @@ def _show(value) -> str:
 def config_from_args(config_cls: type, args: list[str], defaults: dict | None = None):
     """Build ``config_cls`` from ``["--key", "value", "--other=value", ...]``; keys not on
     the command line take ``defaults`` (e.g. a resumed run's recorded settings,
-    :func:`recorded_settings`) before the config's own defaults."""
-    hints = typing.get_type_hints(config_cls)
-    valid = [f.name for f in dataclasses.fields(config_cls)]
-    nan_ok = {f.name for f in dataclasses.fields(config_cls) if f.metadata.get("allow_nan")}
+    :func:`recorded_settings`) before the config's own defaults. A group's keys are
+    ``--GROUP.KEY`` (:func:`group`); an old spelling (:func:`renamed_keys`) is refused naming
+    the new one, and a recorded old spelling is read as the new key."""
+    keys = config_keys(config_cls)
+    hints = {k.name: k.type for k in keys}
+    valid = list(hints)
+    groups = {f.name for f in dataclasses.fields(config_cls) if f.metadata.get("group")}
+    renamed = renamed_keys(config_cls)
+    nan_ok = {k.name for k in keys if k.allow_nan}
     # a recorded null is a NaN or inf (JSON has neither): NaN where the key takes NaN, None
     # where it is optional; else the key keeps its default (the resume check names it if the
     # run differed)
-    optional = {f.name for f in dataclasses.fields(config_cls) if f.default is None}
+    optional = {k.name for k in keys if k.default is None}
     recorded = {
-        k: math.nan if v is None and k in nan_ok else v for k, v in (defaults or {}).items()
+        renamed.get(k, k): math.nan if v is None and k in nan_ok else v
+        for k, v in flat_settings(defaults or {}).items()
     }
     overrides: dict[str, Any] = {
         k: tuple(v) if isinstance(v, list) else v
@@ -303,8 +513,13 @@ def config_from_args(config_cls: type, args: list[str], defaults: dict | None = 
             raise ConfigError(f"expected --key value, got {token!r}")
         key, eq, value = token[2:].partition("=")
         key = key.replace("-", "_")
-        if key not in valid and key in RENAMED:
-            raise ConfigError(f"--{key} is now --{RENAMED[key]} (one name per concept)")
+        if key not in valid and key in renamed:
+            raise ConfigError(f"--{key} is now --{renamed[key]} (one name per concept)")
+        if key in groups:
+            raise ConfigError(
+                f"--{key} is a group of keys: "
+                + ", ".join(f"--{k}" for k in valid if k.startswith(f"{key}."))
+            )
         if key not in valid:
             raise ConfigError(
                 f"unknown key --{key} for {config_cls.__name__}; valid keys: "
@@ -331,7 +546,7 @@ def config_from_args(config_cls: type, args: list[str], defaults: dict | None = 
         env_field = next(f for f in dataclasses.fields(config_cls) if f.name == "env")
         for k, v in env_defaults.get(overrides.get("env", env_field.default), {}).items():
             overrides.setdefault(k, v)
-    config = config_cls(**overrides)
+    config = build_config(config_cls, overrides)
     check_values(config)
     check_resume_path(config)
     validate = getattr(config, "validate", None)
@@ -352,8 +567,7 @@ def config_from_args(config_cls: type, args: list[str], defaults: dict | None = 
 F32 = 4  # bytes per float32
 #: size keys of the value table that count repetitions in time, not arrays in memory
 TIME_KEYS = frozenset(
-    "epochs epochs_per_round dyn_epochs iterations rounds steps num_evals grad_updates_per_step"
-    " replan_every".split()
+    "epochs iterations rounds steps num_evals grad_updates_per_step replan_every".split()
 )
 #: the environments' episode lengths: jmbrl's own table (:data:`jmbrl.GYM_HORIZONS`, which the
 #: env registry checks against every registration), read without importing jax
@@ -369,8 +583,9 @@ class MemoryTerm(NamedTuple):
 
 
 def _size(config, key: str, auto: float = 1) -> float:
-    """``config.key`` as a number (``auto`` where it is 0, "choose for me", or absent)."""
-    value = getattr(config, key, 0)
+    """``config.key`` as a number (``auto`` where it is 0, "choose for me", or absent; a
+    group's key as ``GROUP.KEY``)."""
+    value = key_value(config, key, 0)
     return float(value) if value else float(auto)
 
 
@@ -393,10 +608,12 @@ def _i2c_terms(config, n: int, m: int, horizon: float, states="initial_states") 
     return terms
 
 
-def _net_terms(config, prefix: str = "", batch_auto: float = 256, data_dim: float = 8) -> list:
-    """An SNGP (or MLP) with ``[prefix]hidden`` x ``[prefix]layers`` and ``[prefix]num_features``:
-    its parameters with Adam's moments and gradients (the head's covariance factor is features
-    x features) and a minibatch's activations."""
+def _net_terms(config, group: str, batch_auto: float = 256, data_dim: float = 8) -> list:
+    """An SNGP (or MLP) of the group ``group`` (:class:`NetOptions`, ``--GROUP.hidden`` x
+    ``--GROUP.layers``, ``--GROUP.num_features``): its parameters with Adam's moments and
+    gradients (the head's covariance factor is features x features) and a minibatch's
+    activations."""
+    prefix = f"{group}."
     h = _size(config, f"{prefix}hidden", 128)
     L = _size(config, f"{prefix}layers", 2)
     D = _size(config, f"{prefix}num_features", 256)
@@ -456,11 +673,11 @@ def _evaluate_memory(c) -> list:
 
 def _sngp_1d_memory(c) -> list:
     P = _size(c, "num_points")
-    h, L, D = _size(c, "hidden"), _size(c, "layers"), _size(c, "num_features")
+    h, L, D = _size(c, "net.hidden"), _size(c, "net.layers"), _size(c, "net.num_features")
     return [
-        MemoryTerm(("num_points", "hidden", "layers", "num_features"),
+        MemoryTerm(("num_points", "net.hidden", "net.layers", "net.num_features"),
                    "the data's activations", 4 * F32 * P * (L * h + D)),
-        *_net_terms(c, batch_auto=P, data_dim=1),
+        *_net_terms(c, "net", batch_auto=P, data_dim=1),
     ]  # fmt: skip
 
 
@@ -471,7 +688,7 @@ def _sngp_dynamics_memory(c) -> list:
     return [
         _rollouts(("num_rollouts", "eval_rollouts", "horizon"), "the roll-outs",
                   count, horizon, 20),
-        *_net_terms(c, batch_auto=2000 if qube else 256),
+        *_net_terms(c, "dynamics", batch_auto=2000 if qube else 256),
     ]  # fmt: skip
 
 
@@ -494,11 +711,11 @@ def _qube_chapter4_memory(c) -> list:
     horizon = HORIZONS[_env_id(c, "env", default="Qube-500-v0")]
     return [
         _rollouts(("data_rollouts",), "the dynamics data", _size(c, "data_rollouts"), horizon, 15),
-        *_net_terms(c, "dyn_", 2000),
+        *_net_terms(c, "dynamics", 2000),
         MemoryTerm(("buffer_size",), "DAgger's buffer", 4 * F32 * _size(c, "buffer_size") * 8),
         _rollouts(("episodes_per_round",), "a DAgger round's roll-outs",
                   _size(c, "episodes_per_round"), horizon, 15),
-        *_net_terms(c, "pol_", 256),
+        *_net_terms(c, "policy", 256),
         _rollouts(("eval_episodes",), "the evaluation roll-outs (four combinations)",
                   4 * _size(c, "eval_episodes"), horizon, 15),
     ]  # fmt: skip
@@ -510,12 +727,12 @@ def _dagger_pendulum_memory(c) -> list:
         MemoryTerm(("buffer_size",), "DAgger's buffer", 4 * F32 * _size(c, "buffer_size") * 6),
         _rollouts(("episodes_per_round",), "a round's roll-outs",
                   _size(c, "episodes_per_round"), 200, 10),
-        *_net_terms(c),
+        *_net_terms(c, "policy"),
     ]  # fmt: skip
 
 
 def _mm_pendulum_memory(c) -> list:
-    return [*_i2c_terms(c, 2, 1, 200), *_net_terms(c)]
+    return [*_i2c_terms(c, 2, 1, 200), *_net_terms(c, "policy")]
 
 
 def _mbrl_memory(c) -> list:
@@ -540,7 +757,8 @@ def _mbrl_memory(c) -> list:
                   _size(c, "episodes"), _size(c, "act_horizon", HORIZONS[env_id]), 3 * n + 3),
         _rollouts(("eval_states",), "the evaluation roll-outs",
                   2 * _size(c, "eval_states", 20), HORIZONS[env_id], 3 * n + 3),
-        *_net_terms(c),
+        *_net_terms(c, "dynamics"),
+        *_net_terms(c, "policy"),
     ]  # fmt: skip
 
 
@@ -551,7 +769,7 @@ def _multihost_memory(c) -> list:
         _rollouts(("num_rollouts", "horizon"), "the swing-up roll-outs",
                   _size(c, "num_rollouts"), horizon, 8),
         MemoryTerm(("num_points",), "the SNGP's data", 4 * F32 * _size(c, "num_points") * 8),
-        *_net_terms(c),
+        *_net_terms(c, "net"),
     ]  # fmt: skip
 
 
@@ -615,13 +833,13 @@ def check_memory(name: str, config, available: float | None = None) -> None:
     if total <= available:
         return
     worst = max(terms, key=lambda t: t.bytes)
-    keys = [k for k in worst.keys if getattr(config, k, 0)]  # set (0: automatic)
-    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    keys = [k for k in worst.keys if key_value(config, k, 0)]  # set (0: automatic)
+    defaults = {k.name: k.default for k in config_keys(type(config))}
 
     def grown(key):  # how far a key is past its default
-        return float(getattr(config, key)) / max(float(defaults.get(key) or 1), 1.0)
+        return float(key_value(config, key)) / max(float(defaults.get(key) or 1), 1.0)
 
-    sizes = " x ".join(f"--{k} {_show(getattr(config, k))}" for k in keys)
+    sizes = " x ".join(f"--{k} {_show(key_value(config, k))}" for k in keys)
     raise ConfigError(
         f"{sizes} needs about {_show_bytes(worst.bytes)} of memory for {worst.what} (about "
         f"{_show_bytes(total)} in all, a rough estimate); this machine has "
@@ -755,8 +973,9 @@ def check_resume(run_dir: Path, config: Any, experiment: str, free: tuple[str, .
         raise ConfigError(
             f"--resume {run_dir} is a {saved.get('experiment')} run, not {experiment}"
         )
-    saved = saved.get("config", {})
-    now = dataclasses.asdict(config)
+    renamed = renamed_keys(type(config))
+    saved = {renamed.get(k, k): v for k, v in flat_settings(saved.get("config", {})).items()}
+    now = flat_settings(dataclasses.asdict(config))
     differ = [k for k in config_differences(saved, now) if k not in free]
     if differ:
         raise ConfigError(

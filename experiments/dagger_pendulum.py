@@ -32,7 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.core import RunContext, check_resume, option, register
+from experiments.core import (
+    FitOptions,
+    RunContext,
+    check_resume,
+    group,
+    option,
+    register,
+    renamed_group_keys,
+)
 
 __all__ = ["DaggerPendulumConfig", "run"]
 
@@ -46,17 +54,23 @@ class DaggerPendulumConfig:
     alpha: float = option(5.0, "I2C constant temperature")
     rounds: int = option(10, "DAgger rounds")
     episodes_per_round: int = option(10, "policy roll-outs per round")
-    epochs_per_round: int = option(100, "training epochs per round")
     buffer_size: int = option(10_000, "aggregated data set capacity")
     beta0: float = option(1.0, "probability of executing the expert in round 0 (halves each round)")
     keep_best: bool = option(True, "return the round whose policy alone did best")
     bandwidth: float = option(0.0, "mixture kernel bandwidth (0: thesis weights)")
-    hidden: int = option(128, "policy width (thesis: 2 x 128)")
-    layers: int = option(2, "policy residual layers")
-    num_features: int = option(256, "random Fourier features")
-    learning_rate: float = option(1e-3, "Adam step size (thesis: 1e-4 over many more epochs)")
+    policy: FitOptions = group(
+        FitOptions(epochs=100),
+        "the SNGP policy, trained on from its last variables each round (thesis: 2 x 128, "
+        "learning_rate 1e-4 over many more epochs)",
+    )
     resume: str = option("", "continue the stopped run in this directory (its dagger_state/)")
 
+    #: the flat keys the group replaced (an old spelling exits 2 naming the new one)
+    RENAMED = renamed_group_keys(
+        "policy",
+        {"epochs_per_round": "epochs"}
+        | {k: k for k in ("hidden", "layers", "num_features", "learning_rate")},
+    )
     #: options a resumed run may change (the others must match the stopped run's)
     RESUME_FREE = ("resume",)
     #: where a run saves its DAgger state after every round
@@ -92,21 +106,14 @@ def _mixture_expert(experts, bandwidth: float, log):
 
 
 def _learner_and_config(config: DaggerPendulumConfig, p):
-    """The SNGP policy learner (trained ``epochs_per_round`` epochs a round) and the DAgger
+    """The SNGP policy learner (trained ``--policy.epochs`` epochs a round) and the DAgger
     settings of the run."""
-    from experiments.pendulum_common import policy_network
     from jmbrl.agents.dagger import DAggerConfig
     from jmbrl.agents.sngp_policy import sngp_learner
     from jmbrl.envs import PendulumEnv
-    from jmbrl.models.train import TrainConfig
 
-    model = policy_network(config.hidden, config.layers, config.num_features)
-    train = TrainConfig(
-        learning_rate=config.learning_rate,
-        batch_size=256,
-        max_epochs=config.epochs_per_round,
-        log_every=0,
-    )
+    model = config.policy.sngp(1)
+    train = config.policy.train_config(log_every=0)
     angle_dims, bound = PendulumEnv().angle_dims, float(p.max_torque)
     learner = sngp_learner(model, 2, train, angle_dims=angle_dims, action_bound=bound)
     dcfg = DAggerConfig(

@@ -42,7 +42,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, option, redefault, register
+from experiments.core import FitOptions, RunContext, option, redefault, register
 from experiments.mbrl_common import MBRLConfig, Task, run_loop
 
 __all__ = ["MBRLCartPoleConfig", "run"]
@@ -77,10 +77,10 @@ class MBRLCartPoleConfig(MBRLConfig):
     barrier_from: float = option(1.0, "cart position (m) where the barrier starts")
     max_iterations: int = redefault(MBRLConfig, "max_iterations", 50)
     dynamics_jitter: float = redefault(MBRLConfig, "dynamics_jitter", 1e-6)
-    batch_size: int = redefault(MBRLConfig, "batch_size", 64)
     # a few hundred transitions: 400 epochs of 64 (seed 0 at 100: 9 of 10 up at best by 1 000
     # real steps; at 400: 10 of 10 at 500 with keep_better)
-    epochs: int = redefault(MBRLConfig, "epochs", 400)
+    dynamics: FitOptions = redefault(MBRLConfig, "dynamics", batch_size=64, epochs=400)
+    policy: FitOptions = redefault(MBRLConfig, "policy", batch_size=64)
     keep_better: bool = redefault(MBRLConfig, "keep_better", True)
 
     POSITIVE_FLOATS = (*MBRLConfig.POSITIVE_FLOATS, "catch_force_weight")

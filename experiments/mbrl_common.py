@@ -20,7 +20,15 @@ from typing import Any, Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_resume, option
+from experiments.core import (
+    ConfigError,
+    FitOptions,
+    RunContext,
+    check_resume,
+    group,
+    option,
+    renamed_group_keys,
+)
 
 __all__ = ["EVAL_STREAM", "MBRLConfig", "Task", "run_loop", "sngp_model"]
 
@@ -76,12 +84,10 @@ class MBRLConfig:
         "rest from the env's initial distribution, where the policy acts)",
     )
     eval_states: int = option(20, "policy acting: evaluation starts per set (env, spread)")
-    layers: int = option(2, "SNGP hidden layers")
-    hidden: int = option(64, "SNGP width")
-    num_features: int = option(128, "random Fourier features")
-    epochs: int = option(100, "training epochs per iteration")
-    batch_size: int = option(256, "minibatch size")
-    learning_rate: float = option(1e-3, "Adam step size")
+    dynamics: FitOptions = group(
+        FitOptions(layers=2, hidden=64, num_features=128, epochs=100),
+        "the SNGP dynamics model, fitted each iteration",
+    )
     alpha: float = option(5.0, "I2C's constant temperature")
     max_iterations: int = option(100, "I2C iteration limit per plan")
     dynamics_jitter: float = option(1e-7, "I2C: variance added to each predicted state covariance")
@@ -116,7 +122,7 @@ class MBRLConfig:
     warm_model: int = option(
         0,
         "from the second fit on, train the model on from the last iteration's for this many "
-        "epochs instead of afresh for --epochs (0: afresh)",
+        "epochs instead of afresh for --dynamics.epochs (0: afresh)",
     )
     plan_margin: int = option(40, "steps I2C plans past the episode")
     plan_horizon: int = option(
@@ -125,11 +131,11 @@ class MBRLConfig:
         "controllers hold their last gain, and the catch (--catch_zone) balances",
     )
     dagger_rounds: int = option(4, "policy acting: DAgger rounds in the model per iteration")
-    dagger_epochs: int = option(60, "policy acting: training epochs per DAgger round")
     dagger_buffer: int = option(20_000, "policy acting: DAgger's aggregated data set capacity")
-    policy_hidden: int = option(128, "policy acting: the SNGP policy's width")
-    policy_layers: int = option(2, "policy acting: the SNGP policy's hidden layers")
-    policy_features: int = option(256, "policy acting: the SNGP policy's random features")
+    policy: FitOptions = group(
+        FitOptions(layers=2, hidden=128, num_features=256, epochs=60),
+        "policy acting: the SNGP policy DAgger trains, continued each round",
+    )
     reference: bool = option(
         True,
         "also plan on the true dynamics from the same states, for comparison (a real "
@@ -137,6 +143,22 @@ class MBRLConfig:
     )
     resume: str = option("", "continue the killed run in this directory")
 
+    #: the flat keys the groups replaced (an old spelling exits 2 naming the new one)
+    RENAMED = {
+        **renamed_group_keys(
+            "dynamics",
+            ("layers", "hidden", "num_features", "epochs", "batch_size", "learning_rate"),
+        ),
+        **renamed_group_keys(
+            "policy",
+            {
+                "policy_hidden": "hidden",
+                "policy_layers": "layers",
+                "policy_features": "num_features",
+                "dagger_epochs": "epochs",
+            },
+        ),
+    }
     #: options a resumed run may change (the others must match the killed run's)
     RESUME_FREE = ("resume", "iterations", "budget", "reference", "after_solved")
     #: keys that must be > 0 beyond the shared value table of experiments/core.py (which
@@ -216,42 +238,20 @@ class Task:
 def sngp_model(config: MBRLConfig, env, command=None):
     """The SNGP dynamics of ``config`` as the library's
     :class:`~jmbrl.models.dynamics.ModelPair` (fit afresh from the iteration's key)."""
-    from jmbrl.models import SNGP
     from jmbrl.models.dynamics import DynamicsSpec, model_pair
-    from jmbrl.models.train import TrainConfig
 
-    train = TrainConfig(
-        learning_rate=config.learning_rate,
-        batch_size=config.batch_size,
-        max_epochs=config.epochs,
-        log_every=0,
-    )
-    model = SNGP(
-        out_dim=env.state_size,
-        hidden=(config.hidden,) * config.layers,
-        num_features=config.num_features,
-    )
+    train = config.dynamics.train_config(log_every=0)
+    model = config.dynamics.sngp(env.state_size)
     return model_pair(model, DynamicsSpec(env.angle_dims, env.action_bound), train, command)
 
 
 def policy_learner(config: MBRLConfig, env):
-    """The SNGP policy DAgger trains (``--policy_*``), continued from its previous variables
-    for ``--dagger_epochs`` epochs a round."""
+    """The SNGP policy DAgger trains (``--policy.*``), continued from its previous variables
+    for ``--policy.epochs`` epochs a round."""
     from jmbrl.agents.sngp_policy import sngp_learner
-    from jmbrl.models import SNGP
-    from jmbrl.models.train import TrainConfig
 
-    model = SNGP(
-        out_dim=env.action_size,
-        hidden=(config.policy_hidden,) * config.policy_layers,
-        num_features=config.policy_features,
-    )
-    train = TrainConfig(
-        learning_rate=config.learning_rate,
-        batch_size=config.batch_size,
-        max_epochs=config.dagger_epochs,
-        log_every=0,
-    )
+    model = config.policy.sngp(env.action_size)
+    train = config.policy.train_config(log_every=0)
     return sngp_learner(
         model, env.state_size, train, angle_dims=env.angle_dims, action_bound=env.action_bound
     )

@@ -58,7 +58,7 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import RunContext, option, redefault, register
+from experiments.core import FitOptions, RunContext, option, redefault, register
 from experiments.mbrl_common import MBRLConfig, Task, run_loop
 from experiments.sac_common import SAC_RETURNS  # the bar the loop is judged by
 
@@ -76,8 +76,9 @@ class MBRLQubeConfig(MBRLConfig):
     env: Literal["Qube-100-v0", "Qube-500-v0"] = option(
         "Qube-100-v0",
         "environment id (Qube-500-v0 changes the defaults of --alpha 1, --plan_horizon 600, "
-        "--explore_episodes 2, --explore_horizon 3000, --noise_correlation 0.87, --epochs 30, "
-        "--budget 60000, --act_horizon 1000, --max_iterations 50, --reject_surprise 0, "
+        "--explore_episodes 2, --explore_horizon 3000, --noise_correlation 0.87, "
+        "--dynamics.epochs 30, --budget 60000, --act_horizon 1000, --max_iterations 50, "
+        "--reject_surprise 0, "
         "--keep_validated false)",
     )
     explore_episodes: int = option(10, "iteration 0: exploration episodes")
@@ -89,7 +90,6 @@ class MBRLQubeConfig(MBRLConfig):
     iterations: int = option(40, "iteration limit (the budget binds first)")
     plan_states: int = redefault(MBRLConfig, "plan_states", 10)
     plan_spread: float = redefault(MBRLConfig, "plan_spread", 0.0)
-    dagger_epochs: int = redefault(MBRLConfig, "dagger_epochs", 40)
     catch_zone: float = redefault(MBRLConfig, "catch_zone", 0.35)
     # 2.5: over seeds 0-4 the iterations after the solve stayed 10/10 up in 14 of 15 (11 of 15
     # without); collapses to 0-5/10 had surprises of 3.0-10.6, solving iterations <= 1.4
@@ -97,10 +97,10 @@ class MBRLQubeConfig(MBRLConfig):
     # on: seed 4's one start that fell after the solve (an untried new plan, 9/10) keeps the
     # controller that swung up in its own acting episode (BENCHMARKS.md, staying solved)
     keep_validated: bool = redefault(MBRLConfig, "keep_validated", True)
-    hidden: int = option(128, "SNGP width")
-    num_features: int = option(256, "random Fourier features")
-    epochs: int = option(100, "training epochs per iteration")
-    batch_size: int = option(128, "minibatch size")
+    dynamics: FitOptions = redefault(
+        MBRLConfig, "dynamics", hidden=128, num_features=256, batch_size=128
+    )
+    policy: FitOptions = redefault(MBRLConfig, "policy", epochs=40, batch_size=128)
     # 10, not 50: on the models I2C never converges within 50, and plans of 10 iterations
     # solve seeds 0-4 in fewer real steps (median 8 786 against 9 865) in a fifth of the
     # plan time (BENCHMARKS.md, the loop's levers: 50 -> 20 -> 10)
@@ -141,7 +141,7 @@ class MBRLQubeConfig(MBRLConfig):
             "explore_episodes": 2,
             "explore_horizon": 3000,
             "noise_correlation": 0.87,
-            "epochs": 30,
+            "dynamics.epochs": 30,
             "budget": 60_000,
             "act_horizon": 1000,
             "max_iterations": 50,

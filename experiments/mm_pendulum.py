@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from experiments.core import RunContext, option, register
+from experiments.core import FitOptions, RunContext, group, option, register, renamed_group_keys
 
 __all__ = ["MMPendulumConfig", "run"]
 
@@ -36,38 +36,45 @@ class MMPendulumConfig:
     seed: int = option(0, "PRNG seed")
     initial_states: int = option(10, "I2C initial states (local controllers)")
     alpha: float = option(5.0, "I2C constant temperature")
-    epochs: int = option(300, "epoch limit")
-    stop_loss: float = option(1e-3, "stop when train and eval loss are below it (thesis 1e-3)")
-    eval_fraction: float = option(0.2, "share of the controllers held out for evaluation")
-    hidden: int = option(128, "policy width (thesis: 2 x 128)")
-    layers: int = option(2, "policy residual layers")
-    num_features: int = option(256, "random Fourier features")
-    learning_rate: float = option(1e-3, "Adam step size (thesis: 1e-4 over more epochs)")
+    policy: FitOptions = group(
+        FitOptions(epochs=300, stop_loss=1e-3, learning_rate=1e-3),
+        "the SNGP policy and its moment-matching fit, the eval share held out by controller "
+        "(thesis: 2 x 128, stop_loss 1e-3, learning_rate 1e-4 over more epochs)",
+    )
+
+    #: the flat keys the group replaced (an old spelling exits 2 naming the new one)
+    RENAMED = renamed_group_keys(
+        "policy",
+        (
+            "epochs",
+            "stop_loss",
+            "eval_fraction",
+            "hidden",
+            "layers",
+            "num_features",
+            "learning_rate",
+        ),
+    )
 
     def validate(self) -> None:
-        for key in ("initial_states", "epochs", "hidden", "layers", "num_features"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
         if self.initial_states < 2:
             raise ValueError("--initial_states must be >= 2 (one controller is held out)")
-        if not 0.0 < self.eval_fraction < 1.0:
-            raise ValueError(f"--eval_fraction must be in (0, 1), got {self.eval_fraction}")
+        if not 0.0 < self.policy.eval_fraction < 1.0:
+            raise ValueError(
+                f"--policy.eval_fraction must be in (0, 1), got {self.policy.eval_fraction}"
+            )
 
 
 def _fit_policy(config: MMPendulumConfig, data, bound: float, key, log):
     """The SNGP policy fitted to ``data`` with the moment-matching loss (controllers held out
     for evaluation): ``(fit result, PolicyModel)``."""
-    from experiments.pendulum_common import policy_network
     from jmbrl.agents.distill import DistillConfig, distilled_policy, fit_moment_matching
 
-    model = policy_network(config.hidden, config.layers, config.num_features)
+    model = config.policy.sngp(1)
     fit_config = DistillConfig(
-        learning_rate=config.learning_rate,
-        max_epochs=config.epochs,
-        eval_fraction=config.eval_fraction,
+        **config.policy.fit_settings(),
         split_by="controller",
-        stop_loss=config.stop_loss,
-        log_every=max(config.epochs // 10, 1),
+        log_every=max(config.policy.epochs // 10, 1),
     )
     fitted = fit_moment_matching(model, data, fit_config, key, log=log)
     # the data's inputs are encode_angle(states): the policy records that encoding, angle 0

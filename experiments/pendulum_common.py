@@ -88,14 +88,6 @@ def encode_angle(obs):
     return encode_angles(obs, (0,))
 
 
-def policy_network(hidden: int, layers: int, num_features: int):
-    """The SNGP network of a distilled policy: one output (the torque), ``layers`` residual
-    layers of width ``hidden``, ``num_features`` random Fourier features."""
-    from jmbrl.models import SNGP
-
-    return SNGP(out_dim=1, hidden=(hidden,) * layers, num_features=num_features)
-
-
 def plot_policy_rollouts(states, actions, dt: float, title: str):
     """Angle (0 = upright) and action of policy roll-outs ``states [R, T+1, 2]``,
     ``actions [R, T, 1]`` against time."""

@@ -2,7 +2,7 @@
 policy by DAgger, and the four closed-loop combinations).
 
 1. **SAC expert** on the Qube (``qube-sac`` with ``--steps``, written to ``sac/``), or a
-   stored one with ``--sac PATH``; likewise ``--dynamics PATH`` reuses a stored dynamics
+   stored one with ``--sac PATH``; likewise ``--dynamics_path PATH`` reuses a stored dynamics
    model in place of step 3 (to vary the policy's settings without refitting it).
 2. **Dynamics data**: ``data_rollouts`` roll-outs in the true environment where each step is,
    with probability ``p_sac`` (really 0.5 by default; the original's ``randn > 0.5`` gave
@@ -41,9 +41,23 @@ from typing import Literal
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, option, register
+from experiments.core import (
+    ConfigError,
+    FitOptions,
+    RunContext,
+    ScheduledFitOptions,
+    check_finite,
+    group,
+    option,
+    register,
+    renamed_group_keys,
+)
 
 __all__ = ["QubeChapter4Config", "run"]
+
+
+#: the keys the prefixed flat fields (``dyn_hidden``, ``pol_hidden``, ...) had
+_SIZE_KEYS = ("layers", "hidden", "num_features", "epochs", "batch_size", "learning_rate")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,37 +77,43 @@ class QubeChapter4Config:
     target_entropy: float = option(
         float("nan"), "SAC entropy target (nan: brax's -0.5)", allow_nan=True
     )
-    dynamics: str = option("", "a stored dynamics directory (empty: train one)")
+    dynamics_path: str = option("", "a stored dynamics directory (empty: train one)")
     data_rollouts: int = option(100, "dynamics training roll-outs (thesis: 100)")
     p_sac: float = option(0.5, "per-step probability of the stochastic SAC action")
     noise_std: float = option(1.5, "std of the white-noise action (V), clipped to the bound")
-    dyn_layers: int = option(2, "dynamics residual layers")
-    dyn_hidden: int = option(128, "dynamics width")
-    dyn_num_features: int = option(256, "dynamics random Fourier features")
-    dyn_epochs: int = option(150, "dynamics epochs (thesis: 500)")
-    dyn_batch_size: int = option(2000, "dynamics minibatch")
-    dyn_learning_rate: float = option(1e-3, "dynamics Adam step size")
-    dyn_lr_schedule: Literal["constant", "cosine"] = option(
-        "cosine", "dynamics step size: constant, or cosine decay to 1 % over the epochs"
+    dynamics: ScheduledFitOptions = group(
+        ScheduledFitOptions(epochs=150, batch_size=2000, lr_schedule="cosine"),
+        "the SNGP dynamics model and its fit (thesis: 2 x 128, 256 features, 500 epochs)",
     )
     rounds: int = option(10, "DAgger rounds")
     episodes_per_round: int = option(5, "roll-outs per DAgger round")
-    epochs_per_round: int = option(40, "policy training epochs per round")
     buffer_size: int = option(
         10_000, "DAgger buffer capacity (thesis: 1e4; Qube-500 needs 1e5, see BENCHMARKS.md)"
     )
     beta0: float = option(1.0, "probability of executing the expert in round 0")
     beta_decay: float = option(0.5, "beta multiplier per round")
     keep_best: bool = option(True, "return the round whose learner alone did best")
-    pol_layers: int = option(2, "policy residual layers (thesis: 2 x 128)")
-    pol_hidden: int = option(128, "policy width")
-    pol_num_features: int = option(256, "policy random Fourier features")
-    pol_batch_size: int = option(256, "policy minibatch")
-    pol_learning_rate: float = option(1e-3, "policy Adam step size")
+    policy: FitOptions = group(
+        FitOptions(epochs=40),
+        "the SNGP policy DAgger trains, on from its last variables each round (thesis: 2 x 128)",
+    )
     eval_episodes: int = option(10, "roll-outs per policy x dynamics combination")
     model_rollout: Literal["mean", "sample"] = option(
         "mean", "under the SNGP dynamics: predictive mean or a draw per step"
     )
+
+    #: the flat keys the groups replaced (an old spelling exits 2 naming the new one)
+    RENAMED = {
+        "dynamics": "dynamics_path",
+        **renamed_group_keys(
+            "dynamics",
+            {f"dyn_{k}": k for k in _SIZE_KEYS + ("lr_schedule",)},
+        ),
+        **renamed_group_keys(
+            "policy",
+            {f"pol_{k}": k for k in _SIZE_KEYS if k != "epochs"} | {"epochs_per_round": "epochs"},
+        ),
+    }
 
     # sizes, rates and probabilities are checked by the shared value table of
     # experiments/core.py (no validate of its own)
@@ -132,18 +152,18 @@ def _sac_expert(config: QubeChapter4Config, ctx: RunContext):
 
 
 def _stored_dynamics(config: QubeChapter4Config, env):
-    """The ``--dynamics`` checkpoint, checked against the environment (exit 2 if not)."""
+    """The ``--dynamics_path`` checkpoint, checked against the environment (exit 2 if not)."""
     from jmbrl.loop import check_model_fits_env
     from jmbrl.models.dynamics import load_dynamics
 
     try:
-        dm, info = load_dynamics(config.dynamics)
-        check_model_fits_env(dm, env, f"dynamics checkpoint {config.dynamics}")
+        dm, info = load_dynamics(config.dynamics_path)
+        check_model_fits_env(dm, env, f"dynamics checkpoint {config.dynamics_path}")
     except (FileNotFoundError, ValueError) as err:
         raise ConfigError(str(err)) from None
     if info.get("env_id") not in (None, config.env):
         raise ConfigError(
-            f"dynamics checkpoint {config.dynamics} was trained on {info['env_id']}, "
+            f"dynamics checkpoint {config.dynamics_path} was trained on {info['env_id']}, "
             f"not {config.env}"
         )
     return dm
@@ -440,31 +460,19 @@ def _load_expert(config: QubeChapter4Config, ctx: RunContext, env):
 
 
 def _dynamics(config: QubeChapter4Config, ctx: RunContext, env, data, key):
-    """Step 3: the SNGP dynamics fitted on ``data = (xs, us, xs_next)`` (or ``--dynamics``),
+    """Step 3: the SNGP dynamics fitted on ``data = (xs, us, xs_next)`` (or ``--dynamics_path``),
     saved in ``dynamics/``: ``(model, FitResult or None, one-step RMSE [n] on the data)``."""
     import jax
 
-    from jmbrl.models import SNGP
     from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics, predict, save_dynamics
-    from jmbrl.models.train import TrainConfig
 
     xs, us, xn = data
-    if config.dynamics:  # a stored model (the data still draws the fit figure)
+    if config.dynamics_path:  # a stored model (the data still draws the fit figure)
         dm, dyn_fit = _stored_dynamics(config, env), None
-        ctx.log(f"SNGP dynamics: {config.dynamics}")
+        ctx.log(f"SNGP dynamics: {config.dynamics_path}")
     else:
-        dyn_model = SNGP(
-            out_dim=env.state_size,
-            hidden=(config.dyn_hidden,) * config.dyn_layers,
-            num_features=config.dyn_num_features,
-        )
-        dyn_train = TrainConfig(
-            learning_rate=config.dyn_learning_rate,
-            batch_size=config.dyn_batch_size,
-            max_epochs=config.dyn_epochs,
-            log_every=max(1, config.dyn_epochs // 5),
-            lr_schedule=config.dyn_lr_schedule,
-        )
+        dyn_model = config.dynamics.sngp(env.state_size)
+        dyn_train = config.dynamics.train_config(log_every=max(1, config.dynamics.epochs // 5))
         spec = DynamicsSpec(env.angle_dims, env.action_bound)
         dm, dyn_fit = fit_dynamics(dyn_model, spec, xs, us, xn, dyn_train, key, log=ctx.log)
     save_dynamics(ctx.out_dir / "dynamics", dm, env_id=config.env, env=env, reward=config.reward)
@@ -476,7 +484,7 @@ def _dynamics(config: QubeChapter4Config, ctx: RunContext, env, data, key):
 
 def _fit_summary(config: QubeChapter4Config, dyn_fit) -> dict:
     if dyn_fit is None:
-        return {"stored": config.dynamics}
+        return {"stored": config.dynamics_path}
     return {
         "epochs": dyn_fit.epochs,
         "final_train_loss": float(dyn_fit.train_loss[-1]),
@@ -492,20 +500,9 @@ def _dagger_from(config: QubeChapter4Config, ctx: RunContext, env, sac_state, ke
 
     from jmbrl.agents.dagger import DAggerConfig, dagger
     from jmbrl.agents.sngp_policy import policy_model, sngp_learner
-    from jmbrl.models import SNGP
-    from jmbrl.models.train import TrainConfig
 
-    pol_model = SNGP(
-        out_dim=env.action_size,
-        hidden=(config.pol_hidden,) * config.pol_layers,
-        num_features=config.pol_num_features,
-    )
-    pol_train = TrainConfig(
-        learning_rate=config.pol_learning_rate,
-        batch_size=config.pol_batch_size,
-        max_epochs=config.epochs_per_round,
-        log_every=0,
-    )
+    pol_model = config.policy.sngp(env.action_size)
+    pol_train = config.policy.train_config(log_every=0)
     learner = sngp_learner(
         pol_model,
         env.state_size,

@@ -44,7 +44,9 @@ from experiments.core import (
     check_memory,
     check_resume,
     config_from_args,
+    config_keys,
     describe_config,
+    key_value,
     new_run_dir,
     print_list,
     recorded_settings,
@@ -345,7 +347,7 @@ def _interruptible():
 
 
 #: config keys whose values make a fit or a plan diverge, named after a FloatingPointError
-#: whose message names none (a prefix such as dyn_ or pol_ is kept)
+#: whose message names none (a group's key by its own name: ``dynamics.learning_rate``)
 _DIVERGING = ("learning_rate", "alpha", "temperature")
 
 
@@ -357,15 +359,13 @@ def _setting_hint(message: str, config) -> str:
     if "--" in message:
         return ""
     text = message.lower()
-    names = [f.name for f in dataclasses.fields(config)]
+    names = [k.name for k in config_keys(type(config))]
 
-    def phrase(name):  # dyn_learning_rate -> "learning rate"
-        for prefix in ("dyn_", "pol_"):
-            name = name.removeprefix(prefix)
-        return name.replace("_", " ")
+    def phrase(name):  # dynamics.learning_rate -> "learning rate"
+        return name.rpartition(".")[2].replace("_", " ")
 
     def numeric(name):
-        value = getattr(config, name)
+        value = key_value(config, name)
         return isinstance(value, (int, float)) and not isinstance(value, bool)
 
     named = [k for k in names if numeric(k) and phrase(k) in text]
@@ -380,7 +380,7 @@ def _setting_hint(message: str, config) -> str:
     def show(value):
         return f"{value:g}" if isinstance(value, float) else str(value)
 
-    return f"{label}: " + ", ".join(f"--{k} {show(getattr(config, k))}" for k in named)
+    return f"{label}: " + ", ".join(f"--{k} {show(key_value(config, k))}" for k in named)
 
 
 def _run_experiment(run: _Invocation, ctx: RunContext, started: float) -> dict | int:

@@ -25,7 +25,16 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, option, register
+from experiments.core import (
+    ConfigError,
+    FitOptions,
+    RunContext,
+    check_finite,
+    group,
+    option,
+    register,
+    renamed_group_keys,
+)
 from experiments.figures import Column, fit_figure, loss_figure, state_names
 
 __all__ = ["SNGP1DConfig", "SNGPDynamicsConfig"]
@@ -41,6 +50,10 @@ def _make_model(kind: str, out_dim: int, hidden: tuple[int, ...], num_features: 
     return MLPRegressor(out_dim=out_dim, hidden=hidden)
 
 
+#: the flat keys the groups replaced (an old spelling exits 2 naming the new one)
+_NET_KEYS = ("hidden", "layers", "num_features", "epochs")
+
+
 # ------------------------------------------------------------------------------------ 1-D
 @dataclasses.dataclass(frozen=True)
 class SNGP1DConfig:
@@ -50,20 +63,20 @@ class SNGP1DConfig:
     num_points: int = option(200, "training points")
     noise_std: float = option(0.1, "observation noise std")
     model: Literal["sngp", "neural-linear", "mlp"] = option("sngp", "model family")
-    hidden: int = option(64, "width of the hidden layers")
-    layers: int = option(2, "number of hidden (residual) layers")
-    num_features: int = option(128, "random Fourier features")
-    epochs: int = option(400, "maximum epochs")
-    learning_rate: float = option(3e-3, "Adam step size")
+    net: FitOptions = group(
+        FitOptions(
+            hidden=64, layers=2, num_features=128, epochs=400, batch_size=100, learning_rate=3e-3
+        ),
+        "the network (--model) and its fit",
+    )
+
+    RENAMED = renamed_group_keys("net", (*_NET_KEYS, "learning_rate"))
 
     def validate(self) -> None:
         if self.num_points < 10:
             raise ValueError(f"--num_points must be >= 10, got {self.num_points}")
         if self.noise_std <= 0:
             raise ValueError(f"--noise_std must be > 0, got {self.noise_std}")
-        for key in ("hidden", "layers", "num_features", "epochs"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"--{key} must be >= 1, got {getattr(self, key)}")
 
 
 def _gap_data(rng: np.random.Generator, n: int, noise_std: float):
@@ -77,19 +90,16 @@ def run_1d(config: SNGP1DConfig, ctx: RunContext) -> dict:
     import jax.numpy as jnp
     import matplotlib.pyplot as plt
 
-    from jmbrl.models.train import TrainConfig, fit
+    from jmbrl.models.train import fit
 
     rng = np.random.default_rng(config.seed)
     x, y = _gap_data(rng, config.num_points, config.noise_std)
     x_test, y_test = _gap_data(rng, 1000, config.noise_std)
-    model = _make_model(config.model, 1, (config.hidden,) * config.layers, config.num_features)
-    train_config = TrainConfig(
-        learning_rate=config.learning_rate,
-        batch_size=min(100, config.num_points),
-        max_epochs=config.epochs,
-        log_every=max(1, config.epochs // 5),
-    )
-    ctx.log(f"training {config.model} on {config.num_points} points for <= {config.epochs} epochs")
+    net = config.net
+    model = _make_model(config.model, 1, net.widths, net.num_features)
+    # the batch is capped at the training set (TrainConfig)
+    train_config = net.train_config(log_every=max(1, net.epochs // 5))
+    ctx.log(f"training {config.model} on {config.num_points} points for <= {net.epochs} epochs")
     result = fit(model, x, y, train_config, jax.random.key(config.seed), log=ctx.log)
     predict = jax.jit(lambda v, q: model.apply(v, q))
     mean_t, cov_t = predict(result.variables, jnp.asarray(x_test, jnp.float32))
@@ -161,29 +171,33 @@ class SNGPDynamicsConfig:
     horizon: int = option(0, "steps per roll-out (0: pendulum 50, Qube the env's horizon)")
     dither_std: float = option(0.5, "std of the Gaussian action dither (action units)")
     model: Literal["sngp", "neural-linear", "mlp"] = option("sngp", "model family")
-    layers: int = option(0, "hidden layers (0: 2; the thesis used 5 for the pendulum)")
-    hidden: int = option(0, "width of the hidden layers (0: pendulum 64, Qube 128)")
-    num_features: int = option(0, "random Fourier features (0: pendulum 128, Qube 256)")
-    epochs: int = option(0, "maximum epochs (0: pendulum 100, Qube 300)")
-    batch_size: int = option(0, "minibatch size (0: pendulum 256, Qube 2000)")
-    learning_rate: float = option(1e-3, "Adam step size")
-    stop_loss: float = option(-10.0, "stop when train and eval loss per point are below it")
+    dynamics: FitOptions = group(
+        FitOptions(layers=0, hidden=0, num_features=0, epochs=0, batch_size=0, stop_loss=-10.0),
+        "the dynamics model (--model) and its fit, a 0 the env's default (layers 2; hidden: "
+        "pendulum 64, Qube 128; num_features 128, 256; epochs 100, 300; batch_size 256, 2000; "
+        "the thesis used 5 layers for the pendulum)",
+    )
+
+    RENAMED = renamed_group_keys(
+        "dynamics", (*_NET_KEYS, "batch_size", "learning_rate", "stop_loss")
+    )
 
     def resolved(self) -> SNGPDynamicsConfig:
         """The config with every automatic (0 / auto) value replaced by the env's default:
         for the pendulum the settings that make I2C on the model work (BENCHMARKS.md, "I2C on
         a learned model"), for the Qube the thesis's."""
         pend = self.env == "Pendulum-v0"
-        auto = {
-            "num_rollouts": 100 if pend else 50,
-            "horizon": 50 if pend else 0,
+        auto = {"num_rollouts": 100 if pend else 50, "horizon": 50 if pend else 0}
+        changes = {k: v for k, v in auto.items() if getattr(self, k) == 0}
+        net_auto = {
             "layers": 2,
             "hidden": 64 if pend else 128,
             "num_features": 128 if pend else 256,
             "epochs": 100 if pend else 300,
             "batch_size": 256 if pend else 2000,
         }
-        changes = {k: v for k, v in auto.items() if getattr(self, k) == 0}
+        net = {k: v for k, v in net_auto.items() if getattr(self.dynamics, k) == 0}
+        changes["dynamics"] = dataclasses.replace(self.dynamics, **net)
         if self.starts == "auto":
             spread = pend and self.data in ("noise", "random")
             changes["starts"] = "spread" if spread else "env"
@@ -192,13 +206,12 @@ class SNGPDynamicsConfig:
     def validate(self) -> None:
         if self.eval_rollouts < 1:
             raise ValueError(f"--eval_rollouts must be >= 1, got {self.eval_rollouts}")
-        for key in ("num_rollouts", "horizon", "layers", "hidden", "num_features", "epochs"):
+        for key in ("num_rollouts", "horizon"):
             if getattr(self, key) < 0:
                 raise ValueError(f"--{key} must be >= 0 (0: the env's default)")
-        if self.batch_size < 0:
-            raise ValueError(
-                f"--batch_size must be >= 0 (0: the env's default), got {self.batch_size}"
-            )
+        for key in ("layers", "hidden", "num_features", "epochs", "batch_size"):
+            if getattr(self.dynamics, key) < 0:
+                raise ValueError(f"--dynamics.{key} must be >= 0 (0: the env's default)")
         if self.dither_std < 0:
             raise ValueError(f"--dither_std must be >= 0, got {self.dither_std}")
         if self.noise_std <= 0:
@@ -273,23 +286,13 @@ def _transitions(train):
 def _train_model(config: SNGPDynamicsConfig, env, transitions, key, ctx: RunContext):
     """Fit the delta-state model on ``transitions``: ``(DynamicsModel, TrainResult)``."""
     from jmbrl.models.dynamics import DynamicsSpec, fit_dynamics
-    from jmbrl.models.train import TrainConfig
 
     xs, us, xs_next = transitions
     spec = DynamicsSpec(angle_dims=env.angle_dims, action_bound=float(env.action_bound))
-    layers = config.layers
-    model = _make_model(config.model, xs.shape[-1], (config.hidden,) * layers, config.num_features)
-    train_config = TrainConfig(
-        learning_rate=config.learning_rate,
-        batch_size=config.batch_size,
-        max_epochs=config.epochs,
-        stop_loss=config.stop_loss,
-        log_every=max(1, config.epochs // 10),
-    )
-    ctx.log(
-        f"training {config.model} ({layers}x{config.hidden}, {config.num_features} features) "
-        f"on {xs.shape[0]} transitions"
-    )
+    net = config.dynamics
+    model = _make_model(config.model, xs.shape[-1], net.widths, net.num_features)
+    train_config = net.train_config(log_every=max(1, net.epochs // 10))
+    ctx.log(f"training {config.model} ({net.describe()}) on {xs.shape[0]} transitions")
     return fit_dynamics(model, spec, xs, us, xs_next, train_config, key, log=ctx.log)
 
 

@@ -52,22 +52,39 @@ def _i2c_solve():
 CLI_CASES = [
     (["i2c-pendulum", "--alpha", "0"], "--alpha 0.0 must be > 0"),
     (["i2c-pendulum", "--alpha", "-5"], "--alpha -5.0 must be > 0"),
-    (["mm-pendulum", "--learning_rate", "-1"], "--learning_rate -1.0 must be > 0"),
-    (["mm-pendulum", "--hidden", "0"], "--hidden 0 must be >= 1"),
-    (["mm-pendulum", "--eval_fraction", "-0.5"], "--eval_fraction -0.5 must be in [0, 1)"),
+    (["mm-pendulum", "--policy.learning_rate", "-1"], "--policy.learning_rate -1.0 must be > 0"),
+    (["mm-pendulum", "--policy.hidden", "0"], "--policy.hidden 0 must be >= 1"),
+    (
+        ["mm-pendulum", "--policy.eval_fraction", "-0.5"],
+        "--policy.eval_fraction -0.5 must be in [0, 1)",
+    ),
     (["sngp-dynamics", "--dither_std", "-0.1"], "--dither_std -0.1 must be >= 0"),
     (["pendulum-sac", "--gamma", "1.5"], "--gamma 1.5 must be in (0, 1]"),
     (["pendulum-sac", "--learning_rate", "0"], "--learning_rate 0.0 must be > 0"),
-    (["qube-chapter4", "--dyn_learning_rate", "-1e-3"], "--dyn_learning_rate -0.001 must be > 0"),
-    (["dagger-pendulum", "--hidden", "-3"], "--hidden -3 must be >= 1"),
+    (
+        ["qube-chapter4", "--dynamics.learning_rate", "-1e-3"],
+        "--dynamics.learning_rate -0.001 must be > 0",
+    ),
+    (["dagger-pendulum", "--policy.hidden", "-3"], "--policy.hidden -3 must be >= 1"),
     (["dagger-pendulum", "--beta0", "1.5"], "--beta0 1.5 must be in [0, 1]"),
     # the keys renamed so that one concept has one name say what they are now
-    (["qube-chapter4", "--dyn_lr", "1e-3"], "--dyn_lr is now --dyn_learning_rate"),
+    (["qube-chapter4", "--dyn_lr", "1e-3"], "--dyn_lr is now --dynamics.learning_rate"),
+    (["qube-chapter4", "--dyn_hidden", "8"], "--dyn_hidden is now --dynamics.hidden"),
+    (["qube-chapter4", "--dynamics", "runs/x"], "--dynamics is now --dynamics_path"),
+    (["mbrl-qube", "--hidden", "8"], "--hidden is now --dynamics.hidden"),
+    (["mbrl-pendulum", "--dagger_epochs", "8"], "--dagger_epochs is now --policy.epochs"),
+    (["mbrl-pendulum", "--policy_features", "8"], "--policy_features is now --policy.num_features"),
+    (["dagger-pendulum", "--epochs_per_round", "8"], "--epochs_per_round is now --policy.epochs"),
+    (["sngp-1d", "--epochs", "8"], "--epochs is now --net.epochs"),
+    (["mbrl-qube", "--dynamics", "8"], "--dynamics is a group of keys: --dynamics.layers"),
     (["qube-chapter4", "--sac_steps", "10"], "--sac_steps is now --steps"),
     (["pendulum-sac", "--hidden_layer_sizes", "8,8"], "is now --hidden and --layers"),
     (["mbrl-pendulum", "--alpha", "0"], "--alpha 0.0 must be > 0"),
     # 0 keeps its meaning where it is the default ("choose for me"); negative does not
-    (["sngp-dynamics", "--hidden", "-1"], "--hidden -1 must be >= 1 (or 0, the default)"),
+    (
+        ["sngp-dynamics", "--dynamics.hidden", "-1"],
+        "--dynamics.hidden -1 must be >= 1 (or 0, the default)",
+    ),
 ]
 # every experiment, not only the numpy-backed ones, refuses seeds outside [0, 2^32)
 SEED_CASES = [
@@ -139,7 +156,7 @@ def test_sigint_stops_a_real_run_with_one_line(tmp_path):
             "-m",
             "experiments.run",
             "sngp-1d",
-            "--epochs",
+            "--net.epochs",
             "100000",
             "--out",
             str(out),

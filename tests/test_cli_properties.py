@@ -14,7 +14,6 @@ whose default is 0) and the field types of the configs.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 import tempfile
 import time
@@ -28,7 +27,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from experiments import REGISTRY
-from experiments.core import VALUE_RULES
+from experiments.core import VALUE_RULES, Key, config_keys
 from experiments.run import _parse
 
 #: seconds one refusal may take: the parse runs no JAX and takes milliseconds; a hang or a
@@ -37,17 +36,14 @@ LIMIT_S = 2.0
 _BOOL_WORDS = {"1", "true", "yes", "on", "0", "false", "no", "off"}
 
 
-def _options() -> list[tuple[str, dataclasses.Field, object]]:
-    """``(experiment, field, type)`` of every option with a parsed (not free-text) type."""
+def _options() -> list[tuple[str, Key, object]]:
+    """``(experiment, key, type)`` of every option with a parsed (not free-text) type, a
+    group's keys as ``GROUP.KEY``."""
     out = []
     for name in sorted(REGISTRY):
-        cls = REGISTRY[name].config_cls
-        hints = typing.get_type_hints(cls)
-        for field in dataclasses.fields(cls):
-            tp = hints[field.name]
-            if tp is str:
-                continue
-            out.append((name, field, tp))
+        for key in config_keys(REGISTRY[name].config_cls):
+            if key.type is not str:
+                out.append((name, key, key.type))
     return out
 
 
@@ -59,7 +55,7 @@ def _number(value) -> str:
 
 
 @st.composite
-def bad_values(draw, field: dataclasses.Field, tp) -> str:
+def bad_values(draw, field: Key, tp) -> str:
     """A command-line text the option must refuse."""
     origin = typing.get_origin(tp)
     not_a_number = st.sampled_from(["abc", "", "1,2", "0x", "--", "one", "1..2", "true"])
@@ -71,7 +67,7 @@ def bad_values(draw, field: dataclasses.Field, tp) -> str:
     if tp is bool:
         return draw(st.text(max_size=8).filter(lambda t: t.lower() not in _BOOL_WORDS))
     kind = draw(st.sampled_from(["type", "range", "nonfinite"]))
-    rule = VALUE_RULES.get(field.name)
+    rule = VALUE_RULES.get(field.name.rpartition(".")[2])
     if kind == "range" and rule is not None:
         test = rule[0]
         auto = field.default == 0 and not isinstance(field.default, bool)
@@ -82,7 +78,7 @@ def bad_values(draw, field: dataclasses.Field, tp) -> str:
         assume(not test(value) and not (auto and value == 0))
         return _number(value)
     if kind == "nonfinite" and tp is float:
-        if field.metadata.get("allow_nan"):
+        if field.allow_nan:
             return draw(st.sampled_from(["inf", "-inf", "1e999"]))
         return draw(st.sampled_from(["nan", "NaN", "inf", "-inf", "1e999"]))
     if tp is int:
@@ -122,7 +118,7 @@ def test_every_option_has_a_bad_value_that_is_refused():
         elif tp is int:
             texts = ["1.5", "abc"]
         else:
-            texts = ["abc", "inf"] + ([] if field.metadata.get("allow_nan") else ["nan"])
+            texts = ["abc", "inf"] + ([] if field.allow_nan else ["nan"])
         for text in texts:
             _check(name, field.name, text)
 

@@ -13,8 +13,8 @@ from experiments.run import main
 from jmbrl.agents.sngp_policy import load_sngp_policy
 
 DAGGER_ARGS = ["dagger-pendulum", "--initial_states", "2", "--rounds", "2"]
-DAGGER_ARGS += ["--episodes_per_round", "2", "--epochs_per_round", "2", "--hidden", "8"]
-DAGGER_ARGS += ["--num_features", "16", "--quiet"]
+DAGGER_ARGS += ["--episodes_per_round", "2", "--policy.epochs", "2", "--policy.hidden", "8"]
+DAGGER_ARGS += ["--policy.num_features", "16", "--quiet"]
 
 
 @pytest.fixture(scope="module")
@@ -97,8 +97,8 @@ def test_mm_pendulum_holds_out_controllers_and_writes_its_files(tmp_path):
     """Reference: the split's definition (whole controllers held out, at least one) and the
     reloaded checkpoint, whose policy mean at a state equals the one the run saved."""
     out = tmp_path / "mm"
-    args = ["mm-pendulum", "--initial_states", "3", "--epochs", "2", "--hidden", "8"]
-    args += ["--num_features", "16", "--quiet", "--out", str(out)]
+    args = ["mm-pendulum", "--initial_states", "3", "--policy.epochs", "2", "--policy.hidden", "8"]
+    args += ["--policy.num_features", "16", "--quiet", "--out", str(out)]
     assert main(args) == 0
     for name in ("mm_loss.png", "mm_rollouts.png", "policy_fit.png", "far_states.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"

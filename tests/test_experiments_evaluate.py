@@ -149,7 +149,16 @@ def test_evaluate_rejects_missing_and_mismatched_checkpoints(
     # a pendulum dynamics model under a Qube policy: the state sizes differ
     pend = tmp_path / "pend"
     dm_args = ["sngp-dynamics", "--num_rollouts", "2", "--eval_rollouts", "1", "--horizon", "10"]
-    dm_args += ["--hidden", "8", "--layers", "1", "--num_features", "16", "--epochs", "1"]
+    dm_args += [
+        "--dynamics.hidden",
+        "8",
+        "--dynamics.layers",
+        "1",
+        "--dynamics.num_features",
+        "16",
+        "--dynamics.epochs",
+        "1",
+    ]
     assert main([*dm_args, "--quiet", "--out", str(pend)]) == 0
     args = ["--policy", "sac", str(sac_dir), "--dynamics", "sngp", str(pend / "model")]
     assert main(["evaluate", *args, "--quiet", "--out", str(tmp_path / "p")]) == 2
@@ -162,10 +171,18 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
     mix is the requested one, and ``evaluate`` on the stored SNGP policy and dynamics (same
     seed, so the same initial states) reproduces the table: the checkpoints round-trip."""
     out = tmp_path / "ch4"
-    args = ["qube-chapter4", "--sac", str(sac_dir), "--data_rollouts", "2", "--dyn_epochs", "2"]
-    args += ["--dyn_hidden", "16", "--dyn_layers", "1", "--dyn_num_features", "32"]
-    args += ["--rounds", "2", "--episodes_per_round", "1", "--epochs_per_round", "2"]
-    args += ["--pol_hidden", "16", "--pol_layers", "1", "--pol_num_features", "32"]
+    args = [
+        "qube-chapter4",
+        "--sac",
+        str(sac_dir),
+        "--data_rollouts",
+        "2",
+        "--dynamics.epochs",
+        "2",
+    ]
+    args += ["--dynamics.hidden", "16", "--dynamics.layers", "1", "--dynamics.num_features", "32"]
+    args += ["--rounds", "2", "--episodes_per_round", "1", "--policy.epochs", "2"]
+    args += ["--policy.hidden", "16", "--policy.layers", "1", "--policy.num_features", "32"]
     args += ["--eval_episodes", "2", "--seed", "4", "--quiet", "--out", str(out)]
     assert main(args) == 0
     got = _metrics(out)
@@ -196,10 +213,10 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
     assert (ev / "env_vs_model.png").read_bytes()[:4] == b"\x89PNG"
     # --dynamics reuses the stored model: the same x0 and model give SAC the same returns
     again = tmp_path / "ch4-stored"
-    args = ["qube-chapter4", "--sac", str(sac_dir), "--dynamics", str(out / "dynamics")]
+    args = ["qube-chapter4", "--sac", str(sac_dir), "--dynamics_path", str(out / "dynamics")]
     args += ["--data_rollouts", "2", "--rounds", "1", "--episodes_per_round", "1"]
-    args += ["--epochs_per_round", "1", "--pol_hidden", "16", "--pol_layers", "1"]
-    args += ["--pol_num_features", "32", "--eval_episodes", "2", "--seed", "4", "--quiet"]
+    args += ["--policy.epochs", "1", "--policy.hidden", "16", "--policy.layers", "1"]
+    args += ["--policy.num_features", "32", "--eval_episodes", "2", "--seed", "4", "--quiet"]
     assert main([*args, "--out", str(again)]) == 0
     stored = _metrics(again)
     assert stored["dynamics"]["stored"] == str(out / "dynamics")

@@ -29,8 +29,17 @@ from jmbrl.envs import make, rollout_model
 from jmbrl.loop.mpc import make_receding_horizon, shift_controller
 
 TINY = ["--explore_episodes", "20", "--explore_horizon", "20", "--episodes", "2"]
-TINY += ["--initial_states", "2", "--epochs", "3", "--layers", "1", "--hidden", "16"]
-TINY += ["--num_features", "16", "--budget", "1200", "--solved_cost", "1"]
+TINY += [
+    "--initial_states",
+    "2",
+    "--dynamics.epochs",
+    "3",
+    "--dynamics.layers",
+    "1",
+    "--dynamics.hidden",
+    "16",
+]
+TINY += ["--dynamics.num_features", "16", "--budget", "1200", "--solved_cost", "1"]
 # a few I2C iterations, no plan margin and no true-dynamics reference plan: these runs check
 # the accounting and the resume, not convergence (the first run keeps the reference on)
 TINY += ["--max_iterations", "3", "--plan_margin", "0"]
@@ -38,8 +47,8 @@ NO_REF = ["--reference", "false"]
 CONTROLLERS = [*TINY, "--acting", "controllers"]
 # the policy acting, as small: 2 planning starts, one DAgger round of 2 epochs, a tiny policy
 POLICY = [*TINY, "--acting", "policy", "--plan_states", "2", "--eval_states", "2"]
-POLICY += ["--dagger_rounds", "1", "--dagger_epochs", "2", "--policy_hidden", "16"]
-POLICY += ["--policy_layers", "1", "--policy_features", "16", "--dagger_buffer", "1000"]
+POLICY += ["--dagger_rounds", "1", "--policy.epochs", "2", "--policy.hidden", "16"]
+POLICY += ["--policy.layers", "1", "--policy.num_features", "16", "--dagger_buffer", "1000"]
 
 
 def _metrics(path):
@@ -83,7 +92,7 @@ def test_mbrl_pendulum_controllers_count_steps_store_controllers_and_resume_in_p
     assert json.loads((one / "resumes.json").read_text())[0]["config"]["iterations"] == 2
     # a resume typing another setting is refused before any work, the directory untouched
     before = _digest(full)
-    assert main(["mbrl-pendulum", "--quiet", "--epochs", "4", "--resume", str(full)]) == 2
+    assert main(["mbrl-pendulum", "--quiet", "--dynamics.epochs", "4", "--resume", str(full)]) == 2
     assert _digest(full) == before
     # a truncated loop state: exit code 2 naming the file, the directory left as it was
     payload = next((full / "loop_state").glob("loop_state.*.msgpack"))
@@ -221,8 +230,17 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     iteration's evaluation returns."""
     out = tmp_path / "qube"
     tiny = ["--explore_episodes", "2", "--explore_horizon", "50", "--episodes", "1"]
-    tiny += ["--initial_states", "2", "--epochs", "2", "--layers", "1", "--hidden", "16"]
-    tiny += ["--num_features", "16", "--max_iterations", "2", "--budget", "1400", *NO_REF]
+    tiny += [
+        "--initial_states",
+        "2",
+        "--dynamics.epochs",
+        "2",
+        "--dynamics.layers",
+        "1",
+        "--dynamics.hidden",
+        "16",
+    ]
+    tiny += ["--dynamics.num_features", "16", "--max_iterations", "2", "--budget", "1400", *NO_REF]
     assert main(["mbrl-qube", *tiny, "--iterations", "2", "--quiet", "--out", str(out)]) == 0
     got = _metrics(out)
     hist = got["history"]
@@ -249,8 +267,17 @@ def test_mbrl_qube_500_with_a_short_plan_counts_its_steps_and_catches(tmp_path):
     so the loop runs with either strategy."""
     out = tmp_path / "q500"
     tiny = ["--env", "Qube-500-v0", "--explore_episodes", "2", "--explore_horizon", "50"]
-    tiny += ["--episodes", "1", "--initial_states", "2", "--epochs", "2", "--layers", "1"]
-    tiny += ["--hidden", "16", "--num_features", "16", "--max_iterations", "2"]
+    tiny += [
+        "--episodes",
+        "1",
+        "--initial_states",
+        "2",
+        "--dynamics.epochs",
+        "2",
+        "--dynamics.layers",
+        "1",
+    ]
+    tiny += ["--dynamics.hidden", "16", "--dynamics.num_features", "16", "--max_iterations", "2"]
     tiny += ["--plan_horizon", "20", "--budget", "6100", "--iterations", "2", *NO_REF]
     tiny += ["--time_parallel", "true"]
     assert main(["mbrl-qube", *tiny, "--quiet", "--out", str(out)]) == 0
@@ -383,16 +410,19 @@ def test_receding_horizon_acts_with_the_previous_plan_where_a_plan_failed(monkey
 def test_mbrl_qube_500_takes_its_own_defaults_unless_typed():
     """Reference: ``MBRLQubeConfig.ENV_DEFAULTS`` written out: ``--env Qube-500-v0`` changes
     the defaults it lists, a typed value wins, Qube-100 keeps the dataclass defaults."""
-    from experiments.core import config_from_args
+    from experiments.core import config_from_args, key_value
     from experiments.mbrl_qube import MBRLQubeConfig
 
     q100 = config_from_args(MBRLQubeConfig, [])
-    assert (q100.alpha, q100.plan_horizon, q100.budget, q100.epochs) == (5.0, 0, 30_000, 100)
+    q100_values = (q100.alpha, q100.plan_horizon, q100.budget, q100.dynamics.epochs)
+    assert q100_values == (5.0, 0, 30_000, 100)
     q500 = config_from_args(MBRLQubeConfig, ["--env", "Qube-500-v0"])
     for key, value in MBRLQubeConfig.ENV_DEFAULTS["Qube-500-v0"].items():
-        assert getattr(q500, key) == value, key
-    typed = config_from_args(MBRLQubeConfig, ["--env", "Qube-500-v0", "--alpha", "2"])
-    assert typed.alpha == 2.0 and typed.plan_horizon == 600
+        assert key_value(q500, key) == value, key  # a group's key too: dynamics.epochs
+    assert q500.dynamics.hidden == q100.dynamics.hidden == 128  # the rest of the group stays
+    args = ["--env", "Qube-500-v0", "--alpha", "2", "--dynamics.epochs", "7"]
+    typed = config_from_args(MBRLQubeConfig, args)
+    assert typed.alpha == 2.0 and typed.plan_horizon == 600 and typed.dynamics.epochs == 7
 
 
 @pytest.mark.compiled
@@ -405,13 +435,22 @@ def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
     256): iterations 2 and 3 then compile nothing, in any stage (with the policy acting,
     DAgger's roll-outs in the model included)."""
     sizes = ["--explore_episodes", "13", "--explore_horizon", "100", "--episodes", "1"]
-    sizes += ["--initial_states", "2", "--epochs", "2", "--layers", "1", "--hidden", "16"]
-    sizes += ["--num_features", "16", "--budget", "100000", "--solved_cost", "1"]
+    sizes += [
+        "--initial_states",
+        "2",
+        "--dynamics.epochs",
+        "2",
+        "--dynamics.layers",
+        "1",
+        "--dynamics.hidden",
+        "16",
+    ]
+    sizes += ["--dynamics.num_features", "16", "--budget", "100000", "--solved_cost", "1"]
     sizes += ["--max_iterations", "3", "--plan_margin", "0", *NO_REF, "--acting", acting]
     if acting == "policy":
         sizes += ["--plan_states", "2", "--eval_states", "2", "--dagger_rounds", "2"]
-        sizes += ["--dagger_epochs", "2", "--policy_hidden", "16", "--policy_layers", "1"]
-        sizes += ["--policy_features", "16", "--dagger_buffer", "1000"]
+        sizes += ["--policy.epochs", "2", "--policy.hidden", "16", "--policy.layers", "1"]
+        sizes += ["--policy.num_features", "16", "--dagger_buffer", "1000"]
     out = tmp_path / "run"
     args = ["mbrl-pendulum", *sizes, "--iterations", "3", "--quiet", "--out", str(out)]
     assert main(args) == 0

@@ -18,7 +18,16 @@ from experiments.core import memory_estimate
 from experiments.run import main
 
 TINY = ["--explore_episodes", "1", "--explore_horizon", "20", "--initial_states", "2"]
-TINY += ["--epochs", "3", "--layers", "1", "--hidden", "16", "--num_features", "16"]
+TINY += [
+    "--dynamics.epochs",
+    "3",
+    "--dynamics.layers",
+    "1",
+    "--dynamics.hidden",
+    "16",
+    "--dynamics.num_features",
+    "16",
+]
 TINY += ["--max_iterations", "3", "--budget", "120", "--iterations", "2", "--reference", "false"]
 
 

@@ -7,6 +7,7 @@ import importlib.metadata
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,9 +20,20 @@ import pytest
 
 import jmbrl
 from experiments import REGISTRY
-from experiments.core import ConfigError, check_finite, config_from_args
+from experiments.core import (
+    ConfigError,
+    FitOptions,
+    ScheduledFitOptions,
+    check_finite,
+    check_resume,
+    config_from_args,
+    config_keys,
+    describe_config,
+    group,
+    redefault,
+)
 from experiments.run import main
-from jmbrl.utils.io import atomic_write_json, atomic_write_text
+from jmbrl.utils.io import atomic_write_json, atomic_write_text, to_jsonable
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--num_rollouts", "2", "--pendulum_steps", "6", "--qube_steps", "12", "--quiet"]
@@ -34,6 +46,76 @@ class _Cfg:
     flag: bool = False
     mode: Literal["a", "b"] = "a"
     sizes: tuple[int, ...] = (1, 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Grouped:
+    seed: int = 0
+    net: FitOptions = group(FitOptions(hidden=32, epochs=5), "the tiny net")
+    RENAMED = {"width": "net.hidden"}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Regrouped(_Grouped):
+    net: FitOptions = redefault(_Grouped, "net", layers=3)
+
+
+def test_a_group_of_keys_parses_as_group_dot_key(tmp_path):
+    """Reference: the group dataclass built by hand. ``--net.KEY`` sets that key of the group
+    (the others keep the config's defaults); the help line joins the group's and the key's
+    help; the value table checks a group's key by its own name; an old spelling and the bare
+    group name are refused naming the keys; a recorded run (nested JSON, or the old flat
+    spelling) reads back to the same config; a resume with another group value names it."""
+    cfg = config_from_args(_Grouped, ["--net.hidden", "8", "--net.learning_rate=0.01"])
+    assert cfg == _Grouped(net=FitOptions(hidden=8, epochs=5, learning_rate=0.01))
+    assert config_from_args(_Regrouped, []).net == FitOptions(hidden=32, epochs=5, layers=3)
+    help_text = describe_config(_Grouped)
+    assert "  --net.hidden int (default 32) the tiny net: width of each residual layer" in help_text
+    assert "--net.epochs int (default 5)" in help_text and "\n  --net " not in help_text
+    assert describe_config(_Regrouped).count("the tiny net: residual layers") == 1
+    for args, message in {
+        ("--net.hidden", "0"): "--net.hidden 0 must be >= 1",
+        ("--net.learning_rate", "-1"): "--net.learning_rate -1.0 must be > 0",
+        ("--width", "8"): "--width is now --net.hidden",
+        ("--net", "8"): "--net is a group of keys: --net.layers, --net.hidden",
+        ("--net.depth", "8"): "unknown key --net.depth",
+    }.items():
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            config_from_args(_Grouped, list(args))
+    # the record config.json holds (a group nested; -inf written as null) reads back
+    recorded = json.loads(json.dumps(to_jsonable(dataclasses.asdict(cfg))))
+    assert recorded["net"]["hidden"] == 8 and recorded["net"]["stop_loss"] is None
+    assert config_from_args(_Grouped, [], recorded) == cfg
+    assert config_from_args(_Grouped, [], {"width": 8}).net.hidden == 8  # an old record
+    run = tmp_path / "run"
+    run.mkdir()
+    atomic_write_json(run / "config.json", {"experiment": "x", "config": recorded})
+    check_resume(run, cfg, "x", free=())  # the same settings, -inf and null alike
+    with pytest.raises(ConfigError, match=re.escape("--net.hidden 8 (now 16)")):
+        check_resume(run, _Grouped(net=FitOptions(hidden=16, epochs=5)), "x", free=())
+
+
+def test_every_network_key_is_defined_once():
+    """Reference: :class:`FitOptions`' keys. No experiment defines an SNGP's or a fit's key
+    (``num_features``, ``epochs``, ...) or a prefixed copy of one (``dyn_hidden``,
+    ``policy_hidden``) outside a group; the SAC experiments' ``hidden``, ``layers``,
+    ``batch_size`` and ``learning_rate`` are SACConfig's, their networks' and updates'."""
+    sngp_keys = {f.name for f in dataclasses.fields(ScheduledFitOptions)}
+    sac = {"pendulum-sac", "qube-sac"}
+    for name, experiment in REGISTRY.items():
+        for key in config_keys(experiment.config_cls):
+            if "." in key.name:
+                assert key.name.split(".")[1] in sngp_keys, (name, key.name)
+                continue
+            stem = key.name.removeprefix("dyn_").removeprefix("pol_").removeprefix("policy_")
+            mirrored = stem in sngp_keys | {"features", "epochs_per_round", "dagger_epochs"}
+            sac_own = name in sac and key.name in (
+                "hidden",
+                "layers",
+                "batch_size",
+                "learning_rate",
+            )
+            assert not mirrored or sac_own, (name, key.name)
 
 
 def test_config_parsing_types_and_errors():
@@ -263,17 +345,25 @@ def test_every_size_key_of_the_value_table_has_a_memory_estimate(monkeypatch):
     repetitions in time, ``TIME_KEYS``). In every experiment each of them at 10^15 is refused
     naming it, while the defaults fit in 1 GB; and the limit is the machine's (here set to 1
     kB by ``JMBRL_MEMORY_BYTES``: the defaults are refused too)."""
-    from experiments.core import SIZE_KEYS, TIME_KEYS, check_memory, memory_estimate
+    from experiments.core import (
+        SIZE_KEYS,
+        TIME_KEYS,
+        build_config,
+        check_memory,
+        config_keys,
+        memory_estimate,
+    )
 
     for name, experiment in REGISTRY.items():
         base = experiment.config_cls()
         assert 0 < sum(t.bytes for t in memory_estimate(name, base)) < 1e9, name
         check_memory(name, base)
-        for field in dataclasses.fields(base):
-            if field.name not in SIZE_KEYS or field.name in TIME_KEYS:
+        for key in config_keys(experiment.config_cls):  # a group's keys by their own names
+            leaf = key.name.rpartition(".")[2]
+            if leaf not in SIZE_KEYS or leaf in TIME_KEYS:
                 continue
-            huge = dataclasses.replace(base, **{field.name: 10**15})
-            with pytest.raises(ConfigError, match=f"lower --{field.name}$"):
+            huge = build_config(experiment.config_cls, {key.name: 10**15})
+            with pytest.raises(ConfigError, match=f"lower --{re.escape(key.name)}$"):
                 check_memory(name, huge)
     monkeypatch.setenv("JMBRL_MEMORY_BYTES", "1000")
     with pytest.raises(ConfigError, match="this machine has 1 kB"):

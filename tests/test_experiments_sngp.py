@@ -14,7 +14,11 @@ from jmbrl.envs import make
 from jmbrl.models import checkpoint
 from jmbrl.models.dynamics import DynamicsSpec, load_dynamics, predict
 
-TINY_MODEL = ["--hidden", "8", "--layers", "1", "--num_features", "16", "--epochs", "3"]
+
+def _tiny_model(group: str) -> list[str]:
+    """A tiny network for the group ``group`` (sngp-1d: ``net``; sngp-dynamics: ``dynamics``)."""
+    sizes = {"hidden": "8", "layers": "1", "num_features": "16", "epochs": "3"}
+    return [token for key, value in sizes.items() for token in (f"--{group}.{key}", value)]
 
 
 @pytest.mark.compiled
@@ -22,7 +26,10 @@ def test_sngp_1d_writes_plots_and_consistent_metrics(tmp_path):
     """The files exist; the metrics are consistent with the run (one loss per epoch, a
     coverage fraction, positive std ratios)."""
     out = tmp_path / "run"
-    assert main(["sngp-1d", *TINY_MODEL, "--num_points", "40", "--quiet", "--out", str(out)]) == 0
+    assert (
+        main(["sngp-1d", *_tiny_model("net"), "--num_points", "40", "--quiet", "--out", str(out)])
+        == 0
+    )
     assert (out / "sngp_1d.png").read_bytes()[:4] == b"\x89PNG"
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["epochs"] == 3 == len(metrics["train_loss"]) == len(metrics["eval_loss"])
@@ -38,14 +45,14 @@ def test_sngp_dynamics_checkpoint_reproduces_one_step_predictions(tmp_path):
     out = tmp_path / "dyn"
     args = [
         "sngp-dynamics",
-        *TINY_MODEL,
+        *_tiny_model("dynamics"),
         "--num_rollouts",
         "2",
         "--eval_rollouts",
         "1",
         "--horizon",
         "10",
-        "--batch_size",
+        "--dynamics.batch_size",
         "8",
         "--quiet",
         "--out",

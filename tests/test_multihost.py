@@ -18,15 +18,15 @@ from pathlib import Path
 
 import pytest
 
-from experiments.core import config_from_args
+from experiments.core import FitOptions, config_from_args
 from experiments.multihost import MultihostConfig, _config_args, main, supervise
 from tests.subprocess_script import make_command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
     "--initial_states", "8", "--horizon", "30", "--max_iterations", "4",
-    "--num_rollouts", "8", "--num_points", "400", "--epochs", "3", "--batch_size", "40",
-    "--hidden", "8", "--layers", "1", "--num_features", "16",
+    "--num_rollouts", "8", "--num_points", "400", "--net.epochs", "3", "--net.batch_size", "40",
+    "--net.hidden", "8", "--net.layers", "1", "--net.num_features", "16",
 ]  # fmt: skip
 # the launcher stops its processes after this; the test kills the whole group a bit later
 LAUNCH_TIMEOUT_S = 480
@@ -166,7 +166,10 @@ def test_supervise_timeout_ends_every_process(tmp_path):
         (["--process_id", "2", "--coordinator", "localhost:1"], r"must be in \[0, 2\)"),
         (["--cluster", "--process_id", "0"], "either --process_id"),
         (["--process_id", "x"], "expected an integer"),
-        (["--process_id", "1", "--coordinator", "h:1", "--epochs", "0"], "--epochs 0 must be"),
+        (
+            ["--process_id", "1", "--coordinator", "h:1", "--net.epochs", "0"],
+            "--net.epochs 0 must be",
+        ),
     ],
 )
 def test_process_cli_refuses_bad_usage(argv, message, capsys):
@@ -181,7 +184,7 @@ def test_process_cli_refuses_bad_usage(argv, message, capsys):
     [
         (["--num_processes", "3"], "--initial_states must split evenly over --num_processes 3"),
         (["--num_rollouts", "63"], "--num_rollouts must split evenly"),
-        (["--num_points", "4005"], "the 80/20 split of --num_points must split evenly"),
+        (["--num_points", "4005"], "the train/eval split of --num_points must split evenly"),
         (["--num_processes", "0"], "--num_processes must be >= 1"),
         (["--timeout", "0"], "--timeout must be > 0"),
     ],
@@ -198,8 +201,10 @@ def test_launcher_refuses_uneven_batches_before_any_work(argv, message, tmp_path
 
 
 def test_launcher_passes_every_setting_on():
-    """Reference: the config; the processes parse the launcher's arguments back to it."""
-    config = MultihostConfig(initial_states=8, threshold=0.5, reference=False, learning_rate=1e-4)
+    """Reference: the config; the processes parse the launcher's arguments (the settings
+    that are not the defaults, a group's as ``--net.KEY``) back to it."""
+    net = FitOptions(learning_rate=1e-4, hidden=8)
+    config = MultihostConfig(initial_states=8, threshold=0.5, reference=False, net=net)
     assert config_from_args(MultihostConfig, _config_args(config)) == config
 
 

@@ -32,7 +32,7 @@ import jax
 import pytest
 
 import experiments.run as cli
-from experiments.core import REGISTRY, config_from_args
+from experiments.core import REGISTRY, config_from_args, config_keys
 from tests.subprocess_script import make_command_line
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -308,7 +308,6 @@ def test_command_names_a_real_experiment_with_valid_keys(argv):
 def _check_cli_argv(argv: list[str]) -> None:
     """``argv`` (after ``experiments.run``) names an experiment, and its keys and values
     pass the CLI's parser and validation (keys only where it reads an earlier run's files)."""
-    import dataclasses
 
     opts, rest = cli._split_global(argv)
     if opts["list"]:
@@ -319,7 +318,7 @@ def _check_cli_argv(argv: list[str]) -> None:
     if opts["help"]:
         return
     if any(token.startswith("runs/") for token in rest):
-        fields = {f.name for f in dataclasses.fields(config_cls)}
+        fields = {k.name for k in config_keys(config_cls)}
         keys = [t[2:].split("=")[0] for t in rest if t.startswith("--")]
         assert set(keys) <= fields, sorted(set(keys) - fields)
     else:

@@ -55,7 +55,18 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.core import ConfigError, RunContext, check_finite, option, register
+from experiments.core import (
+    ConfigError,
+    FitOptions,
+    RunContext,
+    check_finite,
+    config_keys,
+    group,
+    key_value,
+    option,
+    register,
+    renamed_group_keys,
+)
 
 __all__ = ["MultihostConfig", "main", "run", "run_processes", "run_spmd", "supervise"]
 
@@ -78,12 +89,12 @@ class MultihostConfig:
     alpha: float = option(5.0, "I2C's constant temperature")
     num_rollouts: int = option(64, "swing-up roll-outs of the pendulum, split over the processes")
     num_points: int = option(4000, "SNGP training points (synthetic), split over the processes")
-    epochs: int = option(20, "SNGP epochs")
-    batch_size: int = option(200, "SNGP minibatch (split over the devices)")
-    hidden: int = option(32, "width of the SNGP's residual layers")
-    layers: int = option(2, "SNGP residual layers")
-    num_features: int = option(64, "SNGP random Fourier features")
-    learning_rate: float = option(3e-3, "Adam step size")
+    net: FitOptions = group(
+        FitOptions(
+            epochs=20, batch_size=200, hidden=32, layers=2, num_features=64, learning_rate=3e-3
+        ),
+        "the SNGP fitted on the synthetic points (its minibatch split over the devices)",
+    )
     reference: bool = option(True, "process 0 also runs each part in one process and compares")
     checkpoint_dir: str = option(
         "",
@@ -93,6 +104,11 @@ class MultihostConfig:
     )
     timeout: float = option(900.0, "launcher: seconds before the processes are stopped")
 
+    #: the flat keys the group replaced (an old spelling exits 2 naming the new one)
+    RENAMED = renamed_group_keys(
+        "net", ("epochs", "batch_size", "hidden", "layers", "num_features", "learning_rate")
+    )
+
     def validate(self) -> None:
         if self.num_processes < 1:
             raise ValueError(f"--num_processes must be >= 1, got {self.num_processes}")
@@ -100,20 +116,20 @@ class MultihostConfig:
             raise ValueError(f"--timeout must be > 0, got {self.timeout}")
         if self.alpha <= 0:
             raise ValueError(f"--alpha must be > 0, got {self.alpha}")
-        # every batch splits evenly over the processes (fit's split holds out 20 %)
-        n_eval = round(0.2 * self.num_points)
+        # every batch splits evenly over the processes (fit's split holds out the eval share)
+        n_eval = round(self.net.eval_fraction * self.num_points)
         sizes = {
             "initial_states": self.initial_states,
             "num_rollouts": self.num_rollouts,
-            "batch_size": self.batch_size,
+            "net.batch_size": self.net.batch_size,
             "num_points": min(n_eval, self.num_points - n_eval),
         }
         for key, size in sizes.items():
             if size % self.num_processes:
-                what = "the 80/20 split of --num_points" if key == "num_points" else f"--{key}"
+                what = "the train/eval split of --num_points" if key == "num_points" else f"--{key}"
                 raise ValueError(
                     f"{what} must split evenly over --num_processes {self.num_processes}"
-                    f" (got {getattr(self, key)})"
+                    f" (got {self.num_points if key == 'num_points' else size})"
                 )
 
 
@@ -229,19 +245,11 @@ def _fit_part(config: MultihostConfig, ctx: RunContext, mesh) -> tuple[dict, dic
     variables flattened to ``variables/<path>``)."""
     import jax
 
-    from jmbrl.models import SNGP
-    from jmbrl.models.train import TrainConfig, fit
+    from jmbrl.models.train import fit
     from jmbrl.utils import distributed as dist
 
-    model = SNGP(
-        out_dim=1, hidden=(config.hidden,) * config.layers, num_features=config.num_features
-    )
-    train = TrainConfig(
-        learning_rate=config.learning_rate,
-        batch_size=config.batch_size,
-        max_epochs=config.epochs,
-        log_every=0,
-    )
+    model = config.net.sngp(1)
+    train = config.net.train_config(log_every=0)
     x_all, y_all = _data(config.seed, config.num_points)
     rows = dist.local_rows(config.num_points, mesh)
     x, y = dist.shard_batch((x_all[rows], y_all[rows]), mesh)
@@ -479,11 +487,14 @@ def _free_port() -> int:
 
 
 def _config_args(config: MultihostConfig) -> list[str]:
-    """``--key value`` for every setting, as the processes parse them back."""
+    """``--key value`` for every setting that is not its default, as the processes parse
+    them back (a group's keys as ``--GROUP.KEY``)."""
     args = []
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        args += [f"--{f.name}", str(value).lower() if isinstance(value, bool) else str(value)]
+    for key in config_keys(type(config)):
+        value = key_value(config, key.name)
+        if value == key.default:
+            continue
+        args += [f"--{key.name}", str(value).lower() if isinstance(value, bool) else str(value)]
     return args
 
 

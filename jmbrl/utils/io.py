@@ -286,7 +286,7 @@ def read_checked(
 
 def config_differences(saved: Any, now: dict) -> list[str]:
     """The keys of ``now`` (a config as a dict) whose values differ from ``saved`` (the same
-    config read back from JSON: tuples as lists, NaN as null)."""
+    config read back from JSON: tuples as lists, NaN and inf as null)."""
     saved = saved if isinstance(saved, dict) else {}
     return [k for k in now if _json_form(saved.get(k)) != _json_form(now[k])]
 
@@ -296,6 +296,6 @@ def _json_form(value: Any) -> Any:
         return {k: _json_form(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_json_form(v) for v in value]
-    if isinstance(value, float) and math.isnan(value):
+    if isinstance(value, float) and not math.isfinite(value):  # JSON writes null
         return None
     return value
