@@ -149,16 +149,8 @@ def test_evaluate_rejects_missing_and_mismatched_checkpoints(
     # a pendulum dynamics model under a Qube policy: the state sizes differ
     pend = tmp_path / "pend"
     dm_args = ["sngp-dynamics", "--num_rollouts", "2", "--eval_rollouts", "1", "--horizon", "10"]
-    dm_args += [
-        "--dynamics.hidden",
-        "8",
-        "--dynamics.layers",
-        "1",
-        "--dynamics.num_features",
-        "16",
-        "--dynamics.epochs",
-        "1",
-    ]
+    dm_args += ["--dynamics.hidden", "8", "--dynamics.layers", "1"]
+    dm_args += ["--dynamics.num_features", "16", "--dynamics.epochs", "1"]
     assert main([*dm_args, "--quiet", "--out", str(pend)]) == 0
     args = ["--policy", "sac", str(sac_dir), "--dynamics", "sngp", str(pend / "model")]
     assert main(["evaluate", *args, "--quiet", "--out", str(tmp_path / "p")]) == 2
@@ -171,16 +163,9 @@ def test_qube_chapter4_pipeline_and_its_checkpoints_round_trip(tmp_path, sac_dir
     mix is the requested one, and ``evaluate`` on the stored SNGP policy and dynamics (same
     seed, so the same initial states) reproduces the table: the checkpoints round-trip."""
     out = tmp_path / "ch4"
-    args = [
-        "qube-chapter4",
-        "--sac",
-        str(sac_dir),
-        "--data_rollouts",
-        "2",
-        "--dynamics.epochs",
-        "2",
-    ]
-    args += ["--dynamics.hidden", "16", "--dynamics.layers", "1", "--dynamics.num_features", "32"]
+    args = ["qube-chapter4", "--sac", str(sac_dir), "--data_rollouts", "2"]
+    args += ["--dynamics.epochs", "2", "--dynamics.hidden", "16", "--dynamics.layers", "1"]
+    args += ["--dynamics.num_features", "32"]
     args += ["--rounds", "2", "--episodes_per_round", "1", "--policy.epochs", "2"]
     args += ["--policy.hidden", "16", "--policy.layers", "1", "--policy.num_features", "32"]
     args += ["--eval_episodes", "2", "--seed", "4", "--quiet", "--out", str(out)]

@@ -55,16 +55,8 @@ def test_i2c_on_a_zero_covariance_model_of_the_true_dynamics_equals_true_i2c():
 def _sngp_dynamics(tmp_path, *extra):
     out = tmp_path / "dyn"
     args = ["sngp-dynamics", "--num_rollouts", "40", "--horizon", "50", "--eval_rollouts", "2"]
-    args += [
-        "--dynamics.layers",
-        "2",
-        "--dynamics.hidden",
-        "32",
-        "--dynamics.num_features",
-        "64",
-        "--dynamics.epochs",
-        "40",
-    ]
+    args += ["--dynamics.layers", "2", "--dynamics.hidden", "32"]
+    args += ["--dynamics.num_features", "64", "--dynamics.epochs", "40"]
     args += ["--dynamics.batch_size", "256", *extra, "--quiet", "--out", str(out)]
     assert main(args) == 0
     return out

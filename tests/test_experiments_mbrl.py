@@ -28,18 +28,15 @@ from jmbrl.control import I2CConfig, make_i2c, temperature
 from jmbrl.envs import make, rollout_model
 from jmbrl.loop.mpc import make_receding_horizon, shift_controller
 
+
+def tiny_dynamics(epochs: int) -> list[str]:
+    """A tiny SNGP dynamics model for the loop (``--dynamics.*``), fitted ``epochs`` epochs."""
+    sizes = {"epochs": epochs, "layers": 1, "hidden": 16, "num_features": 16}
+    return [token for k, v in sizes.items() for token in (f"--dynamics.{k}", str(v))]
+
+
 TINY = ["--explore_episodes", "20", "--explore_horizon", "20", "--episodes", "2"]
-TINY += [
-    "--initial_states",
-    "2",
-    "--dynamics.epochs",
-    "3",
-    "--dynamics.layers",
-    "1",
-    "--dynamics.hidden",
-    "16",
-]
-TINY += ["--dynamics.num_features", "16", "--budget", "1200", "--solved_cost", "1"]
+TINY += ["--initial_states", "2", *tiny_dynamics(3), "--budget", "1200", "--solved_cost", "1"]
 # a few I2C iterations, no plan margin and no true-dynamics reference plan: these runs check
 # the accounting and the resume, not convergence (the first run keeps the reference on)
 TINY += ["--max_iterations", "3", "--plan_margin", "0"]
@@ -230,17 +227,8 @@ def test_mbrl_qube_counts_only_steps_up_to_done_and_stores_loadable_controllers(
     iteration's evaluation returns."""
     out = tmp_path / "qube"
     tiny = ["--explore_episodes", "2", "--explore_horizon", "50", "--episodes", "1"]
-    tiny += [
-        "--initial_states",
-        "2",
-        "--dynamics.epochs",
-        "2",
-        "--dynamics.layers",
-        "1",
-        "--dynamics.hidden",
-        "16",
-    ]
-    tiny += ["--dynamics.num_features", "16", "--max_iterations", "2", "--budget", "1400", *NO_REF]
+    tiny += ["--initial_states", "2", *tiny_dynamics(2)]
+    tiny += ["--max_iterations", "2", "--budget", "1400", *NO_REF]
     assert main(["mbrl-qube", *tiny, "--iterations", "2", "--quiet", "--out", str(out)]) == 0
     got = _metrics(out)
     hist = got["history"]
@@ -267,17 +255,7 @@ def test_mbrl_qube_500_with_a_short_plan_counts_its_steps_and_catches(tmp_path):
     so the loop runs with either strategy."""
     out = tmp_path / "q500"
     tiny = ["--env", "Qube-500-v0", "--explore_episodes", "2", "--explore_horizon", "50"]
-    tiny += [
-        "--episodes",
-        "1",
-        "--initial_states",
-        "2",
-        "--dynamics.epochs",
-        "2",
-        "--dynamics.layers",
-        "1",
-    ]
-    tiny += ["--dynamics.hidden", "16", "--dynamics.num_features", "16", "--max_iterations", "2"]
+    tiny += ["--episodes", "1", "--initial_states", "2", *tiny_dynamics(2), "--max_iterations", "2"]
     tiny += ["--plan_horizon", "20", "--budget", "6100", "--iterations", "2", *NO_REF]
     tiny += ["--time_parallel", "true"]
     assert main(["mbrl-qube", *tiny, "--quiet", "--out", str(out)]) == 0
@@ -435,17 +413,8 @@ def test_a_three_iteration_loop_compiles_each_program_once(tmp_path, acting):
     256): iterations 2 and 3 then compile nothing, in any stage (with the policy acting,
     DAgger's roll-outs in the model included)."""
     sizes = ["--explore_episodes", "13", "--explore_horizon", "100", "--episodes", "1"]
-    sizes += [
-        "--initial_states",
-        "2",
-        "--dynamics.epochs",
-        "2",
-        "--dynamics.layers",
-        "1",
-        "--dynamics.hidden",
-        "16",
-    ]
-    sizes += ["--dynamics.num_features", "16", "--budget", "100000", "--solved_cost", "1"]
+    sizes += ["--initial_states", "2", *tiny_dynamics(2)]
+    sizes += ["--budget", "100000", "--solved_cost", "1"]
     sizes += ["--max_iterations", "3", "--plan_margin", "0", *NO_REF, "--acting", acting]
     if acting == "policy":
         sizes += ["--plan_states", "2", "--eval_states", "2", "--dagger_rounds", "2"]

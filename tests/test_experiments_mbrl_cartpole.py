@@ -16,18 +16,10 @@ import pytest
 from experiments import REGISTRY
 from experiments.core import memory_estimate
 from experiments.run import main
+from tests.test_experiments_mbrl import tiny_dynamics
 
 TINY = ["--explore_episodes", "1", "--explore_horizon", "20", "--initial_states", "2"]
-TINY += [
-    "--dynamics.epochs",
-    "3",
-    "--dynamics.layers",
-    "1",
-    "--dynamics.hidden",
-    "16",
-    "--dynamics.num_features",
-    "16",
-]
+TINY += tiny_dynamics(3)
 TINY += ["--max_iterations", "3", "--budget", "120", "--iterations", "2", "--reference", "false"]
 
 
