@@ -48,7 +48,6 @@ __all__ = [
     "Experiment",
     "FitOptions",
     "Key",
-    "NetOptions",
     "ScheduledFitOptions",
     "build_config",
     "config_keys",
@@ -109,14 +108,24 @@ def group(default, help_text: str):
 
 
 @dataclasses.dataclass(frozen=True)
-class NetOptions:
-    """An SNGP's size as :class:`jmbrl.models.SNGP` takes it: ``layers`` residual layers of
-    width ``hidden`` (``SNGP.hidden = (hidden,) * layers``) and ``num_features`` random
-    Fourier features. The one definition of these keys for every experiment."""
+class FitOptions:
+    """An SNGP and its training, the one definition of these keys for every experiment: its
+    size as :class:`jmbrl.models.SNGP` takes it (``layers`` residual layers of width
+    ``hidden``, ``SNGP.hidden = (hidden,) * layers``, and ``num_features`` random Fourier
+    features) and its fit as :class:`jmbrl.models.train.TrainConfig` (and
+    :class:`jmbrl.agents.distill.DistillConfig`) take it; the training defaults are the
+    library's."""
 
     layers: int = option(2, "residual layers")
     hidden: int = option(128, "width of each residual layer")
     num_features: int = option(256, "random Fourier features")
+    epochs: int = option(1000, "training epochs of a fit (DAgger: of each round)")
+    batch_size: int = option(256, "minibatch size")
+    learning_rate: float = option(1e-3, "Adam step size")
+    eval_fraction: float = option(0.2, "share of the data held out for the evaluation loss")
+    stop_loss: float = option(
+        -math.inf, "stop once the train and eval losses are both below it (-inf: never)"
+    )
 
     @property
     def widths(self) -> tuple[int, ...]:
@@ -132,20 +141,6 @@ class NetOptions:
     def describe(self) -> str:
         """``"2x128, 256 features"``."""
         return f"{self.layers}x{self.hidden}, {self.num_features} features"
-
-
-@dataclasses.dataclass(frozen=True)
-class FitOptions(NetOptions):
-    """A network and its training, as :class:`jmbrl.models.train.TrainConfig` (and
-    :class:`jmbrl.agents.distill.DistillConfig`) take it; the defaults are the library's."""
-
-    epochs: int = option(1000, "training epochs of a fit (DAgger: of each round)")
-    batch_size: int = option(256, "minibatch size")
-    learning_rate: float = option(1e-3, "Adam step size")
-    eval_fraction: float = option(0.2, "share of the data held out for the evaluation loss")
-    stop_loss: float = option(
-        -math.inf, "stop once the train and eval losses are both below it (-inf: never)"
-    )
 
     def fit_settings(self) -> dict:
         """The training keys by the library's names (``epochs`` is ``max_epochs``)."""
@@ -198,43 +193,35 @@ class Key(NamedTuple):
 def config_keys(config_cls: type) -> list[Key]:
     """Every key of ``config_cls`` as the command line spells it, a group's keys as
     ``GROUP.KEY`` (:func:`group`), in field order."""
+
+    def key(name, tp, default, field, help_prefix=""):
+        meta = field.metadata
+        return Key(
+            name, tp, default, help_prefix + meta.get("help", ""), meta.get("allow_nan", False)
+        )
+
     hints = typing.get_type_hints(config_cls)
     keys = []
     for f in dataclasses.fields(config_cls):
         if not f.metadata.get("group"):
-            meta = f.metadata
-            keys.append(
-                Key(
-                    f.name,
-                    hints[f.name],
-                    f.default,
-                    meta.get("help", ""),
-                    meta.get("allow_nan", False),
-                )
-            )
+            keys.append(key(f.name, hints[f.name], f.default, f))
             continue
-        sub_hints = typing.get_type_hints(type(f.default))
+        sub_hints, prefix = typing.get_type_hints(type(f.default)), f"{f.metadata['help']}: "
         for g in dataclasses.fields(f.default):
-            keys.append(
-                Key(
-                    f"{f.name}.{g.name}",
-                    sub_hints[g.name],
-                    getattr(f.default, g.name),
-                    f"{f.metadata['help']}: {g.metadata.get('help', '')}",
-                    g.metadata.get("allow_nan", False),
-                )
-            )
+            value = getattr(f.default, g.name)
+            keys.append(key(f"{f.name}.{g.name}", sub_hints[g.name], value, g, prefix))
     return keys
 
 
-def key_value(config, name: str, default=AttributeError):
+_MISSING = object()
+
+
+def key_value(config, name: str, default=_MISSING):
     """``config``'s value of key ``name`` (``"dynamics.hidden"``: ``config.dynamics.hidden``);
     a missing key raises ``AttributeError`` unless a ``default`` is given."""
     value = config
     for part in name.split("."):
-        if default is not AttributeError and not hasattr(value, part):
-            return default
-        value = getattr(value, part)
+        value = getattr(value, part) if default is _MISSING else getattr(value, part, default)
     return value
 
 
@@ -252,7 +239,7 @@ def flat_settings(settings: dict) -> dict:
 
 def build_config(config_cls: type, settings: dict):
     """``config_cls`` from flat ``settings`` (:func:`flat_settings`): a group's keys replace
-    its default's (a group's own check names the bad setting as a :class:`ConfigError`)."""
+    its default's (checked afterwards, as every key, by :func:`check_values`)."""
     top, groups = {}, {}
     for k, v in settings.items():
         head, dot, leaf = k.partition(".")
@@ -262,10 +249,7 @@ def build_config(config_cls: type, settings: dict):
             top[k] = v
     for name, changes in groups.items():
         base = top.get(name, config_cls.__dataclass_fields__[name].default)
-        try:
-            top[name] = dataclasses.replace(base, **changes)
-        except ValueError as err:
-            raise ConfigError(f"--{name}: {err}") from None
+        top[name] = dataclasses.replace(base, **changes)
     return config_cls(**top)
 
 
@@ -609,7 +593,7 @@ def _i2c_terms(config, n: int, m: int, horizon: float, states="initial_states") 
 
 
 def _net_terms(config, group: str, batch_auto: float = 256, data_dim: float = 8) -> list:
-    """An SNGP (or MLP) of the group ``group`` (:class:`NetOptions`, ``--GROUP.hidden`` x
+    """An SNGP (or MLP) of the group ``group`` (:class:`FitOptions`, ``--GROUP.hidden`` x
     ``--GROUP.layers``, ``--GROUP.num_features``): its parameters with Adam's moments and
     gradients (the head's covariance factor is features x features) and a minibatch's
     activations."""
