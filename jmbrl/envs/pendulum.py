@@ -181,9 +181,14 @@ def _step_from_sin(params: PendulumParams, x: jax.Array, sin_theta, u: jax.Array
 def dynamics(params: PendulumParams, x: jax.Array, u: jax.Array) -> jax.Array:
     """One control step. ``x [2], u [1] -> x_next [2]``; u is clipped inside (also with
     trailing batch axes, ``x [2, B]``; a state or action of another length raises
-    ``ValueError``)."""
+    ``ValueError``).
+
+    In float32 ``sin(theta)`` comes from :func:`jmbrl.utils.fastmath.sincos`, as in
+    :func:`observe` (so the env's step, which reads it off the observation, and this function
+    round alike): XLA's CPU ``sin`` was a large share of I2C's propagation of the dynamics at
+    N = 1000 (BENCHMARKS.md, "I2C"). float64 uses ``jnp.sin``."""
     _check_xu("pendulum.dynamics", x, u)
-    return _step_from_sin(params, x, jnp.sin(x[0]), u)
+    return _step_from_sin(params, x, sincos(x[0])[0], u)
 
 
 def _thesis_cost(params: PendulumParams, cos_theta, theta_dot, u: jax.Array) -> jax.Array:
@@ -197,11 +202,15 @@ def cost(params: PendulumParams, x: jax.Array, u: jax.Array) -> jax.Array:
 
     thesis: ``w0 (cos theta - 1)^2 + w1 theta_dot^2 + w2 u^2`` with the raw u (0 upright,
     4 hanging at rest). gym: ``w0 wrap(theta)^2 + w1 theta_dot^2 + w2 clip(u)^2``.
+
+    In float32 the thesis cost's ``cos`` is :func:`jmbrl.utils.fastmath.sincos`'s (under one
+    ulp from the exact value): I2C evaluates the cost at 27 nodes per state and step, and
+    XLA's CPU ``cos`` was about a third of the nudge's time at N = 1000 (BENCHMARKS.md).
     """
     _check_variant(params)
     _check_xu("pendulum.cost", x, u)
     if params.variant == "thesis":
-        return _thesis_cost(params, jnp.cos(x[0]), x[1], u)
+        return _thesis_cost(params, sincos(x[0])[1], x[1], u)
     w_angle, w_speed, w_action = params.cost_weights
     theta, theta_dot = x[0], x[1]
     angle_term = (jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi) ** 2

@@ -573,3 +573,31 @@ def test_params_check_leaves_jax_rebuilt_params_alone():
         params.replace(m=np.array([0.5, -1.0, 2.0]))
     with pytest.raises(ValueError, match=r"PendulumParams: dt=0 must be a finite number > 0"):
         params.replace(dt=0)
+
+
+def test_float32_env_step_rounds_as_the_pure_functions_and_near_float64():
+    """float32 (the default): the brax env's thesis step reads sin and cos off the
+    observation, the pure ``dynamics`` / ``cost`` compute them (both with
+    :func:`jmbrl.utils.fastmath.sincos`), so the two give the *same* floats, step by step,
+    over a 200-step random-action episode; and both stay within float32 round-off of the
+    float64 transcription (:func:`np_step`, :func:`np_cost`) applied to the same pre-step
+    state."""
+    env = pendulum.PendulumEnv()
+    p = env.params
+    rng = np.random.default_rng(5)
+    state = env.reset(jax.random.PRNGKey(7))
+    step = jax.jit(env.step)
+    dyn = jax.jit(functools.partial(pendulum.dynamics, p))
+    cost = jax.jit(functools.partial(pendulum.cost, p))
+    for _ in range(200):
+        x = state.pipeline_state
+        assert x.dtype == jnp.float32
+        u = jnp.asarray([rng.uniform(-4.0, 4.0)], jnp.float32)
+        state = step(state, u)
+        np.testing.assert_array_equal(np.asarray(state.pipeline_state), np.asarray(dyn(x, u)))
+        np.testing.assert_array_equal(np.asarray(state.reward), -np.asarray(cost(x, u)))
+        xd, ud = np.asarray(x, np.float64), float(u[0])
+        want = np_step(xd[0], xd[1], ud, G_THESIS, DAMPING, math.inf)
+        np.testing.assert_allclose(np.asarray(state.pipeline_state), want, rtol=2e-6, atol=2e-6)
+        want_c = np_cost(xd[0], xd[1], ud, "thesis")
+        np.testing.assert_allclose(float(state.reward), -want_c, rtol=2e-6, atol=2e-6)
