@@ -12,10 +12,12 @@ each in a fresh process; "total" is compile plus that many iterations. iLQR
 timed on the same problem, started from
 zero actions and from the energy swing-up controller's actions.
 
-Targets (issue 3), against the original PyTorch implementation on this machine (0.33-0.60 s
-per iteration at N = 10, about 2.0 s at N = 1000, 1 thread): N = 10 at least 50x faster per
-iteration (6-10 ms) and under 3 s for a whole 16-iteration run including compile; N = 1000 at
-least 13x faster (about 150 ms per iteration).
+Targets, against the original PyTorch implementation on the Xeon this project first ran on
+(0.33-0.60 s per iteration at N = 10, about 2.0 s at N = 1000, 1 thread): N = 10 at least 50x
+faster per iteration (6-10 ms) and under 3 s for a whole 16-iteration run including compile
+(issue 3); N = 1000 at least 20x faster, 100 ms per iteration (issue 28; issue 3 asked 13x).
+The original cannot run here (no PyTorch), so the ratios printed are against those recorded
+times, not a same-run measurement.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from jmbrl.control import I2CConfig, Problem, make_i2c, temperature
 from jmbrl.envs import pendulum
 
 ORIGINAL_PER_ITER_S = {10: (0.33, 0.60), 1000: (2.0, 2.0)}
-TARGET_PER_ITER_S = {10: 0.010, 1000: 0.150}
+TARGET_PER_ITER_S = {10: 0.010, 1000: 0.100}
 TARGET_TOTAL_10_S = 3.0
 THESIS_ITERATIONS = 16  # the original's run at N = 10 (docs/original-implementation.md §6)
 
