@@ -58,7 +58,13 @@ Consequences:
 * on the thesis pendulum (10 initial states, Polyak, float32) it swings up to the same
   environment cost (135.5 against the sequential's 137.0 mean) but needs more iterations
   (61-100 against 38-43), and 8 of its 10 roll-outs leave ``|theta| < 0.25`` in the last
-  20 steps (one inspected dropped in the last 10; the sequential's: none); with a constant
+  20 steps (one inspected dropped in the last 10; the sequential's: none). Over six sets of
+  ten initial states 1-7 of 10 hold the last 20 steps (the sequential 9-10), the mean costs
+  within 6 % of each other: at the end of the horizon the controllers' feedback is far too
+  weak to hold the pendulum up (``|K|`` about 0.13 where 4.9 is needed), so a roll-out stays
+  up only as long as the plan's mean is balanced precisely, and the parallel's end point (a
+  fixed point of the sequential pass too: warm-started there, it stays) is less precise
+  (``BENCHMARKS.md``, "I2C in parallel over time"); with a constant
   ``alpha = 5`` its iterations oscillate (mean cost 199 against 128): the lagged points make
   a large temperature's steps overshoot. Linearising along the previous *posterior* instead (the
   iterated smoothers' choice) stalled like iLQR from zero actions (mean cost about 400);
