@@ -68,6 +68,11 @@ Consequences:
   ``alpha = 5`` its iterations oscillate (mean cost 199 against 128): the lagged points make
   a large temperature's steps overshoot. Linearising along the previous *posterior* instead (the
   iterated smoothers' choice) stalled like iLQR from zero actions (mean cost about 400);
+* on the Qube's true (deterministic) dynamics, the planning problem of ``mbrl-qube`` at
+  T >= 200 with a constant ``alpha = 5``, it fails: the chain's smoothed means blow up from
+  the first iteration (about 1e16 by t = 122), the gains follow and the result is NaN, flagged
+  ``ok = False`` (float64 too; ``BENCHMARKS.md``); the sequential pass solves the same
+  problem. It ran in the Qube-500 loop on the SNGP model;
 * the scans' covariance updates are not square-root forms: in float32 a posterior
   covariance can come out a round-off below PSD, and is clipped to it (eigenvalues >= 0);
 * the ESS in the metrics is that of the sites' fits on the previous points.
