@@ -578,10 +578,12 @@ def test_params_check_leaves_jax_rebuilt_params_alone():
 def test_float32_env_step_rounds_as_the_pure_functions_and_near_float64():
     """float32 (the default): the brax env's thesis step reads sin and cos off the
     observation, the pure ``dynamics`` / ``cost`` compute them (both with
-    :func:`jmbrl.utils.fastmath.sincos`), so the two give the *same* floats, step by step,
-    over a 200-step random-action episode; and both stay within float32 round-off of the
-    float64 transcription (:func:`np_step`, :func:`np_cost`) applied to the same pre-step
-    state."""
+    :func:`jmbrl.utils.fastmath.sincos`), so the two agree to 2 ulp, step by step, over a
+    200-step random-action episode (the same floats eagerly; under jit the two programs may
+    fuse a multiply-add differently: 1 ulp of the reward was seen; with ``jnp.sin``/``cos``
+    in the pure functions the states differed by up to 6 ulp in this episode, which this
+    catches); and both stay within float32 round-off of the float64 transcription
+    (:func:`np_step`, :func:`np_cost`) applied to the same pre-step state."""
     env = pendulum.PendulumEnv()
     p = env.params
     rng = np.random.default_rng(5)
@@ -594,8 +596,8 @@ def test_float32_env_step_rounds_as_the_pure_functions_and_near_float64():
         assert x.dtype == jnp.float32
         u = jnp.asarray([rng.uniform(-4.0, 4.0)], jnp.float32)
         state = step(state, u)
-        np.testing.assert_array_equal(np.asarray(state.pipeline_state), np.asarray(dyn(x, u)))
-        np.testing.assert_array_equal(np.asarray(state.reward), -np.asarray(cost(x, u)))
+        np.testing.assert_array_max_ulp(np.asarray(state.pipeline_state), dyn(x, u), maxulp=2)
+        np.testing.assert_array_max_ulp(np.asarray(state.reward), -np.asarray(cost(x, u)), 2)
         xd, ud = np.asarray(x, np.float64), float(u[0])
         want = np_step(xd[0], xd[1], ud, G_THESIS, DAMPING, math.inf)
         np.testing.assert_allclose(np.asarray(state.pipeline_state), want, rtol=2e-6, atol=2e-6)
