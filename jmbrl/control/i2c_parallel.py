@@ -63,8 +63,10 @@ Consequences:
   within 6 % of each other: at the end of the horizon the controllers' feedback is far too
   weak to hold the pendulum up (``|K|`` about 0.13 where 4.9 is needed), so a roll-out stays
   up only as long as the plan's mean is balanced precisely, and the parallel's end point (a
-  fixed point of the sequential pass too: warm-started there, it stays) is less precise
-  (``BENCHMARKS.md``, "I2C in parallel over time"); with a constant
+  fixed point of the sequential pass too: warm-started there, it stays) is less precise.
+  Caught by the LQR at upright as the loops act (``balance_lqr``), both hold 10/10 on all six
+  sets, within 3 % of each other's cost (``BENCHMARKS.md``, "I2C in parallel over time");
+  with a constant
   ``alpha = 5`` its iterations oscillate (mean cost 199 against 128): the lagged points make
   a large temperature's steps overshoot. Linearising along the previous *posterior* instead (the
   iterated smoothers' choice) stalled like iLQR from zero actions (mean cost about 400);

@@ -8,7 +8,8 @@ Independent references:
   chain is that pass exactly, on the non-linear pendulum too;
 * on a linear-quadratic problem, where the linearisation point does not matter, sequential I2C
   iteration by iteration, and the NumPy Riccati gains and optimal cost (``test_i2c.py``);
-* the true pendulum rolled out with each strategy's controllers.
+* the true pendulum rolled out with each strategy's controllers, alone and caught by the LQR
+  of the true dynamics near upright (as the loops act), judged by the env's ``success``.
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jmbrl.control import I2CConfig, make_i2c, make_i2c_solver, temperature
+from jmbrl.control import I2CConfig, balance_lqr, make_i2c, make_i2c_solver, temperature
 from jmbrl.control.i2c import _bounds, _make_batched_passes
 from jmbrl.control.i2c_parallel import parallel_posterior
-from jmbrl.envs import pendulum
+from jmbrl.envs import make, pendulum
+from jmbrl.loop import evaluate
+from jmbrl.loop.mbrl import caught_controllers
 from tests.control.test_i2c import (
     _env_rollouts,
     _pendulum_problem,
@@ -146,7 +149,10 @@ def test_pendulum_parallel_reaches_the_sequential_cost():
     within the bounds); the sequential pass swings all ten up (mean cost <= 138.52, the
     original's) and the parallel one reaches its mean cost within 5 % (135.5 against 137.0
     measured), though not its last steps (module docstring: 8 of 10 leave the upright band
-    in the last 20 steps, so no upright check here)."""
+    in the last 20 steps). Caught by the LQR of the true dynamics within 0.35 rad of upright,
+    as the loops act (``jmbrl.control.balance_lqr``), both hold all ten up by the env's own
+    success test, at mean costs within 5 % (134.4 against 136.9 measured; 10/10 for both on
+    six sets of initial states, BENCHMARKS.md)."""
     p, problem = _pendulum_problem()
     keys = jax.random.split(jax.random.key(5), 10)
     x0 = jax.vmap(lambda k: pendulum.sample_initial_state(p, k))(keys)
@@ -160,3 +166,12 @@ def test_pendulum_parallel_reaches_the_sequential_cost():
     seq_mean, par_mean = float(jnp.mean(seq_cost)), float(jnp.mean(par_cost))
     assert abs(par_mean - seq_mean) <= 0.05 * seq_mean, (np.asarray(seq_cost), np.asarray(par_cost))
     assert float(jnp.max(jnp.abs(actions))) <= 2.0 + 1e-6
+    env = make("Pendulum-v0")
+    goal = jnp.asarray(env.upright_state, x0.dtype)
+    catch = balance_lqr(problem.dynamics, problem.cost, goal, 0.35, env.action_size)
+    caught = {}
+    for name, result in (("sequential", seq), ("parallel", par)):
+        ev = evaluate(env, caught_controllers(env, result.controller, catch), x0, horizon=200)
+        assert bool(jnp.all(ev.success)), (name, np.asarray(ev.success))
+        caught[name] = -float(jnp.mean(ev.returns))
+    assert abs(caught["parallel"] - caught["sequential"]) <= 0.05 * caught["sequential"], caught
